@@ -1,0 +1,1 @@
+"""Sweeps, batch evaluation and reports."""

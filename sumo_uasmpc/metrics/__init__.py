@@ -1,0 +1,1 @@
+"""Metrics computed from episode logs: closed-loop (nuPlan-style) and prediction."""

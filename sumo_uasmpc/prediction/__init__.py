@@ -1,0 +1,1 @@
+"""Trajectory predictors returning Gaussian-mixture forecasts (see ``base.Predictor``)."""

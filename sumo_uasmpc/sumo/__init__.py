@@ -1,0 +1,2 @@
+"""Everything that talks to SUMO. Only ``bridge`` imports libsumo, and only when a simulation
+starts, so importing this package never fails without SUMO."""

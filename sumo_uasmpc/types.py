@@ -1,0 +1,306 @@
+"""Frozen data types shared by every part of the closed loop.
+
+Frames and units (used everywhere unless a docstring says otherwise):
+
+* **world frame**: SUMO's network coordinates, x east and y north, in metres.
+* **heading**: radians, mathematical convention (0 = +x/east, counter-clockwise positive).
+  SUMO's navigational degrees are converted in exactly one place, ``sumo_uasmpc.sumo.angles``.
+* **planner frame**: centred on the ego position at the current step, x axis along the ego
+  heading (longitudinal), y axis to its left (lateral). Only the planner uses it internally;
+  every type here is in the world frame.
+
+Arrays are numpy ``float64``; shapes are given in the docstrings as ``(K, T, 2)`` etc.
+Construction validates values (finite, positive definite, normalised) and raises
+``ValueError`` with a message naming the field, so that bad predictor output is caught
+before it reaches the solver.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+#: Agent classes of the simulated perception model, in the order of class-probability vectors.
+CLASSES: tuple[str, ...] = ("car", "truck", "bus", "motorcycle", "bicycle", "pedestrian")
+#: Classes counted as vulnerable road users by the at-fault collision metric.
+VRU_CLASSES: frozenset[str] = frozenset({"bicycle", "pedestrian", "motorcycle"})
+
+
+def _as_array(name: str, value, shape: tuple[Optional[int], ...]) -> np.ndarray:
+    """Return ``value`` as a read-only float64 array of the given shape (None = any size)."""
+    arr = np.array(value, dtype=float)
+    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+        raise ValueError(f"{name}: expected shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: contains non-finite values (NaN or inf)")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True)
+class Horizon:
+    """Planning/prediction horizon: ``steps`` points spaced ``dt`` seconds apart.
+
+    ``SHORT`` is the paper's 3 s at 0.3 s, ``LONG`` is 8 s at 0.8 s (both N = 10).
+    """
+
+    dt: float  # [s]
+    steps: int  # N
+
+    def __post_init__(self) -> None:
+        if not (self.dt > 0 and np.isfinite(self.dt)):
+            raise ValueError(f"Horizon.dt must be > 0, got {self.dt}")
+        if self.steps < 1:
+            raise ValueError(f"Horizon.steps must be >= 1, got {self.steps}")
+
+    @property
+    def duration(self) -> float:
+        """Total horizon length [s]."""
+        return self.dt * self.steps
+
+    @staticmethod
+    def named(name: str) -> "Horizon":
+        """``'short'`` -> 3 s at 0.3 s, ``'long'`` -> 8 s at 0.8 s."""
+        try:
+            return {"short": Horizon(0.3, 10), "long": Horizon(0.8, 10)}[name]
+        except KeyError:
+            raise ValueError(f"horizon must be 'short' or 'long', got {name!r}") from None
+
+
+@dataclass(frozen=True)
+class EgoState:
+    """The ego vehicle at one instant, world frame.
+
+    position: (2,) [m]; velocity: (2,) [m/s]; heading [rad]; speed [m/s] (signed along heading);
+    acceleration [m/s^2] along the heading; length, width [m].
+    """
+
+    position: np.ndarray
+    velocity: np.ndarray
+    heading: float
+    speed: float
+    length: float = 5.0
+    width: float = 1.8
+    acceleration: float = 0.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "position", _as_array("EgoState.position", self.position, (2,)))
+        object.__setattr__(self, "velocity", _as_array("EgoState.velocity", self.velocity, (2,)))
+        for name in ("heading", "speed", "length", "width", "acceleration"):
+            if not np.isfinite(getattr(self, name)):
+                raise ValueError(f"EgoState.{name} is not finite")
+        if self.length <= 0 or self.width <= 0:
+            raise ValueError("EgoState.length and width must be > 0")
+
+
+@dataclass(frozen=True)
+class AgentState:
+    """One neighbouring agent (vehicle, bicycle or person) at one instant, world frame.
+
+    position: (2,) [m]; velocity: (2,) [m/s]; heading [rad]; speed [m/s]; length, width [m];
+    vclass: the true class, one of ``CLASSES``; class_probs: (C,) perceived class probabilities
+    (C = len(CLASSES)), one-hot when perception noise is off.
+    history: (H, 2) past positions [m], oldest first, the last row being ``position``;
+    history_valid: (H,) bool, False where the agent was not yet observed.
+    """
+
+    agent_id: str
+    position: np.ndarray
+    velocity: np.ndarray
+    heading: float
+    speed: float
+    length: float
+    width: float
+    vclass: str = "car"
+    class_probs: np.ndarray = field(default_factory=lambda: np.eye(len(CLASSES))[0])
+    history: Optional[np.ndarray] = None
+    history_valid: Optional[np.ndarray] = None
+
+    def __post_init__(self) -> None:
+        pre = f"AgentState[{self.agent_id}]"
+        object.__setattr__(self, "position", _as_array(f"{pre}.position", self.position, (2,)))
+        object.__setattr__(self, "velocity", _as_array(f"{pre}.velocity", self.velocity, (2,)))
+        probs = _as_array(f"{pre}.class_probs", self.class_probs, (len(CLASSES),))
+        if np.any(probs < 0) or abs(probs.sum() - 1.0) > 1e-6:
+            raise ValueError(f"{pre}.class_probs must be non-negative and sum to 1")
+        object.__setattr__(self, "class_probs", probs)
+        if self.vclass not in CLASSES:
+            raise ValueError(f"{pre}.vclass must be one of {CLASSES}, got {self.vclass!r}")
+        for name in ("heading", "speed", "length", "width"):
+            if not np.isfinite(getattr(self, name)):
+                raise ValueError(f"{pre}.{name} is not finite")
+        if self.length <= 0 or self.width <= 0:
+            raise ValueError(f"{pre}.length and width must be > 0")
+        if self.history is not None:
+            hist = _as_array(f"{pre}.history", self.history, (None, 2))
+            object.__setattr__(self, "history", hist)
+            valid = (
+                np.ones(len(hist), dtype=bool)
+                if self.history_valid is None
+                else np.array(self.history_valid, dtype=bool)
+            )
+            if valid.shape != (len(hist),):
+                raise ValueError(f"{pre}.history_valid: expected shape ({len(hist)},)")
+            valid.setflags(write=False)
+            object.__setattr__(self, "history_valid", valid)
+
+    @property
+    def is_vru(self) -> bool:
+        """Vulnerable road user (pedestrian, bicycle, motorcycle)."""
+        return self.vclass in VRU_CLASSES
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the ego controller sees at one simulation step.
+
+    time [s] (simulation time); ego; agents: the nearest neighbours, nearest first, at most
+    the bridge's ``a_max`` of them (the planner pads to its own A_max with a mask).
+    """
+
+    time: float
+    ego: EgoState
+    agents: tuple[AgentState, ...] = ()
+
+
+def _check_spd(name: str, covs: np.ndarray) -> None:
+    """Raise unless every (2, 2) matrix in ``covs`` (..., 2, 2) is symmetric positive definite."""
+    if not np.allclose(covs, np.swapaxes(covs, -1, -2), atol=1e-9, rtol=1e-7):
+        raise ValueError(f"{name}: covariances are not symmetric")
+    a, b, d = covs[..., 0, 0], covs[..., 0, 1], covs[..., 1, 1]
+    if np.any(a <= 0) or np.any(a * d - b * b <= 0):
+        raise ValueError(f"{name}: covariances are not positive definite")
+
+
+@dataclass(frozen=True)
+class GMMPrediction:
+    """A Gaussian-mixture forecast of one agent's future positions, world frame.
+
+    weights: (K,) mode probabilities summing to 1; means: (K, T, 2) [m] at times
+    ``dt, 2 dt, ..., T dt`` after the current step; covs: (K, T, 2, 2) [m^2], symmetric
+    positive definite. ``agent_id`` names the agent the forecast is for.
+    """
+
+    agent_id: str
+    weights: np.ndarray
+    means: np.ndarray
+    covs: np.ndarray
+    dt: float
+
+    def __post_init__(self) -> None:
+        pre = f"GMMPrediction[{self.agent_id}]"
+        w = _as_array(f"{pre}.weights", self.weights, (None,))
+        k = len(w)
+        if k == 0:
+            raise ValueError(f"{pre}.weights: at least one mode is needed")
+        if np.any(w < 0) or abs(w.sum() - 1.0) > 1e-6:
+            raise ValueError(f"{pre}.weights must be non-negative and sum to 1 (sum={w.sum():.6g})")
+        means = _as_array(f"{pre}.means", self.means, (k, None, 2))
+        covs = _as_array(f"{pre}.covs", self.covs, (k, means.shape[1], 2, 2))
+        _check_spd(f"{pre}.covs", covs)
+        if not self.dt > 0:
+            raise ValueError(f"{pre}.dt must be > 0")
+        object.__setattr__(self, "weights", w)
+        object.__setattr__(self, "means", means)
+        object.__setattr__(self, "covs", covs)
+
+    @property
+    def num_modes(self) -> int:
+        return len(self.weights)
+
+    @property
+    def steps(self) -> int:
+        return self.means.shape[1]
+
+    def top_modes(self, count: int) -> "GMMPrediction":
+        """The ``count`` most probable modes (fewer if the mixture has fewer), renormalised,
+        sorted by decreasing probability."""
+        order = np.argsort(-self.weights, kind="stable")[:count]
+        w = self.weights[order]
+        return GMMPrediction(self.agent_id, w / w.sum(), self.means[order], self.covs[order], self.dt)
+
+
+@dataclass(frozen=True)
+class ReferenceTrajectory:
+    """The ego reference over the planning horizon, world frame.
+
+    positions: (N + 1, 2) [m], row 0 being the current ego position projected on the path;
+    velocities: (N, 2) [m/s], the finite differences ``(positions[k+1] - positions[k]) / dt``;
+    dt [s]; speed_limit [m/s] of the current lane; desired_speed [m/s] used to build it.
+    path: (M, 2) [m] the route waypoints ahead (0.1 m apart), kept for plotting and metrics.
+    """
+
+    positions: np.ndarray
+    velocities: np.ndarray
+    dt: float
+    speed_limit: float
+    desired_speed: float
+    path: Optional[np.ndarray] = None
+
+    def __post_init__(self) -> None:
+        pos = _as_array("ReferenceTrajectory.positions", self.positions, (None, 2))
+        vel = _as_array("ReferenceTrajectory.velocities", self.velocities, (len(pos) - 1, 2))
+        object.__setattr__(self, "positions", pos)
+        object.__setattr__(self, "velocities", vel)
+        if self.path is not None:
+            object.__setattr__(self, "path", _as_array("ReferenceTrajectory.path", self.path, (None, 2)))
+
+    @property
+    def steps(self) -> int:
+        return len(self.velocities)
+
+
+@dataclass(frozen=True)
+class PlannerInput:
+    """Everything the planner needs at one step (frozen, as in nuPlan's planner input).
+
+    ego: current ego state; agents: observed neighbours; predictions: one GMMPrediction per
+    agent, same order, with ``steps`` equal to the planner horizon; reference: the ego reference.
+    """
+
+    ego: EgoState
+    agents: tuple[AgentState, ...]
+    predictions: tuple[GMMPrediction, ...]
+    reference: ReferenceTrajectory
+
+    def __post_init__(self) -> None:
+        if len(self.agents) != len(self.predictions):
+            raise ValueError(
+                f"PlannerInput: {len(self.agents)} agents but {len(self.predictions)} predictions"
+            )
+        for a, p in zip(self.agents, self.predictions):
+            if a.agent_id != p.agent_id:
+                raise ValueError(f"PlannerInput: prediction {p.agent_id!r} given for agent {a.agent_id!r}")
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The planner's output at one step, world frame.
+
+    control: (2,) [m/s] the first control u_0 (world-frame velocity to apply over the next dt);
+    positions: (Xi, N + 1, 2) [m] planned ego positions per mode (row 0 = current position);
+    controls: (Xi, N, 2) [m/s] planned velocities per mode (identical first row);
+    mode_weights: (Xi,) cost weights p^j used for the expectation;
+    status: the solver's return status (e.g. ``Solve_Succeeded``) or the reason for a fallback;
+    success: True when IPOPT returned an acceptable solution that was used;
+    fallback: ``'none'``, ``'shifted'`` (previous plan shifted by one step) or ``'brake'``;
+    iterations: IPOPT iterations; solve_time_ms: wall time of the solve [ms];
+    cost_terms: {'tracking', 'control', 'smoothness', 'total'} of the returned plan.
+    """
+
+    control: np.ndarray
+    positions: np.ndarray
+    controls: np.ndarray
+    mode_weights: np.ndarray
+    status: str
+    success: bool
+    fallback: str
+    iterations: int
+    solve_time_ms: float
+    cost_terms: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.fallback not in ("none", "shifted", "brake"):
+            raise ValueError(f"Plan.fallback must be none|shifted|brake, got {self.fallback!r}")
