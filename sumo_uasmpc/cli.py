@@ -1,0 +1,141 @@
+"""Command line: ``sumo-uasmpc run ...`` (also ``python -m sumo_uasmpc``).
+
+Bad input (config, network, edges, values out of range) prints one line naming the file and
+field and exits with status 2 before anything is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
+
+EXIT_BAD_INPUT = 2
+
+#: Summary metrics printed after a run, in this order, with their display names.
+TABLE_ROWS = [
+    ("closed_loop_score", "closed-loop score"),
+    ("ego_progress", "ego progress"),
+    ("making_progress", "making progress"),
+    ("no_at_fault_collisions", "no at-fault collisions"),
+    ("at_fault_collisions", "at-fault collisions"),
+    ("drivable_area_compliance", "drivable area"),
+    ("driving_direction_compliance", "driving direction"),
+    ("speed_limit_compliance", "speed limit"),
+    ("ego_is_comfortable", "comfortable"),
+    ("ttc_within_bound", "TTC within bound"),
+    ("min_ttc_s", "min TTC [s]"),
+    ("mean_abs_jerk", "mean |jerk| [m/s^3]"),
+    ("min_distance_m", "min distance [m]"),
+    ("solver_failures", "solver failures"),
+    ("fallback_steps", "fallback steps"),
+    ("plan_time_ms_median", "plan time median [ms]"),
+    ("plan_time_ms_p95", "plan time p95 [ms]"),
+    ("steps", "steps"),
+    ("sim_time_s", "sim time [s]"),
+    ("real_time_factor", "real-time factor"),
+    ("termination", "termination"),
+]
+
+
+def format_summary(summary: dict) -> str:
+    """The summary as a two-column text table."""
+    lines = []
+    width = max(len(name) for _, name in TABLE_ROWS)
+    for key, name in TABLE_ROWS:
+        if key not in summary:
+            continue
+        value = summary[key]
+        if isinstance(value, float):
+            text = f"{value:.3f}" if abs(value) < 1e4 else f"{value:.3g}"
+        else:
+            text = str(value)
+        lines.append(f"{name:<{width}}  {text}")
+    return "\n".join(lines)
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sumo-uasmpc", description=__doc__.split("\n")[0])
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run one closed-loop episode")
+    run.add_argument("config", nargs="?", type=Path, help="YAML config (default: built-in defaults)")
+    run.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a config field, e.g. planner.alpha=2 (repeatable)")
+    run.add_argument("--out", type=Path, help="output folder (default: runs/<scenario>-<hash>)")
+    run.add_argument("--net", type=Path, help="any SUMO .net.xml (user network)")
+    run.add_argument("--ego-from", help="ego start edge on --net")
+    run.add_argument("--ego-to", help="ego destination edge on --net")
+    run.add_argument("--routes", type=Path, action="append", default=[],
+                     help="background traffic route file(s) for --net")
+    run.add_argument("--density", type=float, help="[veh/h] generated traffic for --net")
+    run.add_argument("--seed", type=int, help="random seed (SUMO, numpy, torch)")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def _run_overrides(args: argparse.Namespace) -> list[str]:
+    """Translate the --net family of flags into config overrides."""
+    out = list(args.overrides)
+    if args.net is not None:
+        out += ["scenario.name=null", f"scenario.net={args.net}"]
+        if args.ego_from:
+            out.append(f"scenario.ego_from={args.ego_from}")
+        if args.ego_to:
+            out.append(f"scenario.ego_to={args.ego_to}")
+        if args.routes:
+            out.append("scenario.routes=[" + ",".join(str(r) for r in args.routes) + "]")
+        if args.density is not None:
+            out.append(f"scenario.density={args.density}")
+    elif args.ego_from or args.ego_to or args.routes or args.density is not None:
+        out_flag = "--ego-from/--ego-to/--routes/--density"
+        raise _BadInput(f"{out_flag}: only valid together with --net")
+    if args.seed is not None:
+        out.append(f"seed={args.seed}")
+    return out
+
+
+class _BadInput(Exception):
+    pass
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from sumo_uasmpc.config import load_config
+    from sumo_uasmpc.simulation import run_episode
+
+    cfg = load_config(args.config, _run_overrides(args))
+    if args.quiet:
+        cfg = cfg.model_copy(update={"logging": cfg.logging.model_copy(update={"progress": False})})
+    name = cfg.scenario.name or (cfg.scenario.net.name.split(".")[0] if cfg.scenario.net else "run")
+    out = args.out or Path("runs") / f"{name}-{cfg.config_hash()[:8]}"
+    result = run_episode(cfg, out)
+    print(format_summary(result.summary))
+    print(f"\nwrote {out}/ (steps.parquet, agents.parquet, summary.json, config.yaml)")
+    return 0
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Entry point; returns the exit status."""
+    from sumo_uasmpc.config import ConfigError
+
+    args = _build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        from sumo_uasmpc.sumo.scenario import ScenarioError
+    except ImportError:  # pragma: no cover - the scenario module is part of the package
+        ScenarioError = ConfigError  # type: ignore[misc,assignment]
+    try:
+        if args.command == "run":
+            return _cmd_run(args)
+    except (ConfigError, ScenarioError, _BadInput) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,163 @@
+"""Per-step episode history and the files an episode writes.
+
+The runner appends one frozen ``StepRecord`` per simulation step; ``EpisodeRecorder`` turns
+the history into tables after the episode (metrics are computed from those tables, never
+inside the loop, as in nuPlan's simulation history):
+
+* ``steps.parquet``: one row per step, the ego and the planner (columns in ``StepRecord``);
+* ``agents.parquet``: one row per (step, observed agent);
+* ``predictions.parquet`` (optional): per (step, agent) the GMM weights/means/covariances and,
+  per step, the planned trajectory, for ``render``;
+* ``summary.json`` and ``config.yaml``.
+
+Every file is written to a temporary name in the target folder and moved into place with
+``os.replace``, so a crash never leaves a half-written file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from sumo_uasmpc.types import GMMPrediction, Observation, Plan
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """One simulation step of the closed loop (world frame, SI units).
+
+    t [s] simulation time at the observation; x, y [m] ego centre; heading [rad]; speed [m/s];
+    ux, uy [m/s] the planner's first control; applied_speed [m/s] after actuator limits;
+    route_s [m] ego arc length along its route; lane_id / speed_limit [m/s] of the ego lane;
+    predict_ms / plan_ms / sumo_ms [ms] wall times; solver_status, solver_iterations,
+    solver_success, fallback ('none' | 'shifted' | 'brake'); n_agents observed; collision: SUMO
+    reported an ego collision during the step that follows this record. Columns derived after
+    the episode (``min_dist``, ``ttc``, ``accel``, ``jerk``) are added by the runner.
+    """
+
+    t: float
+    x: float
+    y: float
+    heading: float
+    speed: float
+    length: float
+    width: float
+    ux: float
+    uy: float
+    applied_speed: float
+    route_s: float
+    lane_id: str
+    speed_limit: float
+    predict_ms: float
+    plan_ms: float
+    sumo_ms: float
+    solver_status: str
+    solver_iterations: int
+    solver_success: bool
+    fallback: str
+    n_agents: int
+    collision: bool
+
+
+class EpisodeRecorder:
+    """Collects the history of one episode. ``keep_predictions`` also stores forecasts and plans."""
+
+    def __init__(self, keep_predictions: bool = True) -> None:
+        self.keep_predictions = keep_predictions
+        self.steps: list[StepRecord] = []
+        self._agents: list[tuple] = []
+        self._preds: list[tuple] = []
+        self._plans: list[tuple] = []
+
+    def add(
+        self,
+        record: StepRecord,
+        obs: Observation,
+        predictions: tuple[GMMPrediction, ...] = (),
+        plan: Optional[Plan] = None,
+    ) -> None:
+        """Append one step: the record, the observed agents, and optionally forecasts/plan."""
+        self.steps.append(record)
+        for a in obs.agents:
+            self._agents.append(
+                (record.t, a.agent_id, float(a.position[0]), float(a.position[1]), a.heading,
+                 a.speed, float(a.velocity[0]), float(a.velocity[1]), a.length, a.width, a.vclass)
+            )
+        if self.keep_predictions:
+            for p in predictions:
+                self._preds.append(
+                    (record.t, p.agent_id, p.dt, p.weights.tolist(), p.means.ravel().tolist(),
+                     p.covs.ravel().tolist(), p.num_modes, p.steps)
+                )
+            if plan is not None:
+                self._plans.append(
+                    (record.t, plan.positions.ravel().tolist(), plan.positions.shape[0],
+                     plan.positions.shape[1], plan.fallback)
+                )
+
+    def steps_frame(self) -> pd.DataFrame:
+        cols = list(StepRecord.__dataclass_fields__)
+        return pd.DataFrame([asdict(s) for s in self.steps], columns=cols)
+
+    def agents_frame(self) -> pd.DataFrame:
+        cols = ["t", "agent_id", "x", "y", "heading", "speed", "vx", "vy", "length", "width", "vclass"]
+        return pd.DataFrame(self._agents, columns=cols)
+
+    def predictions_frame(self) -> pd.DataFrame:
+        cols = ["t", "agent_id", "dt", "weights", "means", "covs", "modes", "steps"]
+        return pd.DataFrame(self._preds, columns=cols)
+
+    def plans_frame(self) -> pd.DataFrame:
+        cols = ["t", "positions", "modes", "points", "fallback"]
+        return pd.DataFrame(self._plans, columns=cols)
+
+
+def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    """Write through a temporary file in the same folder, then ``os.replace`` it into place."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        v = float(value)
+        return v if math.isfinite(v) else None
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    return value
+
+
+def write_table(path: Path, frame: pd.DataFrame) -> None:
+    _atomic_write(path, lambda tmp: frame.to_parquet(tmp, index=False))
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    text = json.dumps(_json_safe(data), indent=2, sort_keys=True)
+    _atomic_write(path, lambda tmp: tmp.write_text(text + "\n"))
+
+
+def write_yaml(path: Path, data: dict[str, Any]) -> None:
+    text = yaml.safe_dump(_json_safe(data), sort_keys=False)
+    _atomic_write(path, lambda tmp: tmp.write_text(text))

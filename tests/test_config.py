@@ -1,0 +1,77 @@
+"""Config validation: unknown keys and out-of-range values are rejected with file and field."""
+
+from pathlib import Path
+
+import pytest
+
+from sumo_uasmpc.config import ConfigError, load_config, parse_overrides
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_default_config_file_loads():
+    cfg = load_config(ROOT / "configs" / "default.yaml")
+    assert cfg.scenario.name == "four_way_priority"
+    assert cfg.predictor.name == "constant_velocity"
+    assert cfg.planner.p == 0.95 and cfg.planner.alpha == 1.0
+
+
+def test_overrides_are_typed_and_applied():
+    cfg = load_config(None, ["planner.alpha=0.25", "planner.horizon=long", "seed=7"])
+    assert cfg.planner.alpha == 0.25 and cfg.planner.horizon == "long" and cfg.seed == 7
+
+
+def test_hash_changes_with_content_only():
+    a = load_config(None, ["planner.alpha=2"])
+    b = load_config(None, ["planner.alpha=2.0"])
+    c = load_config(None, ["planner.alpha=3"])
+    assert a.config_hash() == b.config_hash() != c.config_hash()
+
+
+@pytest.mark.parametrize(
+    "override, field",
+    [
+        ("planner.p=1.5", "planner.p"),
+        ("planner.p=0", "planner.p"),
+        ("planner.alpha=0", "planner.alpha"),
+        ("planner.alpha=-1", "planner.alpha"),
+        ("planner.horizon=medium", "planner.horizon"),
+        ("planner.typo=3", "planner.typo"),
+        ("scenario.density=-5", "scenario.density"),
+        ("predictor.name=oracle", "predictor.name"),
+        ("seed=-1", "seed"),
+    ],
+)
+def test_bad_values_name_the_field(override, field):
+    with pytest.raises(ConfigError) as err:
+        load_config(ROOT / "configs" / "default.yaml", [override])
+    assert err.value.field == field
+    assert str(err.value).startswith(str(ROOT / "configs" / "default.yaml"))
+
+
+def test_unknown_top_level_key_in_file(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("seed: 1\nplaner:\n  p: 0.9\n")
+    with pytest.raises(ConfigError, match=r"bad.yaml: planer: unknown key"):
+        load_config(bad)
+
+
+def test_missing_and_malformed_files(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "nope.yaml")
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("seed: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(broken)
+
+
+def test_user_network_needs_an_ego_route():
+    with pytest.raises(ConfigError, match="ego_route or both ego_from and ego_to"):
+        load_config(None, ["scenario.net=foo.net.xml", "scenario.name=null"])
+
+
+def test_override_syntax_errors():
+    with pytest.raises(ConfigError):
+        parse_overrides(["planner.p"])
+    with pytest.raises(ConfigError):
+        load_config(None, ["planner..p=1"])
