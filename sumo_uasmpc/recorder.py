@@ -38,7 +38,8 @@ class StepRecord:
     t [s] simulation time at the observation; x, y [m] ego centre; heading [rad]; speed [m/s];
     ux, uy [m/s] the planner's first control; applied_speed [m/s] after actuator limits;
     route_s [m] ego arc length along its route; lane_id / speed_limit [m/s] of the ego lane;
-    predict_ms / plan_ms / sumo_ms [ms] wall times; solver_status, solver_iterations,
+    observe_ms (observation + route projection) / predict_ms / plan_ms (reference + solve) /
+    sumo_ms (inject + SUMO step) [ms] wall times; solver_status, solver_iterations,
     solver_success, fallback ('none' | 'shifted' | 'brake'); n_agents observed; collision: SUMO
     reported an ego collision during the step that follows this record. Columns derived after
     the episode (``min_dist``, ``ttc``, ``accel``, ``jerk``) are added by the runner.
@@ -57,6 +58,7 @@ class StepRecord:
     route_s: float
     lane_id: str
     speed_limit: float
+    observe_ms: float
     predict_ms: float
     plan_ms: float
     sumo_ms: float

@@ -22,7 +22,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 import pandas as pd
@@ -108,9 +108,16 @@ def _make_predictor(cfg: RunConfig):
 
 
 def run_episode(
-    cfg: RunConfig, out_dir: Optional[Path] = None, *, progress: Optional[bool] = None
+    cfg: RunConfig,
+    out_dir: Optional[Path] = None,
+    *,
+    progress: Optional[bool] = None,
+    on_step: Optional[Callable[[int, float], None]] = None,
 ) -> EpisodeResult:
     """Run one closed-loop episode and (if ``out_dir``) write its files.
+
+    ``on_step(index, time)`` is called after every SUMO step (progress reporting, fault
+    injection in tests).
 
     Bad input (unknown scenario, edges, network) raises ``ConfigError``/``ScenarioError``
     before anything is written. A SUMO failure mid-episode ends the episode with
@@ -152,6 +159,7 @@ def run_episode(
             s_hint: Optional[float] = None
             bar = _progress_bar(show, scenario.time_limit)
             while True:
+                t_obs = time.perf_counter()
                 obs: Observation = bridge.observe()
                 s_now = path.project(obs.ego.position, s_hint=s_hint)
                 s_hint = s_now
@@ -181,6 +189,8 @@ def run_episode(
                 bridge.inject(position, heading, speed)
                 bridge.step()
                 t3 = time.perf_counter()
+                if on_step is not None:
+                    on_step(len(recorder.steps), bridge.time)
                 collisions = bridge.ego_collisions()
                 sumo_collisions += len(collisions)
                 recorder.add(
@@ -189,7 +199,8 @@ def run_episode(
                         heading=obs.ego.heading, speed=obs.ego.speed, length=obs.ego.length,
                         width=obs.ego.width, ux=float(plan.control[0]), uy=float(plan.control[1]),
                         applied_speed=speed, route_s=s_now, lane_id=bridge.ego_lane(),
-                        speed_limit=limit, predict_ms=1e3 * (t1 - t0), plan_ms=1e3 * (t2 - t1),
+                        speed_limit=limit, observe_ms=1e3 * (t0 - t_obs),
+                        predict_ms=1e3 * (t1 - t0), plan_ms=1e3 * (t2 - t1),
                         sumo_ms=1e3 * (t3 - t2), solver_status=plan.status,
                         solver_iterations=plan.iterations, solver_success=plan.success,
                         fallback=plan.fallback, n_agents=len(agents), collision=bool(collisions),

@@ -1,0 +1,49 @@
+"""Predictors by name, so that configs name a predictor as data (never as an import path).
+
+``PREDICTORS`` maps a name to a factory returning a ``Predictor``. Learned predictors
+('trajectron', 'haicu') register themselves with ``register_predictor`` using a factory that
+imports torch lazily, so importing this module stays cheap and torch-free.
+"""
+
+from __future__ import annotations
+
+import inspect
+from typing import Callable
+
+from sumo_uasmpc.prediction.base import Predictor
+from sumo_uasmpc.prediction.constant_velocity import ConstantVelocityPredictor
+
+PREDICTORS: dict[str, Callable[..., Predictor]] = {
+    "constant_velocity": ConstantVelocityPredictor,
+}
+
+
+def register_predictor(name: str, factory: Callable[..., Predictor], *, overwrite: bool = False) -> None:
+    """Add ``factory`` under ``name``; re-registering a name raises unless ``overwrite``."""
+    if name in PREDICTORS and not overwrite:
+        raise ValueError(f"predictor {name!r} is already registered")
+    PREDICTORS[name] = factory
+
+
+def make_predictor(name: str, **kwargs) -> Predictor:
+    """Build the predictor registered as ``name`` with ``kwargs``.
+
+    Raises ``ValueError`` naming the known predictors for an unknown name, and naming the
+    accepted arguments for arguments the factory does not take (checked before calling it, so
+    a typo in a config never passes silently).
+    """
+    try:
+        factory = PREDICTORS[name]
+    except KeyError:
+        raise ValueError(f"unknown predictor {name!r}; known: {', '.join(sorted(PREDICTORS))}") from None
+    try:
+        sig = inspect.signature(factory)
+    except (TypeError, ValueError):  # builtins without a signature: let the call decide
+        sig = None
+    if sig is not None:
+        try:
+            sig.bind(**kwargs)
+        except TypeError as exc:
+            accepted = ", ".join(p for p in sig.parameters if p != "self") or "none"
+            raise ValueError(f"predictor {name!r}: {exc} (accepted arguments: {accepted})") from None
+    return factory(**kwargs)

@@ -1,0 +1,77 @@
+"""The closed loop on real SUMO (libsumo), real IPOPT: episodes, files, faults."""
+
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from sumo_uasmpc.config import load_config
+from sumo_uasmpc.simulation import run_episode
+
+pytestmark = pytest.mark.sumo
+
+REQUIRED_SUMMARY_KEYS = {
+    "closed_loop_score", "ego_progress", "making_progress", "no_at_fault_collisions",
+    "at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
+    "speed_limit_compliance", "ego_is_comfortable", "ttc_within_bound", "min_ttc_s",
+    "mean_abs_jerk", "solver_failures", "fallback_steps", "plan_time_ms_median",
+    "plan_time_ms_p95", "steps", "sim_time_s", "real_time_factor",
+}
+STEP_COLUMNS = {
+    "t", "x", "y", "heading", "speed", "accel", "jerk", "ux", "uy", "plan_ms", "predict_ms",
+    "solver_status", "solver_iterations", "fallback", "min_dist", "collision",
+}
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("SUMO_UASMPC_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
+
+
+@pytest.mark.parametrize("scenario", ["four_way_priority", "four_way_signalized"])
+def test_default_scenario_arrives_safely_and_writes_files(scenario, tmp_path):
+    cfg = load_config(None, [f"scenario.name={scenario}", "logging.progress=false"])
+    out = tmp_path / "run"
+    result = run_episode(cfg, out)
+    s = result.summary
+    assert result.termination == "arrived", s
+    assert s["at_fault_collisions"] == 0 and s["no_at_fault_collisions"] == 1.0
+    assert s["ego_progress"] > 0.5
+    assert REQUIRED_SUMMARY_KEYS <= set(s)
+    for name in ("steps.parquet", "agents.parquet", "summary.json", "config.yaml",
+                 "predictions.parquet", "plans.parquet"):
+        assert (out / name).is_file(), name
+    steps = pd.read_parquet(out / "steps.parquet")
+    assert STEP_COLUMNS <= set(steps.columns)
+    assert len(steps) == s["steps"]
+    assert json.loads((out / "summary.json").read_text())["steps"] == s["steps"]
+    # the ego met traffic on the way (the scenario is not empty) and planned around it
+    assert steps["n_agents"].max() >= 2
+
+
+def test_sumo_error_mid_episode_is_recorded_and_the_next_episode_starts(tmp_path):
+    import libsumo
+
+    cfg = load_config(None, ["logging.progress=false", "scenario.time_limit=20"])
+
+    def remove_ego(index: int, _t: float) -> None:
+        if index == 15:
+            libsumo.vehicle.remove("ego")
+
+    result = run_episode(cfg, tmp_path / "broken", on_step=remove_ego)
+    assert result.termination.startswith("error"), result.termination
+    assert result.summary["steps"] >= 15
+    assert (tmp_path / "broken" / "summary.json").is_file()
+    # the same process runs the next episode cleanly
+    again = run_episode(load_config(None, ["logging.progress=false", "scenario.time_limit=5"]))
+    assert again.termination == "time_limit" and again.summary["steps"] > 0
+
+
+def test_same_config_and_seed_give_the_same_episode():
+    cfg = load_config(None, ["logging.progress=false", "scenario.time_limit=6",
+                             "logging.predictions=false"])
+    a = run_episode(cfg).steps
+    b = run_episode(cfg).steps
+    cols = ["t", "x", "y", "speed", "ux", "uy", "n_agents"]
+    pd.testing.assert_frame_equal(a[cols], b[cols])
