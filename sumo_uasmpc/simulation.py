@@ -245,7 +245,7 @@ def _progress_bar(show: bool, total: float):
 def _add_derived_columns(steps: pd.DataFrame, agents: pd.DataFrame, dt: float) -> pd.DataFrame:
     """Acceleration [m/s^2], jerk [m/s^3] (finite differences of the logged speed), the
     footprint distance to the nearest agent [m] and the per-step TTC [s]."""
-    from sumo_uasmpc.metrics.closed_loop import min_distance_series
+    from sumo_uasmpc.metrics.geometry import min_distance_series
 
     steps = steps.copy()
     if steps.empty:
