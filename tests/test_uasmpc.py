@@ -1,0 +1,415 @@
+"""UA-SMPC with the real IPOPT: physical behaviour, fallbacks, equivalences, the NLP's constraint."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from sumo_uasmpc.planning._nlp import NLPLayout
+from sumo_uasmpc.planning.base import Planner
+from sumo_uasmpc.planning.collision import in_collision, keepout_margins, overlap_half_extents, signed_keepout_margins
+from sumo_uasmpc.planning.uasmpc import UASMPC, UASMPCConfig, cost_terms
+from sumo_uasmpc.types import AgentState, EgoState, GMMPrediction, Horizon, PlannerInput, ReferenceTrajectory
+
+H = Horizon(0.3, 10)
+N, DT = H.steps, H.dt
+
+
+# ---------------------------------------------------------------------------- helpers
+def rot(th: float) -> np.ndarray:
+    return np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+
+
+def straight_ref(origin, heading, speed, lateral=0.0, curvature=0.0) -> ReferenceTrajectory:
+    """Reference from ``origin`` along ``heading`` at ``speed`` (optionally curving) [world]."""
+    s = speed * DT * np.arange(N + 1)
+    if curvature:
+        local = np.stack([np.sin(curvature * s) / curvature, (1 - np.cos(curvature * s)) / curvature], 1)
+    else:
+        local = np.stack([s, np.zeros_like(s)], 1)
+    local[:, 1] += lateral
+    pos = np.asarray(origin) + local @ rot(heading).T
+    return ReferenceTrajectory(pos, np.diff(pos, axis=0) / DT, DT, speed + 3, speed)
+
+
+def ego_at(pos, heading, speed, length=5.0, width=1.8) -> EgoState:
+    return EgoState(np.asarray(pos, float), speed * np.array([np.cos(heading), np.sin(heading)]), heading, speed, length, width)
+
+
+def agent(aid, pos, vel, length=4.5, width=1.8) -> AgentState:
+    vel = np.asarray(vel, float)
+    heading = float(np.arctan2(vel[1], vel[0])) if np.linalg.norm(vel) > 1e-9 else 0.0
+    return AgentState(aid, np.asarray(pos, float), vel, heading, float(np.linalg.norm(vel)), length, width)
+
+
+def cv_prediction(a: AgentState, var0=0.02, growth=0.0, extra_modes=()) -> GMMPrediction:
+    """Constant-velocity mode (plus ``extra_modes``: (weight, velocity) pairs), covariance
+    var0 + growth * k on the diagonal."""
+    vels = [a.velocity] + [np.asarray(v, float) for _, v in extra_modes]
+    w = np.array([1.0 - sum(p for p, _ in extra_modes)] + [p for p, _ in extra_modes])
+    k = np.arange(1, N + 1)
+    means = np.stack([a.position + DT * k[:, None] * v for v in vels])
+    covs = np.broadcast_to((var0 + growth * k)[None, :, None, None] * np.eye(2), (len(vels), N, 2, 2))
+    return GMMPrediction(a.agent_id, w, means, covs.copy(), DT)
+
+
+def plan_margins(planner: UASMPC, plan, inp: PlannerInput) -> np.ndarray:
+    """Keep-out margins (numpy reference) of every planned point against every agent and the
+    mode it is planned for (planner frame, alpha applied), shape (M, A, N)."""
+    prob = planner._problem(inp)  # same frame conversion as plan(); recomputed independently below
+    pos = (plan.positions[:, 1:] - inp.ego.position) @ rot(inp.ego.heading)
+    m = keepout_margins(pos[:, None], prob.mu, prob.cov, prob.half[None, :, None], planner.config.p)
+    return np.where(prob.mask[None, :, None] > 0, m, np.inf)
+
+
+def step_ego(ego: EgoState, plan) -> EgoState:
+    """Apply the first control for one step (the ego heading follows its velocity)."""
+    v = plan.control
+    sp = float(np.linalg.norm(v))
+    heading = float(np.arctan2(v[1], v[0])) if sp > 0.2 else ego.heading
+    return EgoState(ego.position + DT * v, v, heading, sp, ego.length, ego.width)
+
+
+# ---------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def small() -> UASMPC:
+    return UASMPC(UASMPCConfig(horizon=H, a_max=3, modes=2))
+
+
+@pytest.fixture(scope="module")
+def lane_keeping() -> UASMPC:
+    """Lateral motion limited, so that obstacles on the lane must be handled by braking."""
+    return UASMPC(UASMPCConfig(horizon=H, a_max=2, modes=1, v_min=(0.0, -0.3), v_max=(25.0, 0.3)))
+
+
+# ---------------------------------------------------------------------------- config & input
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        (dict(p=0.0), "p"),
+        (dict(p=1.0), "p"),
+        (dict(alpha=0.0), "alpha"),
+        (dict(alpha=-1.0), "alpha"),
+        (dict(policy="gains"), "policy"),
+        (dict(modes=0), "modes"),
+        (dict(a_max=-1), "a_max"),
+        (dict(Q=(1.0, 0.0)), "Q"),
+        (dict(R2=(1.0,)), "R2"),
+        (dict(v_min=(5.0, 0.0), v_max=(1.0, 1.0)), "v_min"),
+        (dict(accel_min=(1.0, -1.0)), "accel_min"),
+        (dict(max_iter=0), "max_iter"),
+        (dict(tol=0.0), "tol"),
+    ],
+)
+def test_config_validation_names_the_field(kwargs, field):
+    with pytest.raises(ValueError, match=rf"UASMPCConfig\.{field}"):
+        UASMPCConfig(**kwargs)
+
+
+def test_input_steps_and_dt_must_match_horizon(small):
+    ego = ego_at((0, 0), 0.0, 10.0)
+    a = agent("a", (20, 3), (10, 0))
+    bad = GMMPrediction("a", np.ones(1), np.zeros((1, N - 1, 2)), np.broadcast_to(np.eye(2), (1, N - 1, 2, 2)), DT)
+    with pytest.raises(ValueError, match="prediction 'a'"):
+        small.plan(PlannerInput(ego, (a,), (bad,), straight_ref((0, 0), 0.0, 10.0)))
+    bad_dt = GMMPrediction("a", np.ones(1), np.zeros((1, N, 2)), np.broadcast_to(np.eye(2), (1, N, 2, 2)), 0.1)
+    with pytest.raises(ValueError, match="dt"):
+        small.plan(PlannerInput(ego, (a,), (bad_dt,), straight_ref((0, 0), 0.0, 10.0)))
+    pos = np.zeros((6, 2))
+    short_ref = ReferenceTrajectory(pos, np.zeros((5, 2)), DT, 10, 10)
+    with pytest.raises(ValueError, match="reference"):
+        small.plan(PlannerInput(ego, (), (), short_ref))
+
+
+def test_implements_planner_protocol(small):
+    assert isinstance(small, Planner)
+
+
+# ---------------------------------------------------------------------------- behaviour
+@pytest.mark.parametrize("heading, curvature", [(0.0, 0.0), (2.3, 0.0), (-0.8, 0.02)])
+def test_no_neighbours_tracks_reference(small, heading, curvature):
+    small.reset()
+    origin = np.array([100.0, -40.0])
+    ref = straight_ref(origin, heading, 10.0, curvature=curvature)
+    plan = small.plan(PlannerInput(ego_at(origin, heading, 10.0), (), (), ref))
+    assert plan.success and plan.fallback == "none"
+    assert plan.positions.shape == (2, N + 1, 2) and plan.controls.shape == (2, N, 2)
+    # a curving reference is tracked up to the smoothness trade-off (R2 penalises turning)
+    tol = 0.05 if curvature == 0 else 0.5
+    for j in range(2):
+        assert np.allclose(plan.positions[j], ref.positions, atol=tol)
+    assert np.allclose(plan.control, ref.velocities[0], atol=tol)
+    assert plan.cost_terms["total"] == pytest.approx(
+        plan.cost_terms["tracking"] + plan.cost_terms["control"] + plan.cost_terms["smoothness"]
+    )
+    # never worse than following the reference exactly (whose only cost is its own smoothness)
+    prob = small._problem(PlannerInput(ego_at(origin, heading, 10.0), (), (), ref))
+    ref_cost = cost_terms(np.broadcast_to(prob.uref, (2, N, 2)), prob.xref, prob.uref, prob.v0, prob.w, small.config)
+    assert plan.cost_terms["total"] <= ref_cost["total"] + 1e-6
+    if curvature == 0:
+        assert plan.cost_terms["total"] < 1e-3
+
+
+def test_stops_short_of_a_stopped_vehicle(lane_keeping):
+    planner = lane_keeping
+    planner.reset()
+    heading = 0.4
+    ego = ego_at((0, 0), heading, 12.0)
+    stopped = agent("stopped", 35.0 * np.array([np.cos(heading), np.sin(heading)]), (0, 0))
+    stopped = AgentState("stopped", stopped.position, np.zeros(2), heading, 0.0, 4.5, 1.8)
+    pred = cv_prediction(stopped, var0=0.05)
+    half = overlap_half_extents(ego.length, ego.width, 4.5, 1.8, 0.0)
+    for _ in range(30):
+        ref = straight_ref(ego.position, heading, 12.0)
+        inp = PlannerInput(ego, (stopped,), (pred,), ref)
+        plan = planner.plan(inp)
+        assert plan.success, plan.status
+        assert plan_margins(planner, plan, inp).min() > -1e-3
+        ego = step_ego(ego, plan)
+        gap = (stopped.position - ego.position) @ np.array([np.cos(heading), np.sin(heading)])
+        assert gap > half[0]  # never in contact
+    assert np.linalg.norm(ego.velocity) < 0.3  # it has stopped ...
+    assert half[0] < gap < half[0] + 3.0  # ... short of the car, not far back
+    assert planner.build_count == 1
+
+
+def test_crossing_agent_is_avoided(small):
+    small.reset()
+    ego = ego_at((0, 0), 0.0, 10.0)
+    # crossing from the right, arriving at the ego's path when the ego would be there
+    cross = agent("x", (30.0, -24.0), (0.0, 8.0))
+    ego_half = overlap_half_extents(5.0, 1.8, 4.5, 1.8, np.pi / 2)
+    min_sep = np.inf
+    for step in range(25):
+        ref = straight_ref(ego.position, 0.0, 10.0)
+        inp = PlannerInput(ego, (cross,), (cv_prediction(cross, 0.05, 0.02),), ref)
+        plan = small.plan(inp)
+        assert plan.fallback == "none", plan.status
+        assert plan_margins(small, plan, inp).min() > -1e-3
+        ego = step_ego(ego, plan)
+        cross = agent("x", cross.position + DT * cross.velocity, cross.velocity)
+        assert not in_collision(ego.position, cross.position, ego_half)
+        min_sep = min(min_sep, float(np.max(np.abs(ego.position - cross.position) - np.array(ego_half))))
+    assert min_sep > 0
+    # the scene is a real conflict: following the reference would have hit the agent at t = 3 s
+    t = DT * np.arange(26)
+    nominal = np.stack([10.0 * t, 0 * t], 1)
+    crosser = np.array([30.0, -24.0]) + t[:, None] * np.array([0.0, 8.0])
+    assert in_collision(nominal, crosser, ego_half).any()
+
+
+def test_larger_alpha_is_more_conservative(lane_keeping):
+    """Stopped car ahead with a longitudinal variance of 0.5 m^2: the planned stopping point moves
+    back by about sqrt(beta) * (sqrt(alpha) - 1) * sigma."""
+    stops = {}
+    for alpha in (1.0, 4.0):
+        cfg = UASMPCConfig(horizon=H, a_max=1, modes=1, alpha=alpha, v_min=(0.0, -0.3), v_max=(25.0, 0.3))
+        planner = UASMPC(cfg)
+        ego = ego_at((0, 0), 0.0, 5.0)
+        car = AgentState("c", np.array([20.0, 0.0]), np.zeros(2), 0.0, 0.0, 4.5, 1.8)
+        covs = np.broadcast_to(np.diag([0.5, 0.05]), (1, N, 2, 2)).copy()
+        pred = GMMPrediction("c", np.ones(1), np.tile(car.position, (1, N, 1)), covs, DT)
+        plan = planner.plan(PlannerInput(ego, (car,), (pred,), straight_ref((0, 0), 0.0, 10.0)))
+        assert plan.success, plan.status
+        stops[alpha] = plan.positions[0, -1, 0]
+    expected = np.sqrt(-2 * np.log(0.05)) * (2.0 - 1.0) * np.sqrt(0.5)
+    assert stops[1.0] - stops[4.0] == pytest.approx(expected, abs=0.1)
+
+
+def test_two_mode_prediction_is_safe_under_both_modes():
+    planner = UASMPC(UASMPCConfig(horizon=H, a_max=2, modes=2))
+    ego = ego_at((0, 0), 0.0, 10.0)
+    # an agent in the left lane ahead: goes straight (0.6) or cuts into the ego lane (0.4)
+    other = agent("o", (15.0, 3.5), (6.0, 0.0))
+    pred = cv_prediction(other, 0.05, 0.01, extra_modes=[(0.4, (5.0, -1.6))])
+    inp = PlannerInput(ego, (other,), (pred,), straight_ref((0, 0), 0.0, 10.0))
+    plan = planner.plan(inp)
+    assert plan.success, plan.status
+    assert np.allclose(plan.mode_weights, [0.6, 0.4])
+    m = plan_margins(planner, plan, inp)
+    assert m.min() > -1e-3  # each mode's plan is safe against that mode's prediction
+    assert np.allclose(plan.controls[0, 0], plan.controls[1, 0])  # shared first control
+    # in the cut-in mode the ego falls further behind than in the straight mode
+    assert plan.positions[1, -1, 0] < plan.positions[0, -1, 0] - 1.0
+    # and the straight-mode plan would be unsafe in the cut-in mode (the modes really differ)
+    prob = planner._problem(inp)
+    pos0 = plan.positions[0, 1:]
+    assert keepout_margins(pos0, prob.mu[1, 0], prob.cov[1, 0], prob.half[0], 0.95).min() < 0
+
+
+def test_infeasible_start_falls_back_without_raising(small):
+    small.reset()
+    ego = ego_at((0, 0), 0.0, 8.0)
+    blocker = AgentState("b", np.array([2.0, 0.0]), np.zeros(2), 0.0, 0.0, 4.5, 1.8)  # overlapping now
+    inp = PlannerInput(ego, (blocker,), (cv_prediction(blocker, 0.05),), straight_ref((0, 0), 0.0, 8.0))
+    plan = small.plan(inp)
+    assert not plan.success and plan.fallback == "brake"
+    assert "start inside keep-out of agent 'b'" in plan.status
+    speeds = np.linalg.norm(plan.controls[0], axis=1)
+    assert np.all(np.diff(speeds) <= 1e-9) and speeds[0] < 8.0  # decelerating along the reference
+    assert np.allclose(plan.controls[0][:, 1], 0.0)
+
+    # after a successful plan, a failure returns that plan shifted by one step
+    small.reset()
+    free = PlannerInput(ego, (), (), straight_ref((0, 0), 0.0, 8.0))
+    good = small.plan(free)
+    assert good.success
+    moved = EgoState(good.positions[0, 1], good.controls[0, 0], 0.0, 8.0)
+    blocker2 = AgentState("b", moved.position + np.array([1.0, 0.0]), np.zeros(2), 0.0, 0.0, 4.5, 1.8)
+    inp2 = PlannerInput(moved, (blocker2,), (cv_prediction(blocker2, 0.05),), straight_ref(moved.position, 0.0, 8.0))
+    shifted = small.plan(inp2)
+    assert shifted.fallback == "shifted" and not shifted.success
+    assert np.allclose(shifted.controls[:, :-1], good.controls[:, 1:])
+    assert np.allclose(shifted.positions[:, 0], moved.position)
+
+
+def _moving_scene(step: int, ego: EgoState):
+    """Four agents moving around the ego (for the warm-start and rebuild checks)."""
+    t = step * DT
+    agents = (
+        agent("lead", (25.0 + 7.0 * t, 0.0), (7.0, 0.0)),
+        agent("left", (5.0 + 11.0 * t, 3.5), (11.0, 0.0)),
+        agent("oncoming", (80.0 - 9.0 * t, -3.5), (-9.0, 0.0)),
+        agent("cross", (45.0, -30.0 + 4.0 * t), (0.0, 4.0)),
+    )
+    preds = tuple(cv_prediction(a, 0.05, 0.02, extra_modes=[(0.3, a.velocity * 0.6)]) for a in agents)
+    return PlannerInput(ego, agents, preds, straight_ref(ego.position, 0.0, 10.0))
+
+
+def test_not_rebuilt_and_warm_start_cuts_iterations():
+    cfg = UASMPCConfig(horizon=H, a_max=4, modes=2)
+    warm, cold = UASMPC(cfg), UASMPC(cfg)
+    ego = ego_at((0, 0), 0.0, 10.0)
+    it_warm = it_cold = 0
+    for step in range(20):
+        inp = _moving_scene(step, ego)
+        pw = warm.plan(inp)
+        pc = cold.plan(inp, warm_start=False)
+        assert pw.success and pc.success, (pw.status, pc.status)
+        assert plan_margins(warm, pw, inp).min() > -1e-3
+        it_warm += pw.iterations
+        it_cold += pc.iterations
+        ego = step_ego(ego, pw)
+    assert warm.build_count == 1 and cold.build_count == 1
+    assert it_warm < 0.8 * it_cold, (it_warm, it_cold)
+
+
+# ---------------------------------------------------------------------------- mode weights
+def test_mode_weights_and_missing_modes(small):
+    small.reset()
+    ego = ego_at((0, 0), 0.0, 10.0)
+    a = agent("a", (30, 3.5), (8, 0))
+    b = agent("b", (-20, -3.5), (8, 0))
+    far = agent("far", (300, 0), (8, 0))
+    near_far = agent("far2", (250, 0), (8, 0))
+    preds = (cv_prediction(a, extra_modes=[(0.3, (8, -1))]), cv_prediction(b), cv_prediction(far), cv_prediction(near_far))
+    inp = PlannerInput(ego, (a, b, far, near_far), preds, straight_ref((0, 0), 0.0, 10.0))
+    prob = small._problem(inp)
+    assert np.allclose(prob.w, [0.9, 0.1])  # mean over agents of (0.7, 0.3), (1, 0), (1, 0)
+    assert prob.mask.sum() == 3 and "far" not in prob.ids  # a_max = 3 nearest
+    slot_b = prob.ids.index("b")
+    assert np.allclose(prob.mu[1, slot_b], prob.mu[0, slot_b])  # b repeats its only mode
+    # no agents: the copies of the single mode share its weight and give identical plans
+    small.reset()
+    plan = small.plan(PlannerInput(ego, (), (), straight_ref((0, 0), 0.0, 10.0)))
+    assert np.allclose(plan.mode_weights, [0.5, 0.5])
+    assert np.allclose(plan.positions[0], plan.positions[1])
+
+
+# ---------------------------------------------------------------------------- equivalences
+def test_nlp_constraint_equals_closed_form():
+    """The keep-out rows of the built NLP, evaluated at random positions and random agents,
+    equal keepout_margin (outside the overlap rectangle) and the signed margin (everywhere)."""
+    planner = UASMPC(UASMPCConfig(horizon=H, a_max=3, modes=2, alpha=2.0, p=0.9))
+    oracle = planner._nlp.solver.oracle()
+    lay = planner._nlp.layout
+    rng = np.random.default_rng(0)
+    checked_out = checked_in = 0
+    for trial in range(15):
+        ego = ego_at(rng.normal(0, 50, 2), rng.uniform(-np.pi, np.pi), 10.0)
+        agents, preds = [], []
+        for i in range(int(rng.integers(1, 4))):
+            a = agent(f"a{i}", ego.position + rng.normal(0, 6, 2), rng.normal(0, 5, 2), rng.uniform(1, 6), rng.uniform(0.5, 2.5))
+            k = int(rng.integers(1, 3))
+            means = a.position + rng.normal(0, 5, (k, N, 2))
+            th = rng.uniform(0, np.pi, (k, N))
+            lam = 10 ** rng.uniform(-3, 0.5, (k, N, 2))
+            rots = np.stack([np.stack([np.cos(th), -np.sin(th)], -1), np.stack([np.sin(th), np.cos(th)], -1)], -2)
+            covs = np.einsum("knab,knb,kncb->knac", rots, lam, rots)
+            w = rng.dirichlet(np.ones(k))
+            agents.append(a)
+            preds.append(GMMPrediction(a.agent_id, w, means, covs, DT))
+        inp = PlannerInput(ego, tuple(agents), tuple(preds), straight_ref(ego.position, ego.heading, 10.0))
+        prob = planner._problem(inp)
+        pvec = planner._pack(prob)
+        xs = np.zeros(NLPLayout.size(lay.x))
+        # positions near the predicted means, so that many rows are near or inside keep-outs
+        pos = prob.mu[:, 0] + rng.normal(0, 3, (2, N, 2))
+        NLPLayout.put(xs, lay.x, "X", pos)
+        g = np.asarray(oracle(x=xs, p=pvec)["g"]).ravel()
+        coll = NLPLayout.get(g, lay.g, "coll")  # (M, A, N)
+        for i in range(3):
+            if prob.mask[i] == 0:
+                assert np.allclose(coll[:, i], 1.0)
+                continue
+            ref = keepout_margins(pos, prob.mu[:, i], prob.cov[:, i], prob.half[i], 0.9)
+            sref = signed_keepout_margins(pos, prob.mu[:, i], prob.cov[:, i], prob.half[i], 0.9)
+            outside = ~in_collision(pos, prob.mu[:, i], prob.half[i])
+            assert np.allclose(coll[:, i][outside], ref[outside], atol=1e-6, rtol=0)
+            assert np.allclose(coll[:, i], sref, atol=1e-6, rtol=0)
+            assert np.all((coll[:, i] >= 0) == (ref >= 0))
+            checked_out += outside.sum()
+            checked_in += (~outside).sum()
+    assert checked_out > 300 and checked_in > 10
+
+
+def test_signed_distance_has_escape_gradient_at_rectangle_centre():
+    from sumo_uasmpc.planning._nlp import signed_distance_sx
+
+    d, s, half = ca.SX.sym("d", 2), ca.SX.sym("s", 3), ca.SX.sym("h", 2)
+    grad = ca.Function("g", [d, s, half], [ca.gradient(signed_distance_sx(d, s, half), d)])
+    assert np.linalg.norm(np.asarray(grad([0, 0], [3, 0.5, 2], [4, 2]))) > 0.1
+
+
+@pytest.mark.parametrize("seed", [2, 3, 5, 7])
+def test_feedback_policy_reaches_the_same_optimum(seed):
+    """Random small problems (agents on the ego's path, two modes), both policies solved cold
+    from the same initial guess; seeds chosen so that keep-out constraints are active."""
+    rng = np.random.default_rng(seed)
+    kw = dict(horizon=Horizon(0.3, 6), a_max=2, modes=2, tol=1e-8, max_iter=300)
+    fast = UASMPC(UASMPCConfig(policy="mode_controls", **kw))
+    paper = UASMPC(UASMPCConfig(policy="feedback", **kw))
+    n = 6
+    ego = ego_at((0, 0), 0.0, 9.0)
+    agents, preds = [], []
+    for i in range(2):
+        a = agent(f"a{i}", (rng.uniform(12, 30), rng.uniform(-2, 2)), (rng.uniform(0, 6), rng.uniform(-2, 2)))
+        k = np.arange(1, n + 1)
+        vel2 = a.velocity + rng.normal(0, 2, 2)
+        means = np.stack([a.position + 0.3 * k[:, None] * a.velocity, a.position + 0.3 * k[:, None] * vel2])
+        covs = np.broadcast_to(0.1 * np.eye(2), (2, n, 2, 2)).copy()
+        agents.append(a)
+        preds.append(GMMPrediction(a.agent_id, np.array([0.6, 0.4]), means, covs, 0.3))
+    pos = 9.0 * 0.3 * np.arange(n + 1)[:, None] * np.array([1.0, 0.0])
+    ref = ReferenceTrajectory(pos, np.diff(pos, axis=0) / 0.3, 0.3, 12, 9)
+    inp = PlannerInput(ego, tuple(agents), tuple(preds), ref)
+    pf, pp = fast.plan(inp, warm_start=False), paper.plan(inp, warm_start=False)
+    assert pf.success and pp.success, (pf.status, pp.status)
+    prob = fast._problem(inp)
+    assert (fast._margins(prob, pf.controls @ prob.rot) < 1e-4).any()  # the constraints matter here
+    assert pp.cost_terms["total"] == pytest.approx(pf.cost_terms["total"], rel=1e-4, abs=1e-6)
+    assert np.allclose(pp.control, pf.control, atol=1e-3)
+    assert np.allclose(pp.controls, pf.controls, atol=1e-2)
+
+
+def test_iteration_limit_falls_back():
+    """An iteration limit is a solver failure: the braking fallback (no previous plan), the
+    IPOPT status reported, no exception."""
+    planner = UASMPC(UASMPCConfig(horizon=H, a_max=2, modes=2, max_iter=1))
+    inp = _moving_scene(0, ego_at((0, 0), 0.0, 10.0))
+    plan = planner.plan(inp, warm_start=False)
+    assert plan.fallback == "brake" and not plan.success
+    assert plan.status.startswith("Maximum_Iterations_Exceeded")
+    assert plan.iterations == 1
+    assert plan.cost_terms["total"] > 0 and np.isfinite(plan.solve_time_ms)
