@@ -8,13 +8,32 @@ imports torch lazily, so importing this module stays cheap and torch-free.
 from __future__ import annotations
 
 import inspect
-from typing import Callable
+from pathlib import Path
+from typing import Callable, Optional
 
 from sumo_uasmpc.prediction.base import Predictor
 from sumo_uasmpc.prediction.constant_velocity import ConstantVelocityPredictor
 
+
+def _trajectron(checkpoint: Optional[Path] = None, device: str = "cpu") -> Predictor:
+    """Trajectron++-style CVAE (``prediction.learned``; torch is imported on first use).
+    ``checkpoint=None``: the default checkpoint of the requested horizon."""
+    from sumo_uasmpc.prediction.learned import LearnedPredictor
+
+    return LearnedPredictor(checkpoint, name="trajectron", device=device)
+
+
+def _haicu(checkpoint: Optional[Path] = None, device: str = "cpu") -> Predictor:
+    """HAICU-style CVAE (class probabilities in the histories); arguments as ``_trajectron``."""
+    from sumo_uasmpc.prediction.learned import LearnedPredictor
+
+    return LearnedPredictor(checkpoint, name="haicu", device=device)
+
+
 PREDICTORS: dict[str, Callable[..., Predictor]] = {
     "constant_velocity": ConstantVelocityPredictor,
+    "trajectron": _trajectron,
+    "haicu": _haicu,
 }
 
 

@@ -1,0 +1,362 @@
+"""The CVAE predictors' features, dynamics, model, training and checkpoints (real torch).
+
+Synthetic data: agents drive straight at the same speeds during their 2 s history whatever
+their class, then behave by class (cars accelerate, buses brake, trucks turn right,
+motorcycles turn left, ...). The history alone cannot tell which future comes, the perceived
+class probabilities (``PerceptionModel``) can: the HAICU-style model must beat the
+Trajectron++-style one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from sumo_uasmpc.perception import PerceptionModel
+from sumo_uasmpc.prediction.cvae import CVAE, ModelConfig, batch_to_tensors
+from sumo_uasmpc.prediction.dynamics import (
+    control_covariance,
+    integrate_single_integrator,
+    integrate_unicycle,
+    unicycle_step,
+)
+from sumo_uasmpc.prediction.features import (
+    EGO_ID,
+    ObservationBuffer,
+    FeatureConfig,
+    SceneTracks,
+    TrajectoryBatch,
+    features_from_observation,
+    finite_difference,
+    samples_from_tracks,
+    tracks_from_observations,
+)
+from sumo_uasmpc.metrics.prediction import nll_batch
+from sumo_uasmpc.prediction.learned import gmm_predictions
+from sumo_uasmpc.prediction.training import (
+    TrainConfig,
+    evaluate,
+    load_checkpoint,
+    save_checkpoint,
+    train,
+)
+from sumo_uasmpc.types import CLASSES, AgentState, EgoState, Observation
+
+torch.set_num_threads(1)
+
+#: Per class: (acceleration [m/s^2], yaw rate [rad/s]) after the current step.
+BEHAVIOUR = {
+    "car": (2.0, 0.0), "truck": (0.0, -0.4), "bus": (-2.0, 0.0),
+    "motorcycle": (0.0, 0.4), "bicycle": (-1.5, 0.3), "pedestrian": (-1.0, -0.5),
+}
+HIST = 20  # current step index of a synthetic scene (2 s of 0.1 s history before it)
+
+
+def make_scene(seed: int, n_agents: int = 4, future: int = 30, noise: float = 0.3,
+               late_agent: bool = False) -> SceneTracks:
+    """One synthetic scene at 0.1 s: ``HIST + 1 + future`` steps, agents within 30 m.
+    ``late_agent``: agent 0 appears only 0.5 s before the current step."""
+    rng = np.random.default_rng(seed)
+    perception = PerceptionModel(noise=noise, seed=seed)
+    steps = HIST + 1 + future
+    cls = rng.integers(0, len(CLASSES), n_agents)
+    pos = np.zeros((n_agents, steps, 2))
+    head = np.zeros((n_agents, steps))
+    probs = np.zeros((n_agents, steps, len(CLASSES)))
+    for i in range(n_agents):
+        p, th, v = rng.uniform(-15, 15, 2), rng.uniform(-math.pi, math.pi), rng.uniform(3.0, 7.0)
+        acc, om = BEHAVIOUR[CLASSES[cls[i]]]
+        acc, om = acc + rng.normal(0, 0.2), om + rng.normal(0, 0.03)
+        for k in range(steps):
+            pos[i, k], head[i, k] = p, th
+            if k >= HIST:
+                v, th = max(v + 0.1 * acc, 0.5), th + 0.1 * om
+            p = p + 0.1 * v * np.array([math.cos(th), math.sin(th)])
+            probs[i, k] = perception.probs(f"a{i}", CLASSES[cls[i]], k)
+        pos[i] += rng.normal(0, 0.01, (steps, 2))
+    present = np.ones((n_agents, steps), bool)
+    if late_agent:
+        present[0, : HIST - 5] = False
+    return SceneTracks(tuple(f"a{i}" for i in range(n_agents)), pos, head, present, probs, cls, 0.1)
+
+
+def make_data(seeds, future_dt: float = 0.3, steps: int = 10) -> TrajectoryBatch:
+    return TrajectoryBatch.concat(
+        [samples_from_tracks(make_scene(s), future_dt, steps, steps=[HIST]) for s in seeds]
+    )
+
+
+def observations_from_tracks(tracks: SceneTracks, history_rows: int = 21) -> list[Observation]:
+    """What a bridge would report at every step: each present agent with its last
+    ``history_rows`` positions (invalid before it was first seen); the ego drives along +x."""
+    out = []
+    for k in range(tracks.steps):
+        ego = EgoState(np.array([-5.0 + 0.5 * k, 2.0]), np.array([5.0, 0.0]), 0.0, 5.0)
+        agents = []
+        for i in np.flatnonzero(tracks.present[:, k]):
+            rows = k - np.arange(history_rows - 1, -1, -1)
+            ok = rows >= 0
+            rc = np.maximum(rows, 0)
+            agents.append(AgentState(
+                tracks.agent_ids[i], tracks.positions[i, k], np.zeros(2), tracks.headings[i, k], 5.0,
+                4.5, 1.8, vclass=CLASSES[tracks.classes[i]], class_probs=tracks.class_probs[i, k],
+                history=tracks.positions[i, rc], history_valid=ok & tracks.present[i, rc],
+            ))
+        out.append(Observation(0.1 * k, ego, tuple(agents)))
+    return out
+
+
+# ----------------------------------------------------------------------------- features
+
+
+def test_finite_difference_is_masked_gradient():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(11, 2))
+    valid = np.ones(11, bool)
+    assert np.allclose(finite_difference(x, valid, 0.2), np.gradient(x, 0.2, axis=0))
+    valid[:3] = False  # leading gap: one-sided at the first valid step, zeros before it
+    d = finite_difference(x, valid, 0.2)
+    assert np.all(d[:3] == 0)
+    assert np.allclose(d[3], (x[4] - x[3]) / 0.2)
+    assert np.allclose(d[5], (x[6] - x[4]) / 0.4)
+
+
+def test_online_features_equal_offline_features():
+    cfg = FeatureConfig()
+    tracks = make_scene(7, n_agents=6, late_agent=True)
+    tracks = dataclasses.replace(tracks, positions=tracks.positions.copy())
+    tracks.positions[5] += 100.0  # one agent far away: nobody's neighbour
+    obs_seq = observations_from_tracks(tracks)
+    logged = tracks_from_observations(obs_seq)  # the ego becomes a neighbour-only track
+    assert logged.agent_ids[0] == EGO_ID and not logged.node[0] and logged.node[1:].all()
+    buffer = ObservationBuffer()
+    for s, obs in enumerate(obs_seq):
+        buffer.update(obs)
+        if s not in (5, HIST, HIST + 10):  # partly before the history window is full, then full
+            continue
+        online = features_from_observation(obs, buffer, cfg, 0.3, 10)
+        # offline samples come in track order (the late agent was logged last)
+        online = online.select(np.argsort([logged.agent_ids.index(ag.agent_id) for ag in obs.agents]))
+        offline = samples_from_tracks(logged, 0.3, 10, cfg, steps=[s], min_future=0)
+        assert len(online) == len(offline) == len(obs.agents)
+        for name in ("node_hist", "node_probs", "node_valid", "nbr_hist", "nbr_probs", "nbr_valid",
+                     "origin", "heading", "node_class"):
+            np.testing.assert_allclose(getattr(online, name), getattr(offline, name), atol=1e-6, err_msg=name)
+    # the features carry information: late agent's early steps invalid, far agent has no neighbours
+    late, far, near = 5, 4, [0, 1, 2, 3, 5]  # sample rows: a1..a5 in track order, then the late a0
+    assert not offline.node_valid[late, 0] and offline.node_valid[late, -1]
+    assert not offline.nbr_valid[far].any() and offline.nbr_valid[near, 0, -1].all()
+    # the ego is a neighbour (a "car" with a full, moving history) of the agents near it
+    ego_slots = (offline.nbr_probs[:, :, -1, 0] == 1.0) & offline.nbr_valid[:, :, 0]
+    assert ego_slots.any()
+    dist = np.linalg.norm(offline.nbr_hist[:, :, -1, :2], axis=-1)  # neighbours nearest first
+    for i in near:
+        d = dist[i][offline.nbr_valid[i, :, -1]]
+        assert np.all(np.diff(d) >= 0) and np.all(d <= 30.0)
+    # agent frame: current position is the origin, heading along +x
+    assert np.allclose(offline.node_hist[:, -1, :2], 0)
+    moving = offline.node_hist[near, -1]
+    assert np.all(moving[:, 2] > 2.0) and np.allclose(moving[:, 3], 0, atol=0.3)
+
+
+def test_tracks_round_trip_through_observations_and_npz(tmp_path: Path):
+    tracks = make_scene(3)
+    back = tracks_from_observations(observations_from_tracks(tracks), include_ego=False)
+    assert back.agent_ids == tracks.agent_ids
+    np.testing.assert_allclose(back.positions, tracks.positions)
+    np.testing.assert_array_equal(back.classes, tracks.classes)
+    batch = samples_from_tracks(tracks, 0.8, 10, steps=[HIST])
+    assert batch.future_valid[:, :3].all() and not batch.future_valid[:, 4:].any()  # 3 s of tracks
+    batch.save_npz(tmp_path / "b.npz")
+    loaded = TrajectoryBatch.load_npz(tmp_path / "b.npz")
+    for name in TrajectoryBatch.ARRAYS:
+        np.testing.assert_array_equal(getattr(loaded, name), getattr(batch, name))
+    assert (loaded.hist_dt, loaded.future_dt) == (0.2, 0.8)
+    (tmp_path / "bad.npz").write_bytes(b"nope")
+    with pytest.raises(ValueError, match="bad.npz"):
+        TrajectoryBatch.load_npz(tmp_path / "bad.npz")
+
+
+# ----------------------------------------------------------------------------- dynamics
+
+
+def test_single_integrator_is_exact():
+    mu = torch.tensor([[1.0, 0.5]]).repeat(10, 1)
+    cov = control_covariance(torch.log(torch.tensor([[0.3, 0.1]])).repeat(10, 1), torch.full((10,), 0.5))
+    m, c = integrate_single_integrator(mu, cov, 0.3)
+    assert torch.allclose(m[-1], torch.tensor([3.0, 1.5]))
+    assert torch.allclose(c[-1], 10 * 0.09 * cov[0])
+
+
+def test_unicycle_covariance_matches_monte_carlo():
+    torch.manual_seed(0)
+    dt, steps = 0.3, 10
+    mu = torch.stack([0.2 * torch.sin(torch.arange(steps, dtype=torch.float64)),
+                      torch.linspace(1.0, -1.0, steps, dtype=torch.float64)], -1)
+    log_s = torch.log(torch.tensor([0.08, 0.4], dtype=torch.float64)).expand(steps, 2)
+    cov = control_covariance(log_s, torch.full((steps,), 0.3, dtype=torch.float64))
+    phi0, v0 = torch.tensor(0.3, dtype=torch.float64), torch.tensor(6.0, dtype=torch.float64)
+    means, covs = integrate_unicycle(mu, cov, phi0, v0, dt)
+
+    n = 200_000
+    u = mu + torch.einsum("tij,ntj->nti", torch.linalg.cholesky(cov), torch.randn(n, steps, 2, dtype=torch.float64))
+    s = torch.stack([torch.zeros(n, dtype=torch.float64)] * 2 + [phi0.expand(n), v0.expand(n)], -1)
+    for k in range(steps):
+        s = unicycle_step(s, u[:, k], dt)
+        x = s[:, :2]
+        emp_mean, emp_cov = x.mean(0), torch.cov(x.T)
+        scale = torch.sqrt(torch.diagonal(covs[k]).sum())
+        assert torch.linalg.vector_norm(emp_mean - means[k]) < 0.05 * scale + 1e-3, k
+        rel = torch.linalg.matrix_norm(emp_cov - covs[k]) / torch.linalg.matrix_norm(emp_cov)
+        assert rel < 0.02, (k, float(rel))
+    # and the propagation is not trivially right: ignoring the heading noise is clearly wrong
+    _, no_turn = integrate_unicycle(mu, cov * torch.tensor([[0.0, 0.0], [0.0, 1.0]], dtype=torch.float64), phi0, v0, dt)
+    assert torch.linalg.matrix_norm(no_turn[-1] - emp_cov) / torch.linalg.matrix_norm(emp_cov) > 0.3
+
+
+# ----------------------------------------------------------------------------- model
+
+
+def _random_model(use_probs: bool, future_dt: float = 0.3, seed: int = 0) -> CVAE:
+    torch.manual_seed(seed)
+    model = CVAE(ModelConfig(future_steps=10, future_dt=future_dt, use_class_probs=use_probs))
+    with torch.no_grad():  # leave the constant-velocity initialisation of the output layer
+        model.dec_out.weight.normal_(0, 0.3)
+        model.dec_out.bias.normal_(0, 0.3)
+    return model.eval()
+
+
+@pytest.mark.parametrize("use_probs", [False, True])
+def test_model_outputs_shapes_spd_and_normalised_weights(use_probs: bool):
+    data = make_data(range(10))
+    model = _random_model(use_probs)
+    w, means, covs = model.predict(batch_to_tensors(data))
+    b, k = len(data), model.cfg.latent_k
+    assert w.shape == (b, k) and means.shape == (b, k, 10, 2) and covs.shape == (b, k, 10, 2, 2)
+    assert torch.allclose(w.sum(-1), torch.ones(b), atol=1e-6)
+    assert torch.allclose(covs, covs.transpose(-1, -2))
+    eig = torch.linalg.eigvalsh(covs.double())
+    assert eig.min() >= 0.9 * model.cfg.cov_floor
+    assert torch.isfinite(means).all()
+    si = np.isin(data.node_probs[:, -1].argmax(-1), [CLASSES.index("bicycle"), CLASSES.index("pedestrian")])
+    assert si.any() and (~si).any()  # both dynamics were exercised
+
+
+def test_class_probabilities_reach_only_the_haicu_model():
+    data = make_data(range(5))
+    flipped = dataclasses.replace(data, node_probs=data.node_probs[:, :, ::-1].copy(),
+                                  nbr_probs=data.nbr_probs[..., ::-1].copy())
+    for use_probs in (False, True):
+        model = _random_model(use_probs)
+        t1, t2 = batch_to_tensors(data), batch_to_tensors(flipped)
+        # keep the dynamics choice (the current argmax) fixed; the history still differs
+        t2["node_probs"][:, -1] = t1["node_probs"][:, -1]
+        w1, m1, _ = model.predict(t1)
+        w2, m2, _ = model.predict(t2)
+        assert torch.allclose(m1, m2) == (not use_probs)
+        assert torch.allclose(w1, w2) == (not use_probs)
+
+
+# ----------------------------------------------------------------------------- training
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """Both variants trained identically for a few seconds on the same synthetic data."""
+    train_data, val_data = make_data(range(150)), make_data(range(1000, 1050))
+    out = tmp_path_factory.mktemp("ckpt")
+    results = {}
+    for name, use_probs in (("trajectron", False), ("haicu", True)):
+        cfg = TrainConfig(model=ModelConfig.for_data(train_data, use_probs), epochs=8,
+                          kl_crossover=30, kl_divisor=5, seed=1)
+        results[name] = train(cfg, train_data, val_data, out / f"{name}.pt", progress=False)
+    return results, val_data
+
+
+def test_short_training_lowers_validation_nll(trained):
+    results, _ = trained
+    for name, res in results.items():
+        assert res["best_val"] < res["initial_val"]["nll"] - 0.5, name
+        assert res["history"][-1]["val_loss"] < res["initial_val"]["loss"], name
+        assert Path(res["checkpoint"]).is_file()
+
+
+def test_haicu_beats_trajectron_when_class_decides_behaviour(trained):
+    results, _ = trained
+    assert results["haicu"]["best_val"] < results["trajectron"]["best_val"] - 1.0, (
+        results["haicu"]["best_val"], results["trajectron"]["best_val"])
+
+
+def test_checkpoint_round_trip_gives_identical_outputs(trained, tmp_path: Path):
+    results, val_data = trained
+    ck = load_checkpoint(results["haicu"]["checkpoint"])
+    assert ck.model_config.use_class_probs and ck.val_metrics["nll"] == pytest.approx(results["haicu"]["best_val"])
+    assert ck.train_config["epochs"] == 8
+    t = batch_to_tensors(val_data.select(slice(0, 20)))
+    save_checkpoint(tmp_path / "again.pt", ck.model, TrainConfig(model=ck.model_config), {})
+    again = load_checkpoint(tmp_path / "again.pt")
+    for a, b in zip(ck.model.predict(t), again.model.predict(t)):
+        assert torch.equal(a, b)
+
+
+def test_bad_checkpoints_give_clear_errors(trained, tmp_path: Path):
+    results, _ = trained
+    good = Path(results["trajectron"]["checkpoint"])
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        load_checkpoint(tmp_path / "missing.pt")
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(good.read_bytes()[:300])
+    with pytest.raises(ValueError, match="corrupt.pt"):
+        load_checkpoint(corrupt)
+    data = torch.load(good, weights_only=True)
+    for label, change in (
+        ("schema", lambda d: d.update(schema_hash="0" * 16)),
+        ("version", lambda d: d.update(format_version=99)),
+        ("shapes", lambda d: d["model_config"].update(node_hidden=16)),
+        ("keys", lambda d: d["state_dict"].pop("dec_out.bias")),
+    ):
+        bad = {**data, "model_config": dict(data["model_config"]), "state_dict": dict(data["state_dict"])}
+        change(bad)
+        path = tmp_path / f"{label}.pt"
+        torch.save(bad, path)
+        with pytest.raises(ValueError, match=f"{label}.pt"):
+            load_checkpoint(path)
+
+
+def test_train_rejects_data_of_another_horizon(tmp_path: Path):
+    data = make_data(range(3))
+    cfg = TrainConfig(model=dataclasses.replace(ModelConfig.for_data(data, False), future_dt=0.8), epochs=1)
+    with pytest.raises(ValueError, match="future_dt"):
+        train(cfg, data, data, tmp_path / "x.pt", progress=False)
+
+
+def test_validation_nll_is_the_metrics_nll_in_the_world_frame(trained):
+    """The training-time NLL (agent frame, torch) equals metrics.prediction.nll of the
+    world-frame GMMPredictions the predictor returns."""
+    results, val_data = trained
+    ck = load_checkpoint(results["haicu"]["checkpoint"])
+    part = val_data.select(slice(0, 40))
+    assert part.future_valid.all()
+    preds = gmm_predictions(ck.model, part, [f"s{i}" for i in range(len(part))])
+    c, s = np.cos(part.heading)[:, None], np.sin(part.heading)[:, None]
+    fx, fy = part.future[..., 0], part.future[..., 1]
+    gts = np.stack([c * fx - s * fy, s * fx + c * fy], -1) + part.origin[:, None]
+    _, terms = ck.model.losses(batch_to_tensors(part), 1.0)
+    np.testing.assert_allclose(nll_batch(preds, list(gts)), terms["nll"].numpy(), atol=2e-3)
+    assert evaluate(ck.model, part)["nll"] == pytest.approx(float(terms["nll"].mean()), abs=1e-5)
+
+
+def test_training_is_seeded(tmp_path: Path):
+    data = make_data(range(4))
+    cfg = TrainConfig(model=ModelConfig.for_data(data, True), epochs=2, batch_size=8, mi_weight=0.1, seed=5)
+    runs = [train(cfg, data, data, tmp_path / f"{i}.pt", progress=False) for i in range(2)]
+    assert runs[0]["history"] == runs[1]["history"]
+    sd = [torch.load(tmp_path / f"{i}.pt", weights_only=True)["state_dict"] for i in range(2)]
+    assert all(torch.equal(sd[0][k], sd[1][k]) for k in sd[0])
+    other = train(dataclasses.replace(cfg, seed=6), data, data, tmp_path / "o.pt", progress=False)
+    assert other["history"] != runs[0]["history"]

@@ -1,0 +1,164 @@
+"""The 'trajectron' and 'haicu' Predictor adapters on hand-built Observations (real torch)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from sumo_uasmpc.prediction.base import Predictor
+from sumo_uasmpc.prediction.cvae import CVAE, ModelConfig
+from sumo_uasmpc.prediction.learned import LearnedPredictor, default_checkpoint
+from sumo_uasmpc.prediction.registry import make_predictor
+from sumo_uasmpc.prediction.training import TrainConfig, save_checkpoint
+from sumo_uasmpc.types import CLASSES, AgentState, EgoState, GMMPrediction, Horizon, Observation
+
+torch.set_num_threads(1)
+SHORT = Horizon.named("short")
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory) -> dict[str, Path]:
+    """Untrained models with random (non-trivial) output layers, both variants, short horizon."""
+    out = tmp_path_factory.mktemp("learned")
+    paths = {}
+    for name, use_probs in (("trajectron", False), ("haicu", True)):
+        torch.manual_seed(3)
+        cfg = ModelConfig(future_steps=10, future_dt=0.3, use_class_probs=use_probs)
+        model = CVAE(cfg)
+        with torch.no_grad():
+            model.dec_out.weight.normal_(0, 0.3)
+            model.dec_out.bias.normal_(0, 0.3)
+        paths[name] = out / f"{name}.pt"
+        save_checkpoint(paths[name], model, TrainConfig(model=cfg), {"nll": 0.0})
+    return paths
+
+
+def _agent(aid: str, start, heading: float, speed: float, vclass: str, rows: int = 21,
+           valid_rows: int | None = None, probs=None) -> AgentState:
+    """An agent driving straight at ``speed`` along ``heading``; its history has ``rows`` rows
+    at 0.1 s, the first ``rows - valid_rows`` of them not observed."""
+    d = np.array([math.cos(heading), math.sin(heading)])
+    hist = np.asarray(start, float) + speed * 0.1 * np.arange(rows)[:, None] * d
+    valid = np.ones(rows, bool)
+    if valid_rows is not None:
+        valid[: rows - valid_rows] = False
+    probs = np.eye(len(CLASSES))[CLASSES.index(vclass)] if probs is None else probs
+    return AgentState(aid, hist[-1], speed * d, heading, speed, 4.5, 1.8, vclass=vclass,
+                      class_probs=probs, history=hist, history_valid=valid)
+
+
+def _observation(time: float = 10.0) -> Observation:
+    agents = (
+        _agent("car", (0.0, 0.0), 0.3, 8.0, "car"),
+        _agent("ped", (5.0, 4.0), 2.0, 1.2, "pedestrian", valid_rows=6),
+        _agent("truck", (-10.0, 3.0), -1.2, 5.0, "truck", rows=7),  # short history
+        dataclasses.replace(_agent("bus", (12.0, -6.0), 1.0, 0.0, "bus"), history=None, history_valid=None),
+    )
+    ego = EgoState(np.array([2.0, -3.0]), np.array([6.0, 0.0]), 0.1, 6.0)  # near: a neighbour of all
+    return Observation(time, ego, agents)
+
+
+@pytest.mark.parametrize("name", ["trajectron", "haicu"])
+def test_predictions_are_valid_gmms_for_a_hand_built_observation(checkpoints, name: str):
+    pred = make_predictor(name, checkpoint=checkpoints[name])
+    assert isinstance(pred, Predictor) and pred.name == name
+    obs = _observation()
+    out = pred.predict(obs, SHORT)
+    assert [p.agent_id for p in out] == [a.agent_id for a in obs.agents]
+    for p, ag in zip(out, obs.agents):
+        assert isinstance(p, GMMPrediction)  # its constructor checks SPD and normalisation
+        assert p.num_modes == 6 and p.steps == SHORT.steps and p.dt == SHORT.dt
+        assert np.linalg.eigvalsh(p.covs).min() > 0
+        assert np.isclose(p.weights.sum(), 1.0)
+        # world frame: forecasts start near the agent, not near the world origin
+        assert np.linalg.norm(p.means[:, 0] - ag.position, axis=-1).max() < 10.0
+    assert pred.predict(Observation(10.1, obs.ego, ()), SHORT) == ()
+
+
+def test_world_frame_transform_is_equivariant(checkpoints):
+    """Rotating and translating the whole scene rotates and translates the forecasts."""
+    obs = _observation()
+    ang, shift = 0.7, np.array([30.0, -12.0])
+    r = np.array([[math.cos(ang), -math.sin(ang)], [math.sin(ang), math.cos(ang)]])
+
+    def move(a: AgentState) -> AgentState:
+        hist = None if a.history is None else a.history @ r.T + shift
+        return dataclasses.replace(a, position=r @ a.position + shift, velocity=r @ a.velocity,
+                                   heading=a.heading + ang, history=hist)
+
+    ego = dataclasses.replace(obs.ego, position=r @ obs.ego.position + shift, heading=obs.ego.heading + ang)
+    moved = dataclasses.replace(obs, ego=ego, agents=tuple(move(a) for a in obs.agents))
+    p1 = LearnedPredictor(checkpoints["haicu"], "haicu").predict(obs, SHORT)
+    p2 = LearnedPredictor(checkpoints["haicu"], "haicu").predict(moved, SHORT)
+    for a, b in zip(p1, p2):
+        np.testing.assert_allclose(b.weights, a.weights, atol=1e-5)
+        np.testing.assert_allclose(b.means, a.means @ r.T + shift, atol=1e-3)
+        np.testing.assert_allclose(b.covs, r @ a.covs @ r.T, atol=1e-4, rtol=1e-4)
+
+
+def test_haicu_reads_the_class_probability_history(checkpoints):
+    """The predictor buffers class probabilities: an agent perceived as a truck for the last
+    second gets another forecast than one perceived as a car, even with the same current vector."""
+    car = np.eye(len(CLASSES))[0]
+    truck = np.eye(len(CLASSES))[1]
+    results = {}
+    for name in ("trajectron", "haicu"):
+        for label, earlier in (("car", car), ("truck", truck)):
+            pred = LearnedPredictor(checkpoints[name], name)
+            for k in range(11):  # 1 s of steps: earlier vector, then the current one
+                obs = _observation(9.0 + 0.1 * k)
+                probs = car if k == 10 else earlier
+                agents = (dataclasses.replace(obs.agents[0], class_probs=probs),) + obs.agents[1:]
+                out = pred.predict(dataclasses.replace(obs, agents=agents), SHORT)
+            results[name, label] = out[0].means
+    assert np.allclose(results["trajectron", "car"], results["trajectron", "truck"])
+    assert not np.allclose(results["haicu", "car"], results["haicu", "truck"], atol=1e-4)
+
+
+def test_mismatches_and_missing_files_give_clear_errors(checkpoints, tmp_path: Path):
+    pred = LearnedPredictor(checkpoints["trajectron"], "trajectron")
+    with pytest.raises(ValueError, match=r"10 steps at 0\.3 s.*10 steps at 0\.8 s"):
+        pred.predict(_observation(), Horizon.named("long"))
+    with pytest.raises(ValueError, match="trajectron-style checkpoint, not haicu"):
+        make_predictor("haicu", checkpoint=checkpoints["trajectron"])
+    with pytest.raises(FileNotFoundError, match="nothing_here.pt"):
+        make_predictor("haicu", checkpoint=tmp_path / "nothing_here.pt")
+    with pytest.raises(ValueError, match="accepted arguments"):
+        make_predictor("trajectron", checkpont=checkpoints["trajectron"])
+    # defaults are per horizon and named after the predictor
+    assert default_checkpoint("haicu", Horizon.named("long")).name == "haicu_long.pt"
+    with pytest.raises(ValueError, match="no default"):
+        default_checkpoint("haicu", Horizon(0.5, 4))
+
+
+def test_registry_import_does_not_import_torch():
+    code = "import sys, sumo_uasmpc.prediction.registry as r; assert 'torch' not in sys.modules; print(sorted(r.PREDICTORS))"
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert "haicu" in res.stdout and "trajectron" in res.stdout
+
+
+def test_predict_batch_matches_predict(checkpoints):
+    """The evaluation path (dataset batches) gives the same forecasts as the closed-loop path."""
+    from sumo_uasmpc.prediction.features import ObservationBuffer, features_from_observation
+
+    obs = _observation()
+    pred = LearnedPredictor(checkpoints["haicu"], "haicu")
+    online = pred.predict(obs, SHORT)
+    buffer = ObservationBuffer()
+    buffer.update(obs)
+    batch = features_from_observation(obs, buffer, pred.checkpoint_for(SHORT).feature_config, 0.3, 10)
+    offline = pred.predict_batch(batch, [a.agent_id for a in obs.agents])
+    for a, b in zip(online, offline):
+        assert a.agent_id == b.agent_id
+        np.testing.assert_allclose(a.means, b.means)
+        np.testing.assert_allclose(a.covs, b.covs)
+    with pytest.raises(ValueError, match="0.8 s"):
+        pred.predict_batch(dataclasses.replace(batch, future_dt=0.8))
