@@ -1,18 +1,27 @@
-"""Command line: ``sumo-uasmpc run ...`` (also ``python -m sumo_uasmpc``).
+"""Command line: ``sumo-uasmpc COMMAND ...`` (also ``python -m sumo_uasmpc``).
+
+``run`` lives here; other commands live in their own modules, listed in ``COMMAND_MODULES``,
+each with a ``register(subparsers)`` that adds its parser and sets ``handler=fn(args) -> int``.
+Command modules must import nothing heavy at module level (no libsumo, torch or CasADi).
 
 Bad input (config, network, edges, values out of range) prints one line naming the file and
-field and exits with status 2 before anything is written.
+field and exits with status 2 before anything is written: handlers raise ``ConfigError``,
+``ScenarioError`` or ``BadInput`` and ``main`` turns them into that line.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
 EXIT_BAD_INPUT = 2
+
+#: Modules that add further commands (``register(subparsers)``), imported when the CLI starts.
+COMMAND_MODULES: tuple[str, ...] = ()
 
 #: Summary metrics printed after a run, in this order, with their display names.
 TABLE_ROWS = [
@@ -74,6 +83,9 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--density", type=float, help="[veh/h] generated traffic for --net")
     run.add_argument("--seed", type=int, help="random seed (SUMO, numpy, torch)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.set_defaults(handler=_cmd_run)
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
     return parser
 
 
@@ -92,14 +104,14 @@ def _run_overrides(args: argparse.Namespace) -> list[str]:
             out.append(f"scenario.density={args.density}")
     elif args.ego_from or args.ego_to or args.routes or args.density is not None:
         out_flag = "--ego-from/--ego-to/--routes/--density"
-        raise _BadInput(f"{out_flag}: only valid together with --net")
+        raise BadInput(f"{out_flag}: only valid together with --net")
     if args.seed is not None:
         out.append(f"seed={args.seed}")
     return out
 
 
-class _BadInput(Exception):
-    pass
+class BadInput(Exception):
+    """Bad command-line input that is not a config or scenario error; ``str()`` is the line."""
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -129,12 +141,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except ImportError:  # pragma: no cover - the scenario module is part of the package
         ScenarioError = ConfigError  # type: ignore[misc,assignment]
     try:
-        if args.command == "run":
-            return _cmd_run(args)
-    except (ConfigError, ScenarioError, _BadInput) as exc:
+        return int(args.handler(args))
+    except (ConfigError, ScenarioError, BadInput) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

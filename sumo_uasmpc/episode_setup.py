@@ -41,8 +41,10 @@ class ResolvedScenario:
     def sumo_run(self, seed: int, step_length: float):
         from sumo_uasmpc.sumo.bridge import SumoRun
 
+        # SUMO's own warnings (e.g. about the teleport-free moveToXY jumps) would flood the
+        # terminal; collisions and teleports are measured by the bridge and the metrics.
         return SumoRun(net_file=self.net_file, route_files=self.route_files, seed=seed,
-                       step_length=step_length)
+                       step_length=step_length, extra_args=("--no-warnings",))
 
     def describe(self) -> dict:
         return {

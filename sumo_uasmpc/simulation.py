@@ -126,7 +126,7 @@ def run_episode(
     from sumo_uasmpc.episode_setup import drivable_geometry, resolve_scenario
     from sumo_uasmpc.expert import expert_trajectory
     from sumo_uasmpc.metrics.closed_loop import EpisodeLog
-    from sumo_uasmpc.planning.reference import RoutePath, reference_trajectory
+    from sumo_uasmpc.planning.reference import RoutePath
     from sumo_uasmpc.sumo.bridge import EgoSpec, SumoBridge, SumoError
 
     show = cfg.logging.progress if progress is None else progress
@@ -145,8 +145,9 @@ def run_episode(
         expert = expert_trajectory(run, ego_spec, scenario.time_limit, radius=cfg.scenario.radius)
 
         recorder = EpisodeRecorder(keep_predictions=cfg.logging.predictions)
-        termination = "time_limit"
+        termination = "error: SUMO did not start"
         sumo_collisions = 0
+        path = lanes = None
         wall0 = time.perf_counter()
         bridge = SumoBridge(run, ego_spec, controlled=True, radius=cfg.scenario.radius,
                             a_max=max(cfg.planner.a_max, 1))
@@ -155,63 +156,9 @@ def run_episode(
             bridge.start()
             path = RoutePath(bridge.route_polyline())
             lanes = bridge.lane_shapes()
-            t_start = bridge.time
-            s_hint: Optional[float] = None
-            bar = _progress_bar(show, scenario.time_limit)
-            while True:
-                t_obs = time.perf_counter()
-                obs: Observation = bridge.observe()
-                s_now = path.project(obs.ego.position, s_hint=s_hint)
-                s_hint = s_now
-                if s_now >= path.length - ARRIVAL_TOLERANCE:
-                    termination = "arrived"
-                    break
-                if obs.time - t_start >= scenario.time_limit:
-                    termination = "time_limit"
-                    break
-
-                t0 = time.perf_counter()
-                agents = obs.agents[: cfg.planner.a_max]
-                predictions = predictor.predict(Observation(obs.time, obs.ego, agents), horizon)
-                t1 = time.perf_counter()
-                limit = bridge.speed_limit()
-                reference = reference_trajectory(
-                    path, obs.ego, horizon, desired_speed=cfg.ego.desired_speed,
-                    speed_limit=limit, s_hint=s_now,
-                )
-                plan: Plan = planner.plan(PlannerInput(obs.ego, agents, predictions, reference))
-                t2 = time.perf_counter()
-
-                position, heading, speed = actuate(
-                    obs.ego, plan.control, cfg.scenario.step_length,
-                    cfg.ego.max_accel, cfg.ego.max_decel,
-                )
-                bridge.inject(position, heading, speed)
-                bridge.step()
-                t3 = time.perf_counter()
-                if on_step is not None:
-                    on_step(len(recorder.steps), bridge.time)
-                collisions = bridge.ego_collisions()
-                sumo_collisions += len(collisions)
-                recorder.add(
-                    StepRecord(
-                        t=obs.time, x=float(obs.ego.position[0]), y=float(obs.ego.position[1]),
-                        heading=obs.ego.heading, speed=obs.ego.speed, length=obs.ego.length,
-                        width=obs.ego.width, ux=float(plan.control[0]), uy=float(plan.control[1]),
-                        applied_speed=speed, route_s=s_now, lane_id=bridge.ego_lane(),
-                        speed_limit=limit, observe_ms=1e3 * (t0 - t_obs),
-                        predict_ms=1e3 * (t1 - t0), plan_ms=1e3 * (t2 - t1),
-                        sumo_ms=1e3 * (t3 - t2), solver_status=plan.status,
-                        solver_iterations=plan.iterations, solver_success=plan.success,
-                        fallback=plan.fallback, n_agents=len(agents), collision=bool(collisions),
-                    ),
-                    obs, predictions, plan,
-                )
-                bar.update(cfg.scenario.step_length)
-                if collisions:
-                    termination = "collision"
-                    break
-            bar.close()
+            loop = _Loop(cfg, horizon, bridge, path, predictor, planner, recorder, on_step)
+            termination = loop.drive(scenario.time_limit, show)
+            sumo_collisions = loop.sumo_collisions
         except SumoError as exc:
             termination = f"error: {exc}"
             log.warning("episode ended by a SUMO error: %s", exc)
@@ -223,7 +170,7 @@ def run_episode(
         agents_df = recorder.agents_frame()
         steps = _add_derived_columns(steps, agents_df, cfg.scenario.step_length)
         episode_log = None
-        if len(steps):
+        if len(steps) and path is not None:
             episode_log = EpisodeLog(
                 ego=steps, agents=agents_df, expert=expert, route=path.points,
                 drivable=drivable_geometry(lanes, path.points),
@@ -233,6 +180,121 @@ def run_episode(
         if out_dir is not None:
             _write_outputs(Path(out_dir), cfg, steps, agents_df, recorder, summary, scenario)
     return EpisodeResult(summary, steps, agents_df, out_dir, termination)
+
+
+def footprints_touch(obs: Observation) -> bool:
+    """True when the ego's oriented footprint touches any observed agent's: the ground-truth
+    collision that ends an episode. SUMO's own reports are only a cross-check (counted in
+    ``sumo_collisions``): SUMO checks gaps along lanes and reports an ego that passes a car
+    laterally offset within the same lane, which is not a contact."""
+    if not obs.agents:
+        return False
+    from sumo_uasmpc.metrics.geometry import footprint, footprints
+
+    e = obs.ego
+    ego_fp = footprint(e.position[0], e.position[1], e.heading, e.length, e.width)
+    arr = np.array([(a.position[0], a.position[1], a.heading, a.length, a.width) for a in obs.agents])
+    others = footprints(arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], arr[:, 4])
+    return bool(any(ego_fp.intersects(o) for o in others))
+
+
+class _Loop:
+    """The closed loop of one episode over a started bridge (kept as a class only to share
+    the episode's fixed parts between ``drive`` and ``_step``)."""
+
+    def __init__(self, cfg: RunConfig, horizon: Horizon, bridge, path, predictor, planner,
+                 recorder: EpisodeRecorder, on_step) -> None:
+        self.cfg, self.horizon, self.bridge, self.path = cfg, horizon, bridge, path
+        self.predictor, self.planner, self.recorder, self.on_step = predictor, planner, recorder, on_step
+        self.sumo_collisions = 0
+
+    def drive(self, time_limit: float, show: bool) -> str:
+        """Run until arrival, collision or ``time_limit`` [s] after the ego's departure;
+        returns the termination reason. The last recorded row is the final state (no plan)."""
+        bridge, path = self.bridge, self.path
+        t_start = bridge.time
+        s_hint: Optional[float] = None
+        bar = _progress_bar(show, time_limit)
+        try:
+            while True:
+                t_obs = time.perf_counter()
+                obs = bridge.observe()
+                s_now = path.project(obs.ego.position, s_hint=s_hint)
+                s_hint = s_now
+                contact = footprints_touch(obs)
+                termination = (
+                    "collision" if contact
+                    else "arrived" if s_now >= path.length - ARRIVAL_TOLERANCE
+                    else "time_limit" if obs.time - t_start >= time_limit
+                    else ""
+                )
+                if termination:
+                    self._record(obs, s_now, t_obs, None, None, (), None, contact, False)
+                    return termination
+                self._step(obs, s_now, t_obs, contact)
+                bar.update(self.cfg.scenario.step_length)
+        finally:
+            bar.close()
+
+    def _step(self, obs: Observation, s_now: float, t_obs: float, contact: bool) -> None:
+        """Predict, plan, inject, step SUMO, record."""
+        cfg, bridge = self.cfg, self.bridge
+        from sumo_uasmpc.planning.reference import reference_trajectory
+
+        t0 = time.perf_counter()
+        agents = obs.agents[: cfg.planner.a_max]
+        predictions = self.predictor.predict(Observation(obs.time, obs.ego, agents), self.horizon)
+        t1 = time.perf_counter()
+        limit = bridge.speed_limit()
+        reference = reference_trajectory(
+            self.path, obs.ego, self.horizon, desired_speed=cfg.ego.desired_speed,
+            speed_limit=limit, s_hint=s_now,
+        )
+        plan: Plan = self.planner.plan(PlannerInput(obs.ego, agents, predictions, reference))
+        t2 = time.perf_counter()
+        position, heading, speed = actuate(
+            obs.ego, plan.control, cfg.scenario.step_length, cfg.ego.max_accel, cfg.ego.max_decel
+        )
+        bridge.inject(position, heading, speed)
+        bridge.step()
+        t3 = time.perf_counter()
+        if self.on_step is not None:
+            self.on_step(len(self.recorder.steps), bridge.time)
+        collisions = bridge.ego_collisions()
+        self.sumo_collisions += len(collisions)
+        timing = (t0 - t_obs, t1 - t0, t2 - t1, t3 - t2)
+        obs_agents = Observation(obs.time, obs.ego, agents)
+        self._record(obs_agents, s_now, t_obs, plan, speed, predictions, timing, contact,
+                     bool(collisions), limit)
+
+    def _record(self, obs: Observation, s_now: float, t_obs: float, plan: Optional[Plan],
+                applied: Optional[float], predictions, timing, contact: bool,
+                sumo_collision: bool, limit: Optional[float] = None) -> None:
+        """One row of the history. Without a plan (the final state) the plan fields are NaN."""
+        nan = float("nan")
+        observe_ms, predict_ms, plan_ms, sumo_ms = (
+            (1e3 * (time.perf_counter() - t_obs), nan, nan, nan) if timing is None
+            else tuple(1e3 * x for x in timing)
+        )
+        ego = obs.ego
+        self.recorder.add(
+            StepRecord(
+                t=obs.time, x=float(ego.position[0]), y=float(ego.position[1]),
+                heading=ego.heading, speed=ego.speed, length=ego.length, width=ego.width,
+                ux=float(plan.control[0]) if plan else nan,
+                uy=float(plan.control[1]) if plan else nan,
+                applied_speed=applied if applied is not None else nan,
+                route_s=s_now, lane_id=self.bridge.ego_lane(),
+                speed_limit=limit if limit is not None else self.bridge.speed_limit(),
+                observe_ms=observe_ms, predict_ms=predict_ms, plan_ms=plan_ms, sumo_ms=sumo_ms,
+                solver_status=plan.status if plan else "final_state",
+                solver_iterations=plan.iterations if plan else 0,
+                solver_success=plan.success if plan else True,
+                fallback=plan.fallback if plan else "none",
+                n_agents=len(obs.agents), collision=contact, sumo_collision=sumo_collision,
+            ),
+            obs, predictions, plan,
+        )
 
 
 def _progress_bar(show: bool, total: float):
@@ -269,7 +331,8 @@ def _summary(cfg: RunConfig, steps: pd.DataFrame, episode_log, termination: str,
     n = len(steps)
     metrics = compute_closed_loop_metrics(episode_log) if episode_log is not None else {}
     sim_time = n * cfg.scenario.step_length
-    plan_ms = steps["plan_ms"].to_numpy() if n else np.array([np.nan])
+    plan_ms = steps["plan_ms"].dropna().to_numpy() if n else np.array([])
+    plan_ms = plan_ms if len(plan_ms) else np.array([np.nan])
     summary = dict(metrics)
     summary.update(
         termination=termination,
@@ -278,7 +341,7 @@ def _summary(cfg: RunConfig, steps: pd.DataFrame, episode_log, termination: str,
         fallback_steps=int((steps["fallback"] != "none").sum()) if n else 0,
         plan_time_ms_median=float(np.median(plan_ms)),
         plan_time_ms_p95=float(np.percentile(plan_ms, 95)),
-        predict_time_ms_median=float(np.median(steps["predict_ms"])) if n else float("nan"),
+        predict_time_ms_median=float(np.nanmedian(steps["predict_ms"])) if n > 1 else float("nan"),
         steps=n,
         sim_time_s=sim_time,
         wall_time_s=wall,

@@ -576,6 +576,19 @@ class SumoBridge:
                 self._last_speed_limit = float(self._ls.lane.getMaxSpeed(lane))
         return self._last_speed_limit
 
+    def next_signal(self) -> Optional[tuple[float, str]]:
+        """The next traffic light on the ego's route: (distance [m] from the ego's front bumper
+        to its stop line, signal state of the ego's link: one of SUMO's 'rRyYgGuos'), or None
+        when no traffic light lies ahead on the route."""
+        if not self.ego_present():
+            return None
+        with self._call("reading the next traffic light"):
+            tls = self._ls.vehicle.getNextTLS(self.ego_spec.vehicle_id)
+        if not tls:
+            return None
+        _tls_id, _index, dist, state = tls[0]
+        return float(dist), str(state)
+
     def lane_shapes(self, vclass: Optional[str] = "passenger") -> list[tuple[str, np.ndarray, float]]:
         """(lane id, shape (P, 2) [m], width [m]) of every lane of the network, internal
         (junction) lanes included, that permits ``vclass`` (None: every lane, sidewalks and
