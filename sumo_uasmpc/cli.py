@@ -21,7 +21,7 @@ from typing import Optional, Sequence
 EXIT_BAD_INPUT = 2
 
 #: Modules that add further commands (``register(subparsers)``), imported when the CLI starts.
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("sumo_uasmpc.cli_experiments",)
 
 #: Summary metrics printed after a run, in this order, with their display names.
 TABLE_ROWS = [

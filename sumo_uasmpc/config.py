@@ -98,7 +98,7 @@ class EgoConfig(_Strict):
     length: float = Field(default=4.8, gt=0)
     width: float = Field(default=1.8, gt=0)
     desired_speed: float = Field(default=12.0, gt=0)
-    max_accel: float = Field(default=3.0, gt=0)
+    max_accel: float = Field(default=2.0, gt=0)
     max_decel: float = Field(default=8.0, gt=0)
 
 

@@ -37,8 +37,18 @@ log = logging.getLogger(__name__)
 #: [rad/s] heading-rate limit of the ego actuator (nuPlan's comfort bound is 0.95 rad/s; a car
 #: can turn faster in an emergency).
 MAX_YAW_RATE = 1.5
-#: [m] the ego has arrived when it is this close to the end of its route.
-ARRIVAL_TOLERANCE = 2.0
+#: [m] smallest turning radius of the ego: a car's heading turns by at most distance / radius,
+#: so it cannot rotate on the spot while creeping.
+MIN_TURN_RADIUS = 5.0
+#: [rad/s^2] how fast the yaw rate may change (nuPlan's comfort bound is 1.93 rad/s^2).
+MAX_YAW_ACCEL = 1.5
+#: [m] the ego has arrived when its front bumper is this close to the end of its route (it
+#: must not drive off the end of the last lane: that would leave the drivable area).
+ARRIVAL_TOLERANCE = 0.5
+#: [m] the ego's front bumper stops this far before a red light's stop line.
+STOP_LINE_MARGIN = 1.0
+#: [m/s^2] deceleration the reference uses to stop (``reference_trajectory``'s max_decel).
+COMFORT_DECEL = 3.0
 
 
 @dataclass(frozen=True)
@@ -54,13 +64,16 @@ class EpisodeResult:
 
 
 def actuate(
-    ego: EgoState, control: np.ndarray, step: float, max_accel: float, max_decel: float
-) -> tuple[np.ndarray, float, float]:
+    ego: EgoState, control: np.ndarray, step: float, max_accel: float, max_decel: float,
+    yaw_rate: float = 0.0,
+) -> tuple[np.ndarray, float, float, float]:
     """Apply a planned world-frame velocity ``control`` (2,) [m/s] for ``step`` seconds.
 
-    Returns the new centre position (2,) [m], heading [rad] and speed [m/s] after the actuator
-    limits: speed change within [-max_decel, max_accel] * step, heading change within
-    MAX_YAW_RATE * step. A command pointing backwards (more than 90 degrees off the heading) or
+    Returns the new centre position (2,) [m], heading [rad], speed [m/s] and yaw rate [rad/s]
+    after the actuator limits: speed change within [-max_decel, max_accel] * step; yaw rate
+    within MAX_YAW_RATE and distance travelled / MIN_TURN_RADIUS, and changing by at most
+    MAX_YAW_ACCEL * step from the previous step's ``yaw_rate`` (a steering wheel turns at a
+    finite rate). A command pointing backwards (more than 90 degrees off the heading) or
     below 0.1 m/s means "brake": the target speed is 0 and the heading is kept (a car neither
     reverses nor spins in place).
     """
@@ -70,14 +83,16 @@ def actuate(
     target_speed = cmd_speed if moving else 0.0
     speed = float(np.clip(target_speed, ego.speed - max_decel * step, ego.speed + max_accel * step))
     speed = max(speed, 0.0)
-    heading = ego.heading
+    wanted = 0.0  # [rad/s] the yaw rate that would point the heading along the command
     if moving:
         target = math.atan2(control[1], control[0])
-        turn = (target - heading + math.pi) % (2 * math.pi) - math.pi
-        heading = heading + float(np.clip(turn, -MAX_YAW_RATE * step, MAX_YAW_RATE * step))
-        heading = (heading + math.pi) % (2 * math.pi) - math.pi
+        wanted = ((target - ego.heading + math.pi) % (2 * math.pi) - math.pi) / step
+    rate = float(np.clip(wanted, yaw_rate - MAX_YAW_ACCEL * step, yaw_rate + MAX_YAW_ACCEL * step))
+    max_rate = min(MAX_YAW_RATE, speed / MIN_TURN_RADIUS)
+    rate = float(np.clip(rate, -max_rate, max_rate))
+    heading = (ego.heading + rate * step + math.pi) % (2 * math.pi) - math.pi
     position = ego.position + speed * step * np.array([math.cos(heading), math.sin(heading)])
-    return position, heading, speed
+    return position, heading, speed, rate
 
 
 def _make_planner(cfg: RunConfig, horizon: Horizon):
@@ -154,7 +169,9 @@ def run_episode(
         planner.reset()
         try:
             bridge.start()
-            path = RoutePath(bridge.route_polyline())
+            route = bridge.route_lane_shapes()
+            path = RoutePath.from_lane_shapes([r[1] for r in route],
+                                              speed_limits=[r[2] for r in route])
             lanes = bridge.lane_shapes()
             loop = _Loop(cfg, horizon, bridge, path, predictor, planner, recorder, on_step)
             termination = loop.drive(scenario.time_limit, show)
@@ -207,6 +224,7 @@ class _Loop:
         self.cfg, self.horizon, self.bridge, self.path = cfg, horizon, bridge, path
         self.predictor, self.planner, self.recorder, self.on_step = predictor, planner, recorder, on_step
         self.sumo_collisions = 0
+        self.yaw_rate = 0.0  # [rad/s] the actuator's state
 
     def drive(self, time_limit: float, show: bool) -> str:
         """Run until arrival, collision or ``time_limit`` [s] after the ego's departure;
@@ -224,7 +242,7 @@ class _Loop:
                 contact = footprints_touch(obs)
                 termination = (
                     "collision" if contact
-                    else "arrived" if s_now >= path.length - ARRIVAL_TOLERANCE
+                    else "arrived" if s_now + obs.ego.length / 2 >= path.length - ARRIVAL_TOLERANCE
                     else "time_limit" if obs.time - t_start >= time_limit
                     else ""
                 )
@@ -239,21 +257,28 @@ class _Loop:
     def _step(self, obs: Observation, s_now: float, t_obs: float, contact: bool) -> None:
         """Predict, plan, inject, step SUMO, record."""
         cfg, bridge = self.cfg, self.bridge
-        from sumo_uasmpc.planning.reference import reference_trajectory
+        from sumo_uasmpc.planning.reference import is_follower, leader_stop_point, reference_trajectory
 
         t0 = time.perf_counter()
         agents = obs.agents[: cfg.planner.a_max]
         predictions = self.predictor.predict(Observation(obs.time, obs.ego, agents), self.horizon)
         t1 = time.perf_counter()
         limit = bridge.speed_limit()
+        stops = [p for p in (self._stop_line(s_now, obs.ego.speed),
+                             leader_stop_point(self.path, s_now, obs.ego, obs.agents, self.horizon))
+                 if p is not None]
         reference = reference_trajectory(
             self.path, obs.ego, self.horizon, desired_speed=cfg.ego.desired_speed,
-            speed_limit=limit, s_hint=s_now,
+            speed_limit=limit, s_hint=s_now, stop_at=min(stops) if stops else None,
         )
-        plan: Plan = self.planner.plan(PlannerInput(obs.ego, agents, predictions, reference))
+        keep = [i for i, a in enumerate(agents) if not is_follower(self.path, s_now, obs.ego, a)]
+        plan: Plan = self.planner.plan(PlannerInput(
+            obs.ego, tuple(agents[i] for i in keep), tuple(predictions[i] for i in keep), reference
+        ))
         t2 = time.perf_counter()
-        position, heading, speed = actuate(
-            obs.ego, plan.control, cfg.scenario.step_length, cfg.ego.max_accel, cfg.ego.max_decel
+        position, heading, speed, self.yaw_rate = actuate(
+            obs.ego, plan.control, cfg.scenario.step_length, cfg.ego.max_accel, cfg.ego.max_decel,
+            self.yaw_rate,
         )
         bridge.inject(position, heading, speed)
         bridge.step()
@@ -266,6 +291,21 @@ class _Loop:
         obs_agents = Observation(obs.time, obs.ego, agents)
         self._record(obs_agents, s_now, t_obs, plan, speed, predictions, timing, contact,
                      bool(collisions), limit)
+
+    def _stop_line(self, s_now: float, speed: float) -> Optional[float]:
+        """Arc length [m] where the ego's centre must stop for the next traffic light, or None.
+
+        Red (and red-yellow) means stop; yellow means stop if the line can be reached at the
+        reference's comfortable deceleration, else go on (as a driver would); green goes.
+        """
+        signal = self.bridge.next_signal()
+        if signal is None:
+            return None
+        dist, state = signal  # [m] from the front bumper to the stop line
+        can_stop = dist >= speed * speed / (2.0 * COMFORT_DECEL)
+        if state in "rRu" or (state in "yY" and can_stop):
+            return s_now + dist - STOP_LINE_MARGIN
+        return None
 
     def _record(self, obs: Observation, s_now: float, t_obs: float, plan: Optional[Plan],
                 applied: Optional[float], predictions, timing, contact: bool,

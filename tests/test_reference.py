@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from sumo_uasmpc.planning.reference import RoutePath, reference_trajectory, speed_profile, waypoints
+from sumo_uasmpc.planning.reference import (DEFAULT_SMOOTHING, RoutePath, reference_trajectory, speed_profile,
+                                            waypoints)
 from sumo_uasmpc.types import EgoState, Horizon
 
 SHORT, LONG = Horizon.named("short"), Horizon.named("long")
@@ -17,12 +18,15 @@ def straight(length: float = 500.0) -> RoutePath:
     return RoutePath(np.array([[0.0, 0.0], [length, 0.0]]))
 
 
-def l_shape() -> RoutePath:
-    """East 100 m, then north 100 m, with SUMO-style duplicated junction points."""
+def l_shape(smoothing: float = 0.0) -> RoutePath:
+    """East 100 m, then north 100 m, with SUMO-style duplicated junction points.
+
+    Unsmoothed by default (smoothing is on by default in RoutePath): the geometry tests below
+    check exact arc lengths, vertices and piecewise-constant headings of the raw polyline."""
     return RoutePath.from_lane_shapes([
         np.array([[0.0, 0.0], [50.0, 0.0], [100.0, 0.0]]),
         np.array([[100.0, 0.0], [100.0, 0.0002], [100.0, 100.0]]),
-    ])
+    ], smoothing=smoothing)
 
 
 def ego_at(x: float, y: float, speed: float, heading: float = 0.0) -> EgoState:
@@ -46,8 +50,12 @@ def test_cleaning_removes_duplicates_and_tiny_segments():
 
 def test_cleaning_keeps_the_last_point():
     path = RoutePath(np.array([[0.0, 0.0], [10.0, 0.0], [10.0005, 0.0]]))
-    np.testing.assert_allclose(path.points[-1], [10.0005, 0.0])
-    assert len(path.points) == 2
+    # The cleaning is checked on raw_points (points is the smoothed, resampled polyline now);
+    # smoothing keeps both end points exactly.
+    np.testing.assert_allclose(path.raw_points[-1], [10.0005, 0.0])
+    assert len(path.raw_points) == 2
+    np.testing.assert_allclose(path.points[[0, -1]], [[0.0, 0.0], [10.0005, 0.0]], atol=1e-12)
+    assert len(RoutePath(path.raw_points, smoothing=0.0).points) == 2
 
 
 @pytest.mark.parametrize("pts", [[[0.0, 0.0]], [[1.0, 1.0], [1.0, 1.0], [1.0, 1.0005]],
@@ -84,7 +92,8 @@ def test_point_at_and_heading_at_on_l_shaped_route():
 
 def test_projection_with_hint_does_not_snap_to_the_other_pass():
     # Out east along y = 0, U-turn, back west along y = 1: both passes are close to y = 0.4.
-    path = RoutePath(np.array([[0.0, 0.0], [200.0, 0.0], [200.0, 1.0], [0.0, 1.0]]))
+    # Unsmoothed: the expected arc lengths are those of the raw hairpin (smoothing shortens it).
+    path = RoutePath(np.array([[0.0, 0.0], [200.0, 0.0], [200.0, 1.0], [0.0, 1.0]]), smoothing=0.0)
     p = np.array([50.0, 0.6])  # nearer the return pass (s = 351) than the outward one (s = 50)
     assert path.project(p) == pytest.approx(351.0)
     assert path.project(p, s_hint=48.0) == pytest.approx(50.0)
@@ -175,7 +184,10 @@ def test_reference_slows_down_at_the_bounded_rate_when_desired_is_lower():
 
 def test_reference_is_on_the_path_around_a_corner():
     path = l_shape()
-    ref = reference_trajectory(path, ego_at(80.0, -1.0, 10.0), LONG, desired_speed=10.0, speed_limit=13.0)
+    # Curvature cap off: this checks the projection mechanics at a constant 10 m/s through the
+    # (sharp, unsmoothed) corner; slowing down for curves is tested below.
+    ref = reference_trajectory(path, ego_at(80.0, -1.0, 10.0), LONG, desired_speed=10.0, speed_limit=13.0,
+                               max_lateral_accel=math.inf)
     assert on_path(path, ref.positions)
     s = np.array([path.project(p, s_hint=80.0 + 8.0 * k, window=5.0) for k, p in enumerate(ref.positions)])
     np.testing.assert_allclose(np.diff(s), 8.0, atol=1e-9)  # constant 10 m/s along the arc
@@ -256,3 +268,210 @@ def test_speed_profile_respects_every_bound(remaining, v0):
                                               np.where(v0 < 12.0, 0.6, 0.9), min(v0, 12.0), max(v0, 12.0)))
     if remaining <= 55.0:  # the horizon (12 s) is long enough to arrive and stop
         assert v[-1] == 0.0 and v.sum() * h.dt == pytest.approx(remaining)
+
+
+# --- smoothing, curvature, speed caps -------------------------------------------------------
+
+A_LAT, DECEL = 2.5, 3.0
+
+
+def curve_shapes(points_on_arc: int, radius: float = 10.0) -> list[np.ndarray]:
+    """Lane shapes of an L-shaped route: east 100 m, a left turn of ``radius`` [m] (centre
+    (100, radius)) given by ``points_on_arc`` points, then north 100 m; consecutive shapes
+    repeat their junction point as SUMO's do. 91 points: a smooth arc; 5 points: like SUMO's
+    internal junction lanes (default internal-link-detail 5), coarse chords with 11-22 deg
+    heading jumps at their vertices."""
+    th = np.linspace(-math.pi / 2, 0.0, points_on_arc)
+    arc = np.c_[100.0 + radius * np.cos(th), radius + radius * np.sin(th)]
+    return [np.array([[0.0, 0.0], [50.0, 0.0], [100.0, 0.0]]), arc,
+            np.array([[100.0 + radius, radius], [100.0 + radius, 60.0], [100.0 + radius, 110.0]])]
+
+
+ARC_START, ARC_END = 100.0, 100.0 + math.pi * 5.0  # raw arc lengths of the 10 m arc
+BLEND = DEFAULT_SMOOTHING + 0.25  # the smoothing blends the curvature within this of the arc ends
+
+
+def raw_distance(path: RoutePath, pts: np.ndarray) -> np.ndarray:
+    raw = RoutePath(path.raw_points, smoothing=0.0)
+    return np.array([abs(raw.frenet(p)[1]) for p in pts])
+
+
+def max_heading_step(path: RoutePath, step: float = 0.1) -> float:
+    h = np.unwrap(path.heading_at(np.arange(0.0, path.length, step)))
+    return float(np.max(np.abs(np.diff(h))))
+
+
+def ego_on(path: RoutePath, s: float, speed: float) -> EgoState:
+    return ego_at(*path.point_at(s), speed, heading=path.heading_at(s))
+
+
+def chord_lateral_accel(ref) -> np.ndarray:
+    """|v_k x v_{k+1}| / (|v_mid| dt): the lateral acceleration of the reference's chords."""
+    v = ref.velocities
+    vm = 0.5 * (v[1:] + v[:-1])
+    n = np.linalg.norm(vm, axis=1)
+    cross = v[:-1, 0] * v[1:, 1] - v[:-1, 1] * v[1:, 0]
+    return np.abs(cross[n > 1e-6]) / (n[n > 1e-6] * ref.dt)
+
+
+@pytest.mark.parametrize("shapes,bound", [(curve_shapes(91), 0.03), (curve_shapes(5), 0.06),
+                                          ([np.array([[0.0, 0.0], [100.0, 0.0]]),
+                                            np.array([[100.0, 0.0], [100.0, 100.0]])], 0.3)],
+                         ids=["arc", "sumo_like", "sharp_corner"])
+def test_smoothing_stays_close_keeps_the_ends_and_makes_headings_continuous(shapes, bound):
+    path = RoutePath.from_lane_shapes(shapes)
+    raw = RoutePath.from_lane_shapes(shapes, smoothing=0.0)
+    # <= 0.3 m on arcs and SUMO-like corners; about W / 6 = 0.46 m on a sharp 90 deg vertex.
+    assert np.max(raw_distance(path, path.points)) <= (0.3 if len(shapes) == 3 else DEFAULT_SMOOTHING / 6 + 0.01)
+    np.testing.assert_allclose(path.points[[0, -1]], raw.points[[0, -1]], atol=1e-12)
+    assert path.length == pytest.approx(raw.length, abs=1.0)  # corners are cut
+    assert np.all(np.diff(path.s) > 0)
+    # Heading change per 0.1 m: small (the 10 m arc turns 0.01 rad per 0.1 m), where the raw
+    # SUMO-like and sharp corners jump by 0.2-1.6 rad at their vertices.
+    assert max_heading_step(path) <= bound
+    if len(shapes) == 2 or len(shapes[1]) == 5:
+        assert max_heading_step(raw) > 0.35
+    # Far from the corner the smoothed path is the raw one.
+    for p in raw.point_at(np.array([30.0, raw.length - 30.0])):
+        assert path.frenet(p)[1] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_curvature_of_an_arc_and_of_straights():
+    path = RoutePath.from_lane_shapes(curve_shapes(91))
+    inner = np.linspace(ARC_START + BLEND, ARC_END - BLEND, 50)
+    np.testing.assert_allclose(path.curvature(inner), 0.1, rtol=0.02)
+    np.testing.assert_allclose(path.curvature(np.r_[0.0, 50.0, 95.0, ARC_END + 5.0, path.length]), 0.0, atol=1e-9)
+    # The cap is sqrt(a_lat / kappa) on the arc, from before the full curvature is reached
+    # (conservative), and inf-like on straights.
+    cap = path.speed_cap(np.r_[ARC_START + BLEND - 0.5, inner, 50.0], max_lateral_accel=A_LAT)
+    assert np.all(cap[:-1] <= math.sqrt(A_LAT / 0.1) * 1.01) and cap[-1] > 100.0
+    assert path.speed_cap(ARC_START + 5.0, max_lateral_accel=math.inf) == math.inf
+    # Short segments (here a 1 mm-spaced run) do not inflate the curvature: turns add up.
+    fine = RoutePath(np.r_[[[0.0, 0.0]], np.c_[np.linspace(10, 10.01, 11), np.zeros(11)], [[20.0, 0.0]]],
+                     smoothing=0.0)
+    assert np.max(fine.curvature(np.linspace(0, 20, 201))) == pytest.approx(0.0, abs=1e-9)
+
+
+@pytest.mark.parametrize("points_on_arc", [91, 5])
+@pytest.mark.parametrize("horizon", [SHORT, LONG], ids=["short", "long"])
+def test_closed_loop_slows_down_before_the_curve(points_on_arc, horizon):
+    """Receding horizon: from 13 m/s, the ego moves one step along its reference each time."""
+    path = RoutePath.from_lane_shapes(curve_shapes(points_on_arc))
+    s, v, log = 0.0, 13.0, []
+    while s < ARC_END + 20.0:
+        ref = reference_trajectory(path, ego_on(path, s, v), horizon, desired_speed=13.0, speed_limit=13.89,
+                                   s_hint=s, max_decel=DECEL, max_lateral_accel=A_LAT)
+        assert np.all(chord_lateral_accel(ref) <= 1.1 * A_LAT)
+        s_next = path.project(ref.positions[1], s_hint=s)
+        v_step = (s_next - s) / horizon.dt
+        # Every step at or below the cap over its whole interval (the cap grid is 0.5 m).
+        seg = np.linspace(s, s_next, 20)
+        assert v_step <= np.min(path.speed_cap(seg, A_LAT)) + 1e-6
+        log.append((s, v, v_step))
+        s, v = s_next, v_step
+    log = np.array(log)
+    assert np.all(np.diff(log[:, 1]) >= -DECEL * horizon.dt - 1e-9)  # braking bounded throughout
+    # Steps overlapping the arc's inner part (where the smoothed curvature is the full 0.1/m;
+    # nearer the arc ends the smoothing blends it with the straights').
+    on_arc = (log[:, 0] + log[:, 2] * horizon.dt > ARC_START + BLEND) & (log[:, 0] < ARC_END - BLEND)
+    assert on_arc.sum() >= 2 and np.all(log[on_arc, 2] <= math.sqrt(A_LAT / 0.1) * 1.03)
+    before = log[:, 0] + log[:, 2] * horizon.dt < ARC_START - 1.0
+    assert log[before, 2].min() < 13.0 - DECEL * horizon.dt  # the slowing down starts before the arc
+    assert log[-1, 2] > log[on_arc, 2].max()  # ...and it speeds up again after it
+
+
+def test_a_single_reference_anticipates_the_curve():
+    path = RoutePath.from_lane_shapes(curve_shapes(91))
+    ref = reference_trajectory(path, ego_on(path, 60.0, 13.0), LONG, desired_speed=13.0, speed_limit=13.89)
+    s = [60.0]
+    for p in ref.positions[1:]:
+        s.append(path.project(p, s_hint=s[-1], window=12.0))
+    s = np.array(s)
+    v = np.diff(s) / LONG.dt
+    assert np.all(np.diff(np.r_[13.0, v]) >= -3.0 * 0.8 - 1e-6)  # default max_decel
+    # Steps overlapping the arc's inner part (where the smoothed curvature is the full 0.1/m).
+    in_arc = (s[1:] > ARC_START + BLEND) & (s[:-1] < ARC_END - BLEND)
+    assert in_arc.any() and np.all(v[in_arc] <= math.sqrt(2.5 / 0.1) * 1.01)  # default max_lateral_accel
+    assert v[1] < 13.0 and s[2] < ARC_START - 10.0  # braking well before the arc
+    # Without the cap (the old behaviour) it drives through at 13 m/s.
+    ref = reference_trajectory(path, ego_on(path, 60.0, 13.0), LONG, desired_speed=13.0, speed_limit=13.89,
+                               max_lateral_accel=math.inf)
+    np.testing.assert_allclose(np.linalg.norm(ref.velocities[:3], axis=1), 13.0)
+
+
+def test_speed_limits_along_the_path_are_anticipated():
+    shapes = [np.array([[0.0, 0.0], [100.0, 0.0]]), np.array([[100.0, 0.0], [300.0, 0.0]])]
+    path = RoutePath.from_lane_shapes(shapes, speed_limits=[13.89, 8.33])
+    assert path.speed_cap(50.0) == pytest.approx(13.89) and path.speed_cap(150.0) == pytest.approx(8.33)
+    same = RoutePath(np.concatenate(shapes), speed_limits=np.r_[13.89, 13.89, 8.33, 8.33])
+    assert same.speed_cap(150.0) == pytest.approx(8.33)
+    s, v = 20.0, 13.89
+    for _ in range(30):
+        ref = reference_trajectory(path, ego_at(s, 0.0, v), SHORT, desired_speed=20.0, speed_limit=13.89)
+        v_new = (ref.positions[1, 0] - s) / SHORT.dt
+        assert v_new >= v - 3.0 * 0.3 - 1e-9
+        if s + v_new * SHORT.dt > 100.0 - 0.5:  # the step reaches the slower lane (cap cells 0.5 m)
+            assert v_new <= 8.33 + 1e-9
+        s, v = s + v_new * SHORT.dt, v_new
+    assert s > 100.0 and v == pytest.approx(8.33)
+
+
+@pytest.mark.parametrize("kwargs", [dict(speed_limits=[10.0, 10.0]), dict(speed_limits=[10.0, 0.0, 10.0]),
+                                    dict(smoothing=-1.0), dict(smoothing=math.nan)])
+def test_bad_speed_limits_and_smoothing_are_rejected(kwargs):
+    with pytest.raises(ValueError, match="RoutePath"):
+        RoutePath(np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]]), **kwargs)
+    with pytest.raises(ValueError, match="reference_trajectory"):
+        reference_trajectory(straight(), ego_at(0.0, 0.0, 5.0), SHORT, desired_speed=10.0, speed_limit=13.0,
+                             max_lateral_accel=0.0)
+
+
+def test_old_call_forms_still_work():
+    path = RoutePath(np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]]), 1e-3)  # positional min_segment
+    assert path.min_segment == 1e-3 and path.smoothing > 0
+    ref = reference_trajectory(path, ego_at(0.0, 0.0, 1.0), SHORT, 2.0, 5.0)
+    assert ref.positions.shape == (11, 2)
+    assert speed_profile(5.0, 100.0, SHORT, 10.0, 13.0, 2.0, 3.0).shape == (10,)
+
+
+@pytest.mark.parametrize("dt,dv", [(0.3, 0.9), (0.8, 2.4), (0.1, 0.2)])
+def test_max_speed_for_cap_is_the_exact_staircase_bound(dt, dv):
+    from sumo_uasmpc.planning.reference import _max_speed_for_cap
+
+    rng = np.random.default_rng(1)
+    d, c = rng.uniform(0, 80, 300), np.r_[np.zeros(100), rng.uniform(0, 15, 200)]
+    d[:10] = 0.0
+    v = _max_speed_for_cap(d, c, dt, dv)
+
+    def fast_distance(v0, cap):  # distance covered by the steps faster than the cap
+        k = np.arange(0, int(v0 / dv) + 2)
+        steps = v0 - k * dv
+        return dt * steps[steps > cap + 1e-12].sum()
+
+    assert np.all(v >= c)
+    for vi, di, ci in zip(v, d, c):
+        assert fast_distance(vi, ci) <= di + 1e-9  # feasible
+        assert fast_distance(vi + 1e-6, ci) > di  # and the largest
+    # cap = 0 is the route-end stop of the original closed form.
+    r = d[:100]
+    m = np.floor((np.sqrt(1.0 + 8.0 * r / (dt * dv)) - 1.0) / 2.0)
+    np.testing.assert_allclose(v[:100], r / (dt * (m + 1.0)) + dv * m / 2.0, atol=1e-9)
+
+
+def test_stop_at_brings_the_reference_to_a_standstill_before_the_stop_line():
+    """A red light's stop line 40 m ahead: the reference stops there, like at the route end."""
+    pts = np.array([[0.0, 0.0], [300.0, 0.0]])
+    path = RoutePath(pts, smoothing=0.0)
+    ego = EgoState(position=np.array([10.0, 0.0]), velocity=np.array([10.0, 0.0]), heading=0.0, speed=10.0)
+    hz = Horizon(0.8, 10)
+    free = reference_trajectory(path, ego, hz, desired_speed=10.0, speed_limit=13.9)
+    stop = reference_trajectory(path, ego, hz, desired_speed=10.0, speed_limit=13.9, stop_at=50.0)
+    assert free.positions[-1, 0] > 80.0
+    assert stop.positions[:, 0].max() <= 50.0 + 1e-9
+    np.testing.assert_allclose(stop.velocities[-1], 0.0, atol=1e-9)
+    # braking no harder than the default 3 m/s^2 (the line is beyond the braking distance)
+    speeds = np.linalg.norm(stop.velocities, axis=1)
+    assert np.all(np.diff(np.concatenate(([10.0], speeds))) >= -3.0 * hz.dt - 1e-9)
+    # a stop line behind the ego (already passed) does not move the reference backwards
+    passed = reference_trajectory(path, ego, hz, desired_speed=10.0, speed_limit=13.9, stop_at=5.0)
+    assert np.all(np.diff(passed.positions[:, 0]) >= 0)

@@ -3,15 +3,20 @@
 Three pieces, all in the world frame (metres, math radians), numpy only:
 
 * :class:`RoutePath` -- the route centreline (the lane shapes of the route's edges and of the
-  internal junction lanes between them, concatenated) as an arc-length-parameterised polyline.
+  internal junction lanes between them, concatenated) as an arc-length-parameterised polyline,
+  by default smoothed (SUMO's coarse junction polylines have heading jumps at their vertices),
+  with a precomputed curvature and speed-cap grid (curvature cap ``sqrt(a_lat / kappa)`` and
+  optional per-point lane speed limits).
 * :func:`waypoints` -- the paper's reference route: 1000 waypoints 0.1 m apart starting at the
   ego's projection on the path, i.e. the next 100 m at 0.1 m resolution.
 * :func:`reference_trajectory` -- the ego reference over the planning horizon: the ego's
   constant-velocity prediction projected onto the path, with its speed moving towards a
-  desired speed capped by the speed limit, and stopping at the end of the route.
+  desired speed capped by the speed limit and by a braking envelope of the speed caps ahead
+  (curves, lower limits, and the end of the route, where it stops).
 
 Everything is vectorised over points; one :func:`reference_trajectory` call (projection with a
-hint, 1000 waypoints, N = 10 steps) takes about 0.2 ms on a 3 km, 3000-point route.
+hint, speed envelope, 1000 waypoints, N = 10 steps) takes about 0.2 ms on a 3 km route, about
+0.35 ms while a speed cap ahead binds (the profile is then built step by step).
 """
 
 from __future__ import annotations
@@ -22,16 +27,39 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from sumo_uasmpc.types import EgoState, Horizon, ReferenceTrajectory
+from sumo_uasmpc.types import AgentState, EgoState, Horizon, ReferenceTrajectory
 
 #: Consecutive route points closer than this [m] are merged (SUMO repeats the junction point
 #: where one lane shape ends and the next begins, and produces millimetre segments there).
 MIN_SEGMENT = 1e-3
 
+#: Default centreline smoothing window W [m]: the box width of the moving average (an odd number
+#: of resampled points: 11 x 0.25 m), applied twice, i.e. a triangular kernel +-2.75 m wide.
+#: Measured cut: ~0.2 m at the vertices of SUMO's internal junction lanes (5-point shapes, the
+#: left turns of networks/four_way_*), ~0.06 m on a finely sampled 10 m arc, 0.45 m (~W / 6) at
+#: a sharp 90 deg vertex (not produced by SUMO with internal links). Curvature changes only
+#: within +-2.75 m of a vertex or of a curvature change.
+DEFAULT_SMOOTHING = 2.75
+#: Spacing [m] at which the route is resampled before smoothing (the smoothed polyline's spacing).
+SMOOTHING_SPACING = 0.25
+#: Arc-length window [m] of the curvature estimate kappa(s) = |heading change over w| / w.
+CURVATURE_WINDOW = 1.0
+#: Cell size [m] of the speed-cap grid (each cell holds the minimum cap over it).
+CAP_CELL = 0.5
+#: Default comfortable lateral acceleration [m/s^2] of the curvature speed cap (nuPlan's
+#: comfort bound is 4.89).
+DEFAULT_MAX_LATERAL_ACCEL = 2.5
+_KAPPA_EPS = 1e-9  # [1/m] curvature floor in sqrt(a_lat / kappa)
+
 
 def _clean_polyline(points: np.ndarray, min_segment: float) -> np.ndarray:
     """Drop points closer than ``min_segment`` [m] to the previously kept one, keeping the
     first and the last point. points: (M, 2) -> (M', 2), M' <= M."""
+    return points[_clean_indices(points, min_segment)]
+
+
+def _clean_indices(points: np.ndarray, min_segment: float) -> list[int]:
+    """Indices of the points ``_clean_polyline`` keeps (increasing)."""
     keep = [0]
     last = points[0]
     # A greedy scan (not a vectorised diff) so that runs of tiny segments that add up to more
@@ -47,26 +75,91 @@ def _clean_polyline(points: np.ndarray, min_segment: float) -> np.ndarray:
             del keep[-2]
         if len(keep) == 2 and math.dist(points[keep[0]], points[keep[1]]) < min_segment:
             keep = [0]
-    return points[keep]
+    return keep
+
+
+def _moving_average(pts: np.ndarray, half: int) -> np.ndarray:
+    """Centred moving average of (n, 2) points over 2 * half + 1 samples, the sequence extended
+    past each end by point reflection (p[-k] = 2 p[0] - p[k]): straight lines are unchanged and
+    both end points stay exactly where they are."""
+    half = min(half, len(pts) - 1)
+    if half <= 0:
+        return pts
+    ext = np.concatenate((2.0 * pts[0] - pts[half:0:-1], pts, 2.0 * pts[-1] - pts[-2:-half - 2:-1]))
+    c = np.concatenate((np.zeros((1, 2)), np.cumsum(ext, axis=0)))
+    w = 2 * half + 1
+    out = (c[w:] - c[:-w]) / w
+    out[0], out[-1] = pts[0], pts[-1]  # exact (the cumulative sums round)
+    return out
+
+
+def _smooth(pts: np.ndarray, s: np.ndarray, window: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Resample the polyline (pts (M, 2), arc length s (M,)) uniformly at <= ``spacing`` [m] and
+    apply a moving average of width ``window`` [m] twice (a triangular kernel: the result has a
+    continuous heading and a continuous, piecewise-linear curvature).
+    Returns (smoothed points (n', 2), their arc length along the *input* polyline (n',)); the
+    interior points of straight runs untouched by the smoothing are dropped."""
+    n = max(int(math.ceil(s[-1] / spacing)), 1)
+    sigma = np.linspace(0.0, s[-1], n + 1)
+    res = np.c_[np.interp(sigma, s, pts[:, 0]), np.interp(sigma, s, pts[:, 1])]
+    res[0], res[-1] = pts[0], pts[-1]
+    half = int(round((window / (s[-1] / n) - 1.0) / 2.0))
+    out = _moving_average(_moving_average(res, half), half)
+    # Where no input vertex is within the kernel's reach (2 half samples each way) the points
+    # are exactly on the input segment: keep only the ends of such straight runs, so straight
+    # roads stay 2-point segments (small arrays for projection and for the metrics' route).
+    reach = (2 * half + 1) * (s[-1] / n)
+    inner = s[1:-1]
+    if len(inner):
+        j = np.searchsorted(inner, sigma)
+        near = np.minimum(np.abs(sigma - inner[np.maximum(j - 1, 0)]), np.abs(inner[np.minimum(j, len(inner) - 1)] - sigma))
+        straight = near > reach
+    else:
+        straight = np.ones(n + 1, dtype=bool)
+    interior = np.r_[False, straight[:-2] & straight[1:-1] & straight[2:], False]
+    return out[~interior], sigma[~interior]
 
 
 @dataclass(frozen=True, eq=False)
 class RoutePath:
     """A route centreline as a polyline parameterised by arc length, world frame.
 
-    points: (M, 2) [m] the cleaned polyline (duplicate consecutive points and segments shorter
-    than ``min_segment`` removed, M >= 2); s: (M,) [m] cumulative arc length, s[0] = 0,
-    s[-1] = ``length``. Construct with the raw (possibly messy) polyline:
-    ``RoutePath(points)`` or ``RoutePath.from_lane_shapes([shape1, shape2, ...])``.
-    Raises ``ValueError`` for non-finite input or fewer than two distinct points.
+    Construct with the raw (possibly messy) polyline: ``RoutePath(points)`` or
+    ``RoutePath.from_lane_shapes([shape1, shape2, ...])``. Duplicate consecutive points and
+    segments shorter than ``min_segment`` [m] are removed (``raw_points``, (M0, 2)); then, unless
+    ``smoothing`` is 0, the polyline is resampled every <= ``SMOOTHING_SPACING`` m and smoothed by
+    a moving average of width ``smoothing`` [m] applied twice (end points kept, straight runs
+    away from vertices left as single segments; see ``_smooth`` and ``DEFAULT_SMOOTHING``).
+
+    points: (M, 2) [m] the final polyline all geometry refers to (M >= 2); s: (M,) [m]
+    cumulative arc length, s[0] = 0, s[-1] = ``length``.
+    speed_limits: optional (M_in,) [m/s] (> 0, may be inf), one per *input* point: the limit of
+    the lane that point belongs to. Each (cleaned) segment gets the lowest limit of the input
+    points from its start to its end, so at a lane boundary the lower of the two limits applies
+    to the segment across it (conservative by at most one segment).
+    Precomputed: the curvature ``curvature(s)`` [1/m] (heading change over ``CURVATURE_WINDOW``)
+    and, on ``CAP_CELL`` m cells, the largest curvature (within ``CURVATURE_WINDOW / 2``) and the
+    lowest lane limit of each cell (``speed_cap(s, max_lateral_accel)``, ``caps_ahead``); the
+    braking envelope over these caps is evaluated per call (it depends on the horizon's dt and
+    on max_decel), see ``speed_profile``.
+    Raises ``ValueError`` for non-finite input, fewer than two distinct points or bad limits.
     """
 
     points: np.ndarray
     min_segment: float = MIN_SEGMENT  # [m]
+    speed_limits: Optional[np.ndarray] = field(default=None, kw_only=True, repr=False)  # (M_in,) [m/s]
+    smoothing: float = field(default=DEFAULT_SMOOTHING, kw_only=True)  # [m], 0 = off
+    raw_points: np.ndarray = field(init=False, repr=False)  # (M0, 2) cleaned input polyline
     s: np.ndarray = field(init=False, repr=False)
     _seg_vec: np.ndarray = field(init=False, repr=False)  # (M-1, 2) segment vectors [m]
     _seg_len: np.ndarray = field(init=False, repr=False)  # (M-1,) segment lengths [m]
     _seg_heading: np.ndarray = field(init=False, repr=False)  # (M-1,) [rad]
+    _kappa_s: np.ndarray = field(init=False, repr=False)  # (K,) curvature nodes [m]
+    _kappa: np.ndarray = field(init=False, repr=False)  # (K,) windowed curvature [1/m]
+    _cell_lo: np.ndarray = field(init=False, repr=False)  # (C,) cap cell starts [m]
+    _cell_hi: np.ndarray = field(init=False, repr=False)  # (C,) cap cell ends [m]
+    _cell_kappa: np.ndarray = field(init=False, repr=False)  # (C,) max curvature in the cell [1/m]
+    _cell_limit: np.ndarray = field(init=False, repr=False)  # (C,) min lane limit in the cell [m/s]
 
     def __post_init__(self) -> None:
         raw = np.array(self.points, dtype=float)
@@ -76,28 +169,105 @@ class RoutePath:
             raise ValueError("RoutePath.points: contains non-finite values (NaN or inf)")
         if not self.min_segment > 0:
             raise ValueError(f"RoutePath.min_segment must be > 0, got {self.min_segment}")
-        pts = _clean_polyline(raw, self.min_segment)
-        if len(pts) < 2:
+        if not (self.smoothing >= 0 and math.isfinite(self.smoothing)):
+            raise ValueError(f"RoutePath.smoothing must be a finite window >= 0 [m], got {self.smoothing}")
+        limits = None
+        if self.speed_limits is not None:
+            limits = np.array(self.speed_limits, dtype=float).reshape(-1)
+            if limits.shape != (len(raw),) or not np.all(limits > 0) or np.any(np.isnan(limits)):
+                raise ValueError(f"RoutePath.speed_limits: expected {len(raw)} values > 0, got {limits!r}")
+        keep = _clean_indices(raw, self.min_segment)
+        if len(keep) < 2:
             raise ValueError("RoutePath.points: needs at least two distinct points")
+        raw_pts = raw[keep]
+        raw_s = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(raw_pts, axis=0).T))))
+        if self.smoothing > 0:
+            pts, sigma = _smooth(raw_pts, raw_s, float(self.smoothing), SMOOTHING_SPACING)
+            seg = np.hypot(*np.diff(pts, axis=0).T)
+            if np.any(seg < self.min_segment):  # only in degenerate folds (e.g. tight hairpins)
+                k = _clean_indices(pts, self.min_segment)
+                if len(k) < 2:
+                    raise ValueError("RoutePath.points: needs at least two distinct points")
+                pts, sigma = pts[k], sigma[k]
+        else:
+            pts, sigma = raw_pts, raw_s
         vec = np.diff(pts, axis=0)
         seg_len = np.hypot(vec[:, 0], vec[:, 1])
         s = np.concatenate(([0.0], np.cumsum(seg_len)))
         heading = np.arctan2(vec[:, 1], vec[:, 0])
-        for name, arr in (("points", pts), ("s", s), ("_seg_vec", vec), ("_seg_len", seg_len),
-                          ("_seg_heading", heading)):
+        arrays = {"raw_points": raw_pts, "points": pts, "s": s, "_seg_vec": vec, "_seg_len": seg_len,
+                  "_seg_heading": heading}
+        arrays.update(self._caps(s, heading, sigma, raw_s, keep, limits))
+        for name, arr in arrays.items():
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
+
+    @staticmethod
+    def _caps(s, heading, sigma, raw_s, keep, limits) -> dict:
+        """Curvature nodes and the cap cells (see the class docstring)."""
+        length = float(s[-1])
+        # Curvature: the unwrapped heading as a function of arc length, each vertex's turn
+        # spread linearly over +-delta around it (delta = half the shorter adjacent segment,
+        # at most w / 2), differenced over a window w (clamped to the path) and divided by the
+        # window. Robust to short segments, since the turns of all vertices in the window add
+        # up, and exact (no vertex-counting ripple) on the uniformly resampled smoothed path.
+        theta = np.unwrap(heading)
+        w = CURVATURE_WINDOW
+        seg = np.diff(s)
+        delta = 0.5 * np.minimum(np.minimum(seg[:-1], seg[1:]), w)  # (M-2,) at inner vertices
+        knots = np.c_[s[1:-1] - delta, s[1:-1] + delta].reshape(-1)
+        values = np.c_[theta[:-1], theta[1:]].reshape(-1)
+        if len(knots) == 0:
+            knots, values = np.array([0.0]), theta[:1]
+
+        def phi(x):
+            return np.interp(x, knots, values)
+
+        n_cells = max(int(math.ceil(length / CAP_CELL)), 1)
+        nodes = np.linspace(0.0, length, 2 * n_cells + 1)  # cell j: nodes 2j, 2j + 1, 2j + 2
+        lo, hi = np.maximum(nodes - w / 2, 0.0), np.minimum(nodes + w / 2, length)
+        kappa = np.abs(phi(hi) - phi(lo)) / np.maximum(hi - lo, 1e-9)
+        # Conservative cap curvature: the largest estimate within w / 2 (so that a curve's cap
+        # starts where the curve starts, not where the window is fully inside it).
+        step = nodes[1] - nodes[0] if len(nodes) > 1 else w
+        r = int(math.ceil(w / 2 / step)) if step > 0 else 0
+        pad = np.concatenate((np.full(r, kappa[0]), kappa, np.full(r, kappa[-1])))
+        dil = kappa.copy()
+        for k in range(2 * r + 1):
+            np.maximum(dil, pad[k:k + len(kappa)], out=dil)
+        cell_kappa = np.maximum(np.maximum(dil[0:-1:2], dil[1::2]), dil[2::2])
+        if limits is None:
+            cell_limit = np.full(n_cells, np.inf)
+        else:
+            # Limit of each cleaned raw segment: the lowest of the input points it spans.
+            kp = np.asarray(keep)
+            seg_lim = np.minimum.reduceat(limits, kp[:-1]) if len(kp) > 1 else limits[:1]
+            seg_lim = np.minimum(seg_lim, limits[kp[1:]])
+            node_sigma = np.interp(nodes, s, sigma)  # raw arc length of each node
+            j = np.minimum(np.maximum(np.searchsorted(raw_s, node_sigma, side="right") - 1, 0), len(seg_lim) - 1)
+            lim = seg_lim[j]
+            cell_limit = np.minimum(np.minimum(lim[0:-1:2], lim[1::2]), lim[2::2])
+        return {"_kappa_s": nodes, "_kappa": kappa, "_cell_lo": nodes[0:-1:2].copy(),
+                "_cell_hi": nodes[2::2].copy(), "_cell_kappa": cell_kappa, "_cell_limit": cell_limit}
 
     def __repr__(self) -> str:
         return f"RoutePath({len(self.points)} points, length={self.length:.3f} m)"
 
     @staticmethod
-    def from_lane_shapes(shapes: Sequence[np.ndarray], min_segment: float = MIN_SEGMENT) -> "RoutePath":
-        """Concatenate lane shapes (each (M_i, 2) [m], in driving order) into one path."""
+    def from_lane_shapes(shapes: Sequence[np.ndarray], min_segment: float = MIN_SEGMENT, *,
+                         speed_limits: Optional[Sequence[float]] = None,
+                         smoothing: float = DEFAULT_SMOOTHING) -> "RoutePath":
+        """Concatenate lane shapes (each (M_i, 2) [m], in driving order) into one path;
+        ``speed_limits`` [m/s]: optionally one per shape (the lane's limit)."""
         if len(shapes) == 0:
             raise ValueError("RoutePath.from_lane_shapes: no shapes given")
-        return RoutePath(np.concatenate([np.asarray(sh, dtype=float).reshape(-1, 2) for sh in shapes]),
-                         min_segment)
+        arrs = [np.asarray(sh, dtype=float).reshape(-1, 2) for sh in shapes]
+        limits = None
+        if speed_limits is not None:
+            if len(speed_limits) != len(arrs):
+                raise ValueError(f"RoutePath.from_lane_shapes: {len(arrs)} shapes but {len(speed_limits)} speed limits")
+            limits = np.concatenate([np.full(len(a), float(v)) for a, v in zip(arrs, speed_limits)])
+        return RoutePath(np.concatenate(arrs), min_segment, speed_limits=limits, smoothing=smoothing)
 
     @property
     def length(self) -> float:
@@ -170,6 +340,41 @@ class RoutePath:
         h = np.take(self._seg_heading, self._segment_index(s_arr))
         return float(h) if np.ndim(h) == 0 else h
 
+    def curvature(self, s):
+        """Unsigned curvature [1/m] at arc lengths ``s`` (scalar -> float, (...) -> (...)): the
+        heading change over a ``CURVATURE_WINDOW`` m arc-length window centred at s, divided by
+        the window (clamped at the path ends)."""
+        k = np.interp(np.asarray(s, dtype=float), self._kappa_s, self._kappa)
+        return float(k) if np.ndim(k) == 0 else k
+
+    def speed_cap(self, s, max_lateral_accel: float = DEFAULT_MAX_LATERAL_ACCEL):
+        """Pointwise speed cap [m/s] at arc lengths ``s``: min(sqrt(a_lat / kappa), lane limit),
+        with kappa the largest curvature estimate within ``CURVATURE_WINDOW / 2`` of the
+        ``CAP_CELL`` cell containing s (conservative) and the lowest lane limit in that cell
+        (inf without ``speed_limits``). ``max_lateral_accel`` = inf disables the curvature cap."""
+        s_arr = np.minimum(np.maximum(np.asarray(s, dtype=float), 0.0), self.length)
+        j = np.minimum(np.searchsorted(self._cell_hi, s_arr, side="left"), len(self._cell_hi) - 1)
+        v = self._cell_caps(j, max_lateral_accel)
+        return float(v) if np.ndim(v) == 0 else v
+
+    def _cell_caps(self, j, a_lat: float) -> np.ndarray:
+        """Caps [m/s] of the cells ``j`` (index or slice)."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            v = np.sqrt(a_lat / np.maximum(self._cell_kappa[j], _KAPPA_EPS))
+        return np.minimum(v, self._cell_limit[j])
+
+    def caps_ahead(self, s0: float, reach: float, below: float,
+                   max_lateral_accel: float = DEFAULT_MAX_LATERAL_ACCEL) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The cap cells overlapping [s0, s0 + reach] whose cap is below ``below`` [m/s], as
+        (start, end, cap): starts and ends as distances [m] ahead of s0 (start clipped at 0),
+        caps [m/s]; the input of ``speed_profile(caps=...)``."""
+        i0 = int(np.searchsorted(self._cell_hi, s0, side="left"))
+        i1 = int(np.searchsorted(self._cell_lo, s0 + reach, side="right"))
+        v = self._cell_caps(slice(i0, i1), max_lateral_accel)
+        m = v < below
+        lo = np.maximum(self._cell_lo[i0:i1][m] - s0, 0.0)
+        return lo, self._cell_hi[i0:i1][m] - s0, v[m]
+
 
 def waypoints(path: RoutePath, s0: float, count: int = 1000, spacing: float = 0.1) -> np.ndarray:
     """The paper's reference route: ``count`` points ``spacing`` [m] apart along ``path``,
@@ -191,18 +396,57 @@ def waypoints(path: RoutePath, s0: float, count: int = 1000, spacing: float = 0.
     return path.point_at(s0 + spacing * np.arange(n))
 
 
-def _max_speed_to_stop(remaining: np.ndarray, dt: float, dv: float) -> np.ndarray:
+def _max_speed_for_cap(distance: np.ndarray, cap: np.ndarray, dt: float, dv: float) -> np.ndarray:
     """Largest speed v [m/s] from which a piecewise-constant speed profile that drops by at most
-    ``dv`` [m/s] per step of ``dt`` [s] (v, v - dv, v - 2 dv, ..., 0) covers at most
-    ``remaining`` [m] (>= 0), elementwise.
+    ``dv`` [m/s] per step of ``dt`` [s] (v, v - dv, v - 2 dv, ...) is at most ``cap`` [m/s] (>= 0)
+    from ``distance`` [m] (>= 0) ahead on: the steps faster than the cap must end by then.
+    Elementwise with broadcasting. The route end is the instance cap = 0 (stop within distance).
 
-    With v = m dv + f (0 <= f < dv) the distance is dt ((m + 1) v - dv m (m + 1) / 2); it is
-    increasing in v, so invert it: m is the largest integer with dt dv m (m + 1) / 2 <= remaining,
-    then v = remaining / (dt (m + 1)) + dv m / 2.
+    With v = cap + u, m dv < u <= (m + 1) dv, the m + 1 fast steps cover
+    D(u) = dt ((m + 1)(cap + u) - dv m (m + 1) / 2), increasing in u (with upward jumps of
+    cap dt at multiples of dv when cap > 0). So m is the largest integer with
+    D(m dv+) = dt (m + 1)(cap + m dv / 2) <= distance (m < 0: only v = cap fits, the first step
+    already reaches the cap point), and u = min(distance / (dt (m + 1)) - cap + dv m / 2, (m + 1) dv).
     """
-    r = np.maximum(remaining, 0.0)
-    m = np.floor((np.sqrt(1.0 + 8.0 * r / (dt * dv)) - 1.0) / 2.0)
-    return r / (dt * (m + 1.0)) + dv * m / 2.0
+    r = np.maximum(distance, 0.0) * (1.0 / dt)
+    c = np.asarray(cap, dtype=float)
+    m = np.floor((np.sqrt((c - 0.5 * dv) ** 2 + (2.0 * dv) * r) - (c + 0.5 * dv)) * (1.0 / dv))
+    mp = np.maximum(m, 0.0) + 1.0
+    # (m < 0 means r < cap: then mp = 1 and u = r - cap < 0, clipped to 0 below.)
+    u = np.minimum(r / mp + (0.5 * dv) * (mp - 1.0) - c, mp * dv)
+    return c + np.maximum(u, 0.0)
+
+
+def _envelope(x: np.ndarray, caps: tuple[np.ndarray, np.ndarray, np.ndarray], dt: float, dv: float) -> np.ndarray:
+    """Speed envelope [m/s] at distances ``x`` (K,) [m] ahead: the minimum over the caps
+    (start, end, cap) not yet passed (end >= x) of ``_max_speed_for_cap(start - x, cap)``
+    (inf if none)."""
+    lo, hi, cv = caps
+    allowed = _max_speed_for_cap(lo[None, :] - x[:, None], cv[None, :], dt, dv)
+    allowed = np.where(hi[None, :] >= x[:, None], allowed, np.inf)
+    return allowed.min(axis=1) if allowed.shape[1] else np.full(len(x), np.inf)
+
+
+def _prune_caps(caps, end: np.ndarray, v_top: float, horizon_time: float):
+    """The caps (start, end, cap) that can bind, sorted by start, with the route end (a cap of 0
+    at ``end``) appended: a cap >= ``v_top`` (the fastest speed the profile can have) never
+    binds; among the caps starting beyond the farthest query, ``v_top * horizon_time`` [m]
+    ahead, one is dominated by an earlier one that is not higher (the speed allowed by a cap
+    grows with its distance and its value), so only the running minima are kept."""
+    lo, hi, cv = (np.asarray(a, dtype=float).reshape(-1) for a in caps)
+    keep = cv < v_top
+    lo, hi, cv = np.r_[lo[keep], end], np.r_[hi[keep], end], np.r_[cv[keep], 0.0]
+    order = np.argsort(lo, kind="stable")
+    lo, hi, cv = lo[order], hi[order], cv[order]
+    far = lo >= v_top * horizon_time
+    if np.count_nonzero(far) > 1:
+        f = np.flatnonzero(far)
+        run_min = np.minimum.accumulate(cv[f])
+        record = np.r_[True, cv[f][1:] < run_min[:-1]]
+        keep = ~far
+        keep[f[record]] = True
+        lo, hi, cv = lo[keep], hi[keep], cv[keep]
+    return lo, hi, cv
 
 
 def speed_profile(
@@ -213,15 +457,18 @@ def speed_profile(
     speed_limit: float,
     max_accel: float,
     max_decel: float,
+    caps: Optional[tuple[np.ndarray, np.ndarray, np.ndarray]] = None,
 ) -> np.ndarray:
     """Reference speeds (N,) [m/s] along the path, v_k held over [k dt, (k + 1) dt].
 
     From the current speed ``v0`` [m/s] (clipped to >= 0) the speed moves towards ``target``
     [m/s] by at most ``max_accel * dt`` up or ``max_decel * dt`` down per step; it is then capped
-    by ``speed_limit`` at every step and by the largest speed from which the route end, still
-    ``remaining`` [m] away, can be reached and stopped at while slowing down by at most
-    ``max_decel * dt`` per step (see ``_max_speed_to_stop``). The total distance therefore never
-    exceeds ``remaining``.
+    by ``speed_limit`` at every step and by the speed envelope of the caps ahead: ``caps`` =
+    (start (J,), end (J,), cap (J,)), distances [m] ahead of the current position and speeds
+    [m/s] (e.g. ``RoutePath.caps_ahead``), plus the route end, ``remaining`` [m] away, as a cap
+    of 0. The envelope (``_envelope``) is the largest speed from which every cap can still be
+    met, slowing down by at most ``max_decel * dt`` per step, by a step whose whole interval is
+    at or below the cap. The total distance therefore never exceeds ``remaining``.
     """
     dt, n = horizon.dt, horizon.steps
     v0 = max(float(v0), 0.0)
@@ -232,17 +479,28 @@ def speed_profile(
         v = np.maximum(v0 - max_decel * dt * k, target)
     v = np.minimum(v, speed_limit)
     dv = max_decel * dt
-    # Fast path (the usual case, far from the route end): the free profile already keeps a
-    # feasible stopping distance at every step.
+    end = np.array([max(float(remaining), 0.0)])
+    if caps is None:
+        allc = (end, end, np.zeros(1))
+    else:
+        allc = _prune_caps(caps, end, min(max(v0, target), speed_limit), n * dt)
+    # Fast path (the usual case, far from the route end and curves): the free profile already
+    # respects the envelope at every step.
     s_before = np.concatenate(([0.0], np.cumsum(v[:-1]) * dt))  # distance covered before step k
-    if np.all(v <= _max_speed_to_stop(remaining - s_before, dt, dv)):
+    bad = np.flatnonzero(v > _envelope(s_before, allc, dt, dv))
+    if len(bad) == 0:
         return v
-    # Near the end: the cap depends on the distance already covered, so go step by step.
+    # Otherwise the cap depends on the distance already covered, so go step by step from the
+    # first step that breaks it (the steps before it are the free profile).
+    k0 = int(bad[0])
     out = np.empty(n)
-    prev, travelled = v0, 0.0
-    for i in range(n):
+    out[:k0] = v[:k0]
+    prev, travelled = (v0 if k0 == 0 else float(v[k0 - 1])), float(s_before[k0])
+    x = np.empty(1)
+    for i in range(k0, n):
         step = min(prev + max_accel * dt, target) if prev <= target else max(prev - dv, target)
-        cap = float(_max_speed_to_stop(np.array(remaining - travelled), dt, dv))
+        x[0] = travelled
+        cap = float(_envelope(x, allc, dt, dv)[0])
         prev = max(min(step, speed_limit, cap), 0.0)
         out[i] = prev
         travelled += prev * dt
@@ -258,6 +516,8 @@ def reference_trajectory(
     max_accel: float = 2.0,
     max_decel: float = 3.0,
     s_hint: Optional[float] = None,
+    max_lateral_accel: float = DEFAULT_MAX_LATERAL_ACCEL,
+    stop_at: Optional[float] = None,
 ) -> ReferenceTrajectory:
     """The ego reference over ``horizon``: its constant-velocity prediction projected onto the
     route, moving towards the desired speed (paper, section IV "Methodology").
@@ -270,17 +530,23 @@ def reference_trajectory(
        ``min(desired_speed, speed_limit)`` by at most ``max_accel * dt`` [m/s] up or
        ``max_decel * dt`` down per step; capped at ``speed_limit`` at every step (an ego that is
        faster than the limit gets a reference at the limit at once; the planner's acceleration
-       bounds decide how fast it actually slows down); and capped so that the reference can
-       still stop at the route's end slowing down by at most ``max_decel * dt`` per step
-       (if the end is closer than that braking distance from the current speed, the first step
-       slows down harder: the route end is a hard stop).
+       bounds decide how fast it actually slows down); and capped by the braking envelope of
+       the speed caps ahead (``RoutePath.caps_ahead``: the curvature cap
+       sqrt(max_lateral_accel / kappa) and the path's lane limits, cell by cell, plus the
+       route end as a cap of 0), slowing down by at most ``max_decel * dt`` per step, so that
+       every step that overlaps a curve is at or below its cap and the reference slows down
+       *before* the curve (if a cap is closer than that braking distance from the current
+       speed, the first step slows down harder: in particular the route end is a hard stop).
     4. s_{k+1} = s_k + v_k dt, positions[k + 1] = ``path.point_at(s_{k+1})``: at the route's end
        the reference stops there and its velocities are 0.
     5. velocities[k] = (positions[k + 1] - positions[k]) / dt; on a curve their norm (chord / dt)
        is at most v_k, so never above the speed limit. path = ``waypoints(path, s_0)``.
 
     desired_speed, speed_limit [m/s] (>= 0, > 0); max_accel, max_decel [m/s^2] (> 0); s_hint [m]
-    (e.g. the previous step's s_0) restricts the projection, see ``RoutePath.project``.
+    (e.g. the previous step's s_0) restricts the projection, see ``RoutePath.project``;
+    max_lateral_accel [m/s^2] (> 0, default 2.5; inf disables the curvature cap);
+    stop_at [m]: an arc length where the reference must stand still (a red light's stop line):
+    it is treated exactly like the route end, so the reference brakes to a stop there.
     Returns a ``ReferenceTrajectory`` with positions (N + 1, 2) and velocities (N, 2).
     """
     if not (desired_speed >= 0 and math.isfinite(desired_speed)):
@@ -289,12 +555,21 @@ def reference_trajectory(
         raise ValueError(f"reference_trajectory: speed_limit must be > 0, got {speed_limit}")
     if not (max_accel > 0 and max_decel > 0):
         raise ValueError(f"reference_trajectory: max_accel and max_decel must be > 0, got {max_accel}, {max_decel}")
+    if not max_lateral_accel > 0:
+        raise ValueError(f"reference_trajectory: max_lateral_accel must be > 0, got {max_lateral_accel}")
     s0, seg, _ = path._closest(ego.position, s_hint, 30.0)
     tangent = path._seg_vec[seg] / path._seg_len[seg]  # of the segment the ego projects onto
     v_along = float(ego.velocity @ tangent)
     target = min(float(desired_speed), float(speed_limit))
-    v = speed_profile(v_along, path.length - s0, horizon, target, float(speed_limit), max_accel, max_decel)
-    s = np.minimum(s0 + np.concatenate(([0.0], np.cumsum(v) * horizon.dt)), path.length)
+    # Only caps below the fastest speed the profile can have matter, and only within the
+    # horizon's travel plus the braking distance (staircase) from that speed.
+    dt = horizon.dt
+    v_top = min(max(v_along, target), float(speed_limit))
+    reach = horizon.steps * v_top * dt + v_top * v_top / (2.0 * max_decel) + 2.0 * v_top * dt + CAP_CELL
+    caps = path.caps_ahead(s0, reach, v_top, max_lateral_accel) if v_top > 0 else None
+    end = path.length if stop_at is None else min(path.length, max(float(stop_at), s0))
+    v = speed_profile(v_along, end - s0, horizon, target, float(speed_limit), max_accel, max_decel, caps)
+    s = np.minimum(s0 + np.concatenate(([0.0], np.cumsum(v) * horizon.dt)), end)
     pos = path.point_at(s)
     return ReferenceTrajectory(
         positions=pos,
@@ -304,3 +579,76 @@ def reference_trajectory(
         desired_speed=float(desired_speed),
         path=waypoints(path, s0),
     )
+
+
+#: [m] standstill gap the reference keeps behind a leader on the path (bumper to bumper).
+LEADER_GAP = 2.0
+#: [rad] an agent counts as a leader only if it moves along the path (heading within this).
+LEADER_MAX_HEADING_ERROR = math.pi / 4
+#: [m/s^2] the deceleration a leader is assumed able to brake at (SUMO's car: 4.5).
+LEADER_BRAKE = 4.5
+
+
+def leader_stop_point(
+    path: RoutePath,
+    s_now: float,
+    ego: EgoState,
+    agents: Sequence[AgentState],
+    horizon: Horizon,
+    lookahead: float = 80.0,
+    gap: float = LEADER_GAP,
+) -> Optional[float]:
+    """Arc length [m] where the ego's centre must be able to stand still to stay behind the
+    nearest leader on its path at the end of the horizon, or None without a leader.
+
+    A leader is an agent ahead on the path (0 < s_a - s_now <= lookahead [m]) whose centre is
+    laterally within (ego width + agent width) / 2 of the path, and whose heading is within 45
+    degrees of the path's: cars in the ego's lane, not crossing or oncoming traffic (UA-SMPC's
+    collision constraint handles those). With the leader's speed along the path v_a >= 0, the
+    point is where the leader would stand still after braking at ``LEADER_BRAKE``, less both
+    half lengths and ``gap``: ``s_a + v_a^2 / (2 LEADER_BRAKE) - (L_ego + L_a) / 2 - gap`` (Gipps'
+    safe-distance idea: since the reference itself stops there at a gentler deceleration, it
+    keeps a following distance that stays safe if the leader brakes hard, and stops ``gap``
+    behind a stopped one). Pass it to ``reference_trajectory(stop_at=...)``.
+
+    Without this, the reference runs through a queue at a red light, and the tracking cost
+    makes the planner squeeze past the queue in the oncoming lane.
+    """
+    best: Optional[float] = None
+    for a in agents:
+        found = _in_lane(path, s_now, ego, a, lookahead)
+        if found is None or found[0] <= 0.0:
+            continue
+        ahead, v_along = found
+        point = s_now + ahead + v_along * v_along / (2.0 * LEADER_BRAKE) - (ego.length + a.length) / 2 - gap
+        best = point if best is None else min(best, point)
+    return best
+
+
+def _in_lane(path: RoutePath, s_now: float, ego: EgoState, agent: AgentState,
+             reach: float) -> Optional[tuple[float, float]]:
+    """(signed distance along the path from the ego [m], speed along the path [m/s, >= 0]) of
+    an agent in the ego's lane and moving its way (centre laterally within (ego width + agent
+    width) / 2 of the path, heading within 45 degrees of the path's, within ``reach`` [m] ahead
+    or behind), else None."""
+    s_a, d_a = path.frenet(agent.position, s_hint=s_now, window=reach + 1.0)
+    along = s_a - s_now
+    if abs(along) > reach or abs(d_a) > (ego.width + agent.width) / 2:
+        return None
+    h = float(path.heading_at(s_a))
+    if abs((agent.heading - h + math.pi) % (2 * math.pi) - math.pi) > LEADER_MAX_HEADING_ERROR:
+        return None
+    return along, max(0.0, float(agent.velocity @ np.array([math.cos(h), math.sin(h)])))
+
+
+def is_follower(path: RoutePath, s_now: float, ego: EgoState, agent: AgentState,
+                reach: float = 50.0) -> bool:
+    """True for an agent behind the ego in its lane, moving its way (see ``leader_stop_point``).
+
+    The closed loop does not give followers to the planner as obstacles: a follower is
+    responsible for keeping its distance (nuPlan counts rear collisions as not at fault), and a
+    constant-velocity forecast of a follower that will brake sweeps its keep-out region over a
+    waiting ego, which would push the ego sideways out of its lane.
+    """
+    found = _in_lane(path, s_now, ego, agent, reach)
+    return found is not None and found[0] < 0.0

@@ -665,6 +665,18 @@ class SumoBridge:
             via = nxt[0][4] if nxt else ""
         return chain
 
+    def route_lane_shapes(self) -> list[tuple[str, np.ndarray, float]]:
+        """(lane id, shape (P, 2) [m], speed limit [m/s]) of each lane of ``route_lanes()``, in
+        driving order: internal junction lanes carry SUMO's turn speeds, so a reference built
+        from them slows down for the turn."""
+        self._require()
+        out = []
+        with self._call("reading route lane shapes"):
+            for lane in self.route_lanes():
+                shape = np.array(self._ls.lane.getShape(lane), dtype=float)[:, :2]
+                out.append((lane, shape, float(self._ls.lane.getMaxSpeed(lane))))
+        return out
+
     def route_polyline(self) -> np.ndarray:
         """(M, 2) [m] world centreline of the ego route: the shapes of ``route_lanes()``
         (internal junction lanes included) concatenated, consecutive duplicates removed."""

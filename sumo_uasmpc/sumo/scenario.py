@@ -51,6 +51,7 @@ __all__ = [
     "ego_route_between",
     "generate_traffic",
     "load_network",
+    "netconvert_plain",
     "main",
     "sumo_binary",
     "sumo_tool",
@@ -247,38 +248,57 @@ _HEADER_RE = re.compile(rb"<!-- generated on .*?-->\s*", re.DOTALL)
 
 
 def _netconvert(name: str, nodes: bytes, edges: bytes, signalized: bool) -> bytes:
-    """Build ``<name>.net.xml`` from plain node/edge XML (bytes) and return its bytes.
+    """Build ``<name>.net.xml`` of a default scenario from plain node/edge XML (bytes)."""
+    options: list[object] = []
+    if signalized:
+        options = [
+            "--tls.default-type", "static",
+            "--tls.green.time", TLS_GREEN,
+            "--tls.yellow.time", TLS_YELLOW,
+            "--tls.allred.time", TLS_ALLRED,
+            "--tls.quarter-offset", "C",  # see TLS_OFFSET
+        ]  # fmt: skip
+    return netconvert_plain(name, {"nod": nodes, "edg": edges}, options)
 
-    Runs in a private temporary folder with relative file names, so nothing about the caller's
-    paths leaks into the output."""
+
+#: Plain-XML suffix -> the netconvert option that reads it.
+_PLAIN_OPTIONS = {"nod": "--node-files", "edg": "--edge-files", "con": "--connection-files", "tll": "--tllogic-files"}
+
+
+def netconvert_plain(name: str, sources: dict[str, bytes], options: Sequence[object] = ()) -> bytes:
+    """Build a network with netconvert from plain XML and return the ``.net.xml`` bytes.
+
+    sources: suffix ('nod', 'edg', 'con', 'tll') -> file content, written as
+    ``<name>.<suffix>.xml``; options: further netconvert arguments. Always: no U-turns, the
+    coordinates kept as given (no offset normalisation), corner detail 5. Runs in a private
+    temporary folder with relative file names and replaces netconvert's timestamped header,
+    so that the output is byte-identical for the same input. RuntimeError if netconvert fails.
+    """
+    unknown = set(sources) - set(_PLAIN_OPTIONS)
+    if unknown:
+        raise ValueError(f"unknown plain-XML kinds {sorted(unknown)}; known: {sorted(_PLAIN_OPTIONS)}")
     with tempfile.TemporaryDirectory(prefix="uasmpc-netconvert-") as tmp:
         directory = Path(tmp)
-        (directory / f"{name}.nod.xml").write_bytes(nodes)
-        (directory / f"{name}.edg.xml").write_bytes(edges)
+        cmd: list[object] = [sumo_binary("netconvert")]
+        for suffix in _PLAIN_OPTIONS:  # fixed order: the command line is part of the reproducibility
+            if suffix in sources:
+                (directory / f"{name}.{suffix}.xml").write_bytes(sources[suffix])
+                cmd += [_PLAIN_OPTIONS[suffix], f"{name}.{suffix}.xml"]
         out = directory / f"{name}.net.xml"
-        cmd: list[object] = [
-            sumo_binary("netconvert"),
-            "--node-files", f"{name}.nod.xml",
-            "--edge-files", f"{name}.edg.xml",
+        cmd += [
             "--output-file", out,
             "--no-turnarounds", "true",  # no U-turns: every background route is a real movement
             "--offset.disable-normalization", "true",  # keep the junction centre at (0, 0)
             "--junctions.corner-detail", "5",
             "--no-warnings", "true",
+            *options,
         ]  # fmt: skip
-        if signalized:
-            cmd += [
-                "--tls.default-type", "static",
-                "--tls.green.time", TLS_GREEN,
-                "--tls.yellow.time", TLS_YELLOW,
-                "--tls.allred.time", TLS_ALLRED,
-                "--tls.quarter-offset", "C",  # see TLS_OFFSET
-            ]  # fmt: skip
         proc = _run(cmd, cwd=directory)
         if proc.returncode != 0 or not out.exists():
             raise RuntimeError(f"netconvert failed for {name}: {_last_error_line(proc)}")
         data = out.read_bytes()
-    comment = f"<!-- built by sumo_uasmpc.sumo.scenario from {name}.nod.xml and {name}.edg.xml with netconvert -->\n"
+    files = " and ".join(f"{name}.{s}.xml" for s in _PLAIN_OPTIONS if s in sources)
+    comment = f"<!-- built by sumo_uasmpc.sumo.scenario from {files} with netconvert -->\n"
     data, count = _HEADER_RE.subn(comment.encode(), data, count=1)
     if count != 1:  # a future SUMO changed the header: better fail than write non-reproducible files
         raise RuntimeError("netconvert output header not recognised; cannot make it reproducible")

@@ -1,0 +1,113 @@
+"""``sweep``, ``report`` and ``render``: the experiment commands of ``sumo-uasmpc``.
+
+Registered through ``sumo_uasmpc.cli.COMMAND_MODULES``; imports nothing heavy at module level.
+
+Exit status: 0 done; 1 a sweep finished but some runs failed (recorded in the table);
+2 bad input (sweep file, folder, step), nothing written; 130 interrupted (rerun to resume).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``sweep``, ``report`` and ``render`` parsers."""
+    sweep = sub.add_parser("sweep", help="run a grid of episodes (resumable)",
+                           description="Run every grid point of a sweep file; finished runs are skipped.")
+    sweep.add_argument("sweep_file", type=Path, help="sweep YAML (base config + grid)")
+    sweep.add_argument("--workers", type=int, help="parallel runs (default: the cores)")
+    sweep.add_argument("--backend", choices=("local", "ray"), default="local",
+                       help="local worker processes (default) or Ray tasks")
+    sweep.add_argument("--address", help="Ray cluster address (e.g. auto, ray://head:10001); "
+                                         "default: a local Ray instance")
+    sweep.add_argument("--out", type=Path, help="result folder (default: sweeps/<sweep name>)")
+    sweep.add_argument("--retry-failed", action="store_true", help="run failed runs again")
+    sweep.add_argument("--timeout", type=float, help="[s] kill a run after this long")
+    sweep.add_argument("--quiet", action="store_true", help="no progress bar")
+    sweep.set_defaults(handler=_cmd_sweep)
+
+    report = sub.add_parser("report", help="Markdown/HTML tables and plots of a sweep")
+    report.add_argument("sweep_dir", type=Path, help="a sweep's result folder (with results.parquet)")
+    report.add_argument("--out", type=Path, help="report folder (default: SWEEP_DIR/report)")
+    report.set_defaults(handler=_cmd_report)
+
+    render = sub.add_parser("render", help="top-down figure (or GIF) of a recorded run")
+    render.add_argument("run_dir", type=Path, help="a run folder (steps.parquet, predictions.parquet, ...)")
+    render.add_argument("--step", type=int, help="step index to draw (default: the middle of the episode)")
+    render.add_argument("--animate", action="store_true", help="write a GIF of the whole episode")
+    render.add_argument("--stride", type=int, default=2, help="with --animate: draw every Nth step")
+    render.add_argument("--fps", type=float, default=10.0, help="with --animate: frames per second")
+    render.add_argument("--out", type=Path, help="output file (.png, or .gif with --animate)")
+    render.set_defaults(handler=_cmd_render)
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from sumo_uasmpc.cli import BadInput
+    from sumo_uasmpc.experiments.grid import load_sweep
+    from sumo_uasmpc.experiments.local import default_workers
+    from sumo_uasmpc.experiments.ray_backend import RayUnavailable
+    from sumo_uasmpc.experiments.runner import run_sweep
+    from sumo_uasmpc.experiments.store import StoreLocked
+
+    sweep = load_sweep(args.sweep_file)  # validates every grid point before anything is written
+    cores = default_workers()
+    if args.workers is not None and args.workers < 1:
+        raise BadInput(f"--workers: must be >= 1 (got {args.workers})")
+    if args.workers is not None and args.workers > cores and args.backend == "local":
+        log.warning("--workers %d exceeds the %d cores: runs will slow each other down", args.workers, cores)
+    if args.address and args.backend != "ray":
+        raise BadInput("--address: only valid with --backend ray")
+    if args.timeout is not None and args.timeout <= 0:
+        raise BadInput(f"--timeout: must be > 0 s (got {args.timeout})")
+    out = args.out or Path("sweeps") / sweep.name
+    try:
+        outcome = run_sweep(sweep, out, backend=args.backend, workers=args.workers, address=args.address,
+                            retry_failed=args.retry_failed, timeout=args.timeout, progress=not args.quiet)
+    except (StoreLocked, RayUnavailable) as exc:
+        raise BadInput(str(exc)) from None
+    except KeyboardInterrupt:
+        print(f"interrupted; finished runs are kept in {out}/ - run the same command again to resume")
+        return 130
+    failed = outcome.failed_total
+    print(f"sweep {sweep.name}: {outcome.total} runs ({outcome.skipped} already finished, "
+          f"{outcome.ran} run now), {outcome.total - failed} ok, {failed} failed, "
+          f"{outcome.elapsed_s:.0f} s")
+    print(f"wrote {outcome.out / 'results.parquet'}")
+    if failed:
+        for _, row in outcome.table[outcome.table["status"] != "ok"].iterrows():
+            print(f"  failed {row['run_id']}: {row['error']}")
+    return 1 if failed else 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from sumo_uasmpc.cli import BadInput
+    from sumo_uasmpc.experiments.report import ReportError, write_report
+
+    try:
+        paths = write_report(args.sweep_dir, args.out)
+    except ReportError as exc:
+        raise BadInput(str(exc)) from None
+    print(f"wrote {paths.markdown}\nwrote {paths.html}\n" + "\n".join(f"wrote {p}" for p in paths.figures))
+    return 0
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    from sumo_uasmpc.cli import BadInput
+    from sumo_uasmpc.viz import RenderError, animate_run, render_run
+
+    try:
+        if args.animate:
+            if args.stride < 1 or args.fps <= 0:
+                raise RenderError("--stride must be >= 1 and --fps > 0")
+            path = animate_run(args.run_dir, out=args.out, stride=args.stride, fps=args.fps)
+        else:
+            path = render_run(args.run_dir, step=args.step, out=args.out)
+    except RenderError as exc:
+        raise BadInput(str(exc)) from None
+    print(f"wrote {path}")
+    return 0

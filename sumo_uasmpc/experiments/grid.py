@@ -1,0 +1,218 @@
+"""Sweep files: a base run config and a grid over config fields, expanded into validated runs.
+
+A sweep file is YAML::
+
+    name: smoke                      # optional, default: the file's stem
+    base: ../default.yaml            # a run config file (relative to this file), or a mapping
+    set:                             # optional fixed overrides for every run (dotted keys)
+      scenario.time_limit: 15
+    grid:                            # dotted config keys -> lists of values (cartesian product)
+      planner.alpha: [0.5, 2]
+      seed: [0, 1]
+    scenarios: [suite/*]             # optional: scenario folders (scenario.dir), globs allowed
+
+Every grid point is validated with :func:`sumo_uasmpc.config.validate_config` before anything
+runs; a bad point raises ``ConfigError`` naming the sweep file and the field (``grid.<key>``,
+``set.<key>``, ``base.<key>`` or ``scenarios[i]``). Each run's id is the hash of its fully
+resolved config (seed included), so the same run always has the same id and folder.
+"""
+
+from __future__ import annotations
+
+import copy
+import glob
+import itertools
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+import yaml
+
+from sumo_uasmpc.config import PROJECT_ROOT, ConfigError, RunConfig, set_dotted, validate_config
+
+#: Top-level keys a sweep file may have.
+SWEEP_KEYS = ("name", "base", "set", "grid", "scenarios")
+#: The grid axis that ``scenarios:`` adds.
+SCENARIO_DIR_KEY = "scenario.dir"
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One grid point: ``run_id`` (16 hex digits, ``config.config_hash()``), the swept values
+    ``params`` as ``((dotted_key, value), ...)`` in grid order, and the resolved config."""
+
+    run_id: str
+    params: tuple[tuple[str, Any], ...]
+    config: RunConfig
+
+    @property
+    def param_dict(self) -> dict[str, Any]:
+        return dict(self.params)
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A validated sweep: its ``name``, the ``source`` file, the swept keys in order and the runs
+    (one per grid point, in cartesian-product order, ids unique)."""
+
+    name: str
+    source: str
+    keys: tuple[str, ...]
+    runs: tuple[RunSpec, ...]
+
+    def manifest(self) -> dict[str, Any]:
+        """JSON-able description written into the result folder (``sweep.json``)."""
+        return {
+            "name": self.name,
+            "source": self.source,
+            "keys": list(self.keys),
+            "runs": [{"run_id": r.run_id, "params": _plain(r.param_dict)} for r in self.runs],
+        }
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def _find(path: str, roots: tuple[Path, ...]) -> Optional[Path]:
+    p = Path(path).expanduser()
+    if p.is_absolute():
+        return p if p.exists() else None
+    for root in roots:
+        if (root / p).exists():
+            return (root / p).resolve()
+    return None
+
+
+def _read_yaml(path: Path, source: str, field: str) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(source, field, f"not valid YAML: {' '.join(str(exc).split())}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(source, field, "top level must be a mapping")
+    return data
+
+
+def _scenario_dirs(entries: Any, source: str, roots: tuple[Path, ...]) -> list[str]:
+    if not isinstance(entries, list) or not entries:
+        raise ConfigError(source, "scenarios", "must be a non-empty list of scenario folders")
+    out: list[str] = []
+    for i, entry in enumerate(entries):
+        if not isinstance(entry, str):
+            raise ConfigError(source, f"scenarios[{i}]", f"must be a folder path (got {entry!r})")
+        if any(c in entry for c in "*?["):
+            matches: list[str] = []
+            for root in roots:
+                pattern = entry if Path(entry).is_absolute() else str(root / entry)
+                matches = sorted(m for m in glob.glob(pattern) if Path(m).is_dir())
+                if matches:
+                    break
+            if not matches:
+                raise ConfigError(source, f"scenarios[{i}]", f"no folder matches {entry!r}")
+            out += [str(Path(m).resolve()) for m in matches]
+        else:
+            found = _find(entry, roots)
+            if found is None or not found.is_dir():
+                raise ConfigError(source, f"scenarios[{i}]", f"scenario folder not found: {entry}")
+            out.append(str(found))
+    return out
+
+
+def _field_origin(field: str, grid_keys: list[str], set_keys: list[str]) -> str:
+    """Name the sweep-file section an invalid field came from (``grid.``/``set.``/``base.``)."""
+    for prefix, keys in (("grid", grid_keys), ("set", set_keys)):
+        for key in keys:
+            if field == key or field.startswith(key + ".") or key.startswith(field + "."):
+                return f"{prefix}.{field}"
+    return f"base.{field}" if field else "base"
+
+
+def load_sweep(path: Path | str) -> Sweep:
+    """Read, expand and validate a sweep file (see the module docstring).
+
+    Raises ``ConfigError`` (one line: the sweep file and the field) on any problem: a missing
+    or malformed file, an unknown top-level key, an empty grid or empty value list, an unknown
+    config key, a value out of range (e.g. ``planner.alpha <= 0``), duplicate grid points.
+    """
+    from sumo_uasmpc.config import _resolve_paths  # the same path rules as `run`
+
+    path = Path(path)
+    source = str(path)
+    if not path.is_file():
+        raise ConfigError(source, "", "sweep file not found")
+    spec = _read_yaml(path, source, "")
+    unknown = [k for k in spec if k not in SWEEP_KEYS]
+    if unknown:
+        raise ConfigError(source, str(unknown[0]), f"unknown key (expected one of {', '.join(SWEEP_KEYS)})")
+    roots = (path.parent.resolve(), Path.cwd(), PROJECT_ROOT)
+
+    base = spec.get("base", {})
+    base_dir = path.parent.resolve()
+    if isinstance(base, str):
+        found = _find(base, roots)
+        if found is None or not found.is_file():
+            raise ConfigError(source, "base", f"run config not found: {base}")
+        base_data = _read_yaml(found, source, "base")
+        base_dir = found.parent
+    elif isinstance(base, dict):
+        base_data = copy.deepcopy(base)
+    else:
+        raise ConfigError(source, "base", "must be a config file path or a mapping")
+
+    fixed = spec.get("set") or {}
+    if not isinstance(fixed, dict):
+        raise ConfigError(source, "set", "must be a mapping of dotted keys to values")
+    grid = spec.get("grid") or {}
+    if not isinstance(grid, dict):
+        raise ConfigError(source, "grid", "must be a mapping of dotted keys to lists of values")
+    axes: dict[str, list[Any]] = {}
+    if "scenarios" in spec:
+        axes[SCENARIO_DIR_KEY] = _scenario_dirs(spec["scenarios"], source, roots)
+    for key, values in grid.items():
+        key = str(key)
+        if not isinstance(values, list):
+            raise ConfigError(source, f"grid.{key}", f"must be a list of values (got {values!r})")
+        if not values:
+            raise ConfigError(source, f"grid.{key}", "empty list: the grid has no points")
+        if key == SCENARIO_DIR_KEY and SCENARIO_DIR_KEY in axes:
+            raise ConfigError(source, f"grid.{key}", "given both here and as scenarios:")
+        axes[key] = values
+    if not axes:
+        raise ConfigError(source, "grid", "empty grid: give at least one key with a list of values")
+
+    keys = list(axes)
+    runs: list[RunSpec] = []
+    seen: dict[str, tuple] = {}
+    for values in itertools.product(*axes.values()):
+        data = copy.deepcopy(base_data)
+        for key, value in fixed.items():
+            set_dotted(data, str(key), copy.deepcopy(value), source)
+        point = tuple(zip(keys, values))
+        for key, value in point:
+            if key == SCENARIO_DIR_KEY:
+                set_dotted(data, "scenario.name", None, source)  # a folder replaces the default
+            set_dotted(data, key, copy.deepcopy(value), source)
+        # per-episode progress bars are never shown in a sweep; keep the flag out of the run id
+        set_dotted(data, "logging.progress", False, source)
+        try:
+            cfg = validate_config(data, source)
+        except ConfigError as exc:
+            field = _field_origin(exc.field, keys, [str(k) for k in fixed])
+            raise ConfigError(source, field, exc.message) from None
+        cfg = _resolve_paths(cfg, base_dir)
+        run_id = cfg.config_hash()
+        if run_id in seen:
+            raise ConfigError(source, "grid", f"duplicate grid points {dict(seen[run_id])} and {dict(point)}")
+        seen[run_id] = point
+        runs.append(RunSpec(run_id, point, cfg))
+    name = str(spec.get("name") or path.stem)
+    return Sweep(name=name, source=str(path.resolve()), keys=tuple(keys), runs=tuple(runs))

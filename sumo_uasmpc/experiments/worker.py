@@ -1,0 +1,191 @@
+"""One sweep run inside a worker process: run the episode, return its record.
+
+Both backends call :func:`execute_run` in a process of their own (a spawned process for the
+local backend, a Ray worker with ``max_calls=1`` for Ray): libsumo holds one simulation per
+process in global state, so a run never shares its process with another run.
+
+A record is a JSON-able dict: ``run_id``, ``status`` ('ok' | 'failed'), ``error`` (the reason,
+'' when ok), ``params`` (the swept values), ``summary`` (the episode's ``summary.json``, empty
+when the run raised), ``density`` (of the resolved scenario), ``timings`` and ``provenance``.
+
+Test hook (fault injection): ``SUMO_UASMPC_FAULT="<run-id prefix>:<kind>[@<step>],..."`` in the
+environment of the *sweep* process makes the matching run fail at simulation step ``<step>``
+(default 5). Kinds: ``raise`` (an exception in the run), ``exit`` (the worker calls
+``os._exit(3)``), ``kill`` (the worker sends itself SIGKILL). The sweep reads the variable when it
+builds the tasks, so the hook works the same for the local and the Ray backend.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+import os
+import platform
+import signal
+import socket
+import subprocess
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+log = logging.getLogger(__name__)
+
+FAULT_ENV = "SUMO_UASMPC_FAULT"
+#: Variables that pin the numeric libraries to one thread per worker (set before they load).
+THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+
+
+class InjectedFault(RuntimeError):
+    """The exception raised by the ``raise`` fault of the test hook."""
+
+
+@dataclass(frozen=True)
+class RunTask:
+    """Everything a worker needs for one run. ``config`` is a ``RunConfig``; ``out_dir`` the run
+    folder (the episode files go there); ``fault`` the test-hook fault for this run or None;
+    ``provenance`` what the sweep process knows (package version, git commit)."""
+
+    run_id: str
+    params: dict
+    config: Any
+    out_dir: str
+    fault: Optional[str] = None
+    provenance: dict = field(default_factory=dict)
+
+
+def faults_from_env(env: Optional[dict] = None) -> dict[str, str]:
+    """Parse ``SUMO_UASMPC_FAULT`` into ``{run_id_prefix: 'kind@step'}``."""
+    raw = (os.environ if env is None else env).get(FAULT_ENV, "")
+    out: dict[str, str] = {}
+    for item in filter(None, (s.strip() for s in raw.split(","))):
+        prefix, _, kind = item.partition(":")
+        if not prefix or kind.split("@")[0] not in ("raise", "exit", "kill"):
+            raise ValueError(f"{FAULT_ENV}: bad entry {item!r} (want '<run id prefix>:raise|exit|kill[@step]')")
+        out[prefix] = kind
+    return out
+
+
+def fault_for(run_id: str, faults: dict[str, str]) -> Optional[str]:
+    return next((kind for prefix, kind in faults.items() if run_id.startswith(prefix)), None)
+
+
+def git_commit() -> Optional[str]:
+    """The project's git commit (``+dirty`` with uncommitted changes to tracked files), or None."""
+    from sumo_uasmpc.config import PROJECT_ROOT
+
+    try:
+        head = subprocess.run(["git", "-C", str(PROJECT_ROOT), "rev-parse", "HEAD"],
+                              capture_output=True, text=True, timeout=10)
+        if head.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "-C", str(PROJECT_ROOT), "status", "--porcelain",
+                                "--untracked-files=no"], capture_output=True, text=True, timeout=10)
+        return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def sweep_provenance() -> dict[str, Any]:
+    """Provenance known in the sweep process (the workers add the SUMO version they use)."""
+    from sumo_uasmpc import __version__
+
+    return {"package_version": __version__, "git_commit": git_commit(),
+            "python_version": platform.python_version()}
+
+
+def pin_threads() -> None:
+    """One thread per worker: numeric libraries must not oversubscribe the cores."""
+    os.environ.update(THREAD_ENV)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def _fault_callback(kind: Optional[str]):
+    if kind is None:
+        return None
+    name, _, at = kind.partition("@")
+    step = int(at) if at else 5
+
+    def on_step(index: int, _t: float) -> None:
+        if index < step:
+            return
+        if name == "raise":
+            raise InjectedFault(f"injected fault at step {index}")
+        if name == "exit":
+            os._exit(3)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    return on_step
+
+
+def _density(out_dir: Path) -> Optional[float]:
+    import yaml
+
+    try:
+        resolved = yaml.safe_load((out_dir / "config.yaml").read_text()).get("resolved_scenario", {})
+        value = resolved.get("density")
+        return float(value) if value is not None else None
+    except (OSError, AttributeError, TypeError, ValueError, yaml.YAMLError):
+        return None
+
+
+def execute_run(task: RunTask) -> dict[str, Any]:
+    """Run one episode into ``task.out_dir`` and return its record (never raises for a failed
+    run: the exception type and message become ``error``, the traceback ``error.txt``)."""
+    pin_threads()
+    cfg = task.config
+    if cfg.predictor.name != "constant_velocity":
+        import torch  # the learned predictors use torch: one intra-op thread per worker
+
+        torch.set_num_threads(1)
+    from sumo_uasmpc.simulation import run_episode
+    from sumo_uasmpc.sumo.bridge import sumo_version
+
+    out = Path(task.out_dir)
+    started, t0 = _now(), time.perf_counter()
+    status, error, summary = "ok", "", {}
+    try:
+        result = run_episode(cfg, out, progress=False, on_step=_fault_callback(task.fault))
+        summary = dict(result.summary)
+        if str(result.termination).startswith("error"):
+            status, error = "failed", str(result.termination)
+    except Exception as exc:  # noqa: BLE001 - any failure of a run is recorded, the sweep goes on
+        status, error = "failed", f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "error.txt").write_text(traceback.format_exc())
+        log.warning("run %s failed: %s", task.run_id, error)
+    try:
+        sumo = sumo_version()
+    except Exception:  # noqa: BLE001 - provenance must not turn an ok run into a failure
+        sumo = None
+    provenance = dict(task.provenance, sumo_version=sumo, config_hash=cfg.config_hash())
+    return {
+        "run_id": task.run_id,
+        "status": status,
+        "error": error,
+        "params": task.params,
+        "summary": summary,
+        "density": _density(out),
+        "timings": {"started_at": started, "finished_at": _now(),
+                    "run_time_s": time.perf_counter() - t0},
+        "worker": f"{socket.gethostname()}:{os.getpid()}",
+        "provenance": provenance,
+    }
+
+
+def failed_record(task: RunTask, error: str, started: str, run_time_s: float) -> dict[str, Any]:
+    """The record of a run whose worker process died before it could report."""
+    return {
+        "run_id": task.run_id, "status": "failed", "error": error, "params": task.params,
+        "summary": {}, "density": None,
+        "timings": {"started_at": started, "finished_at": _now(), "run_time_s": run_time_s},
+        "worker": "", "provenance": dict(task.provenance, sumo_version=None,
+                                         config_hash=task.config.config_hash()),
+    }

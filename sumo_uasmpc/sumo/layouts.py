@@ -1,0 +1,412 @@
+"""Network builders for the scenario generator: one function per layout.
+
+Each builder returns a :class:`Layout`: the plain netconvert sources (node, edge and, where
+lanes must be wired exactly, connection XML, all written with ``xml.etree``), the netconvert
+options, the traffic sources (entry edges with their turning movements) and the ego route of
+every manoeuvre the layout offers. Coordinates in metres, x east, y north, right-hand traffic;
+the central junction (or the merge point) is at (0, 0).
+
+Layouts (defaults in brackets; ``lanes``, ``speed`` and ``approach_length`` can be changed):
+
+* ``four_way_priority``: unsignalized cross, major road E-W, minor N-S yields [1 lane per
+  approach, 13.89 m/s, 200 m arms]. Ego from the south (minor) arm: left, straight, right.
+* ``four_way_signalized``: the same cross with a fixed-time signal (70 s cycle), 2 m sidewalks
+  and zebra crossings on all four arms (pedestrians walk across them). Ego as above.
+* ``t_junction``: major road W-E, a minor stem from the south that yields [1 lane, 13.89 m/s,
+  200 m]. Ego from the stem: left, right (there is no straight on).
+* ``roundabout``: single-lane ring (20 m radius, 8.33 m/s), four arms [1 lane, 13.89 m/s,
+  200 m from the centre]; entering traffic yields to the ring. Ego from the south arm: right
+  (1st exit), straight (2nd), left (3rd).
+* ``arterial``: signalized cross of two 2-lane-per-direction roads, each approach widening
+  to 3 lanes over its last 60 m: an exclusive left-turn lane (protected left phase), a
+  through lane, a through-and-right lane [2 through lanes, 16.67 m/s, 250 m arms]. Ego from
+  the south: left, straight, right.
+* ``highway_merge``: a 2-lane motorway (27.78 m/s, 600 m upstream) with a 1-lane on-ramp
+  (300 m, 22.22 m/s) that becomes a 250 m acceleration lane ending in a zipper merge, then
+  400 m of 2-lane motorway. Ego: merge (from the ramp) or straight (on the main line).
+"""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from typing import Callable, Mapping, Optional
+
+__all__ = [
+    "LAYOUTS",
+    "MANEUVERS",
+    "Layout",
+    "LayoutParams",
+    "Movement",
+    "Source",
+    "build_layout",
+    "default_params",
+]
+
+MANEUVERS: tuple[str, ...] = ("left", "straight", "right", "merge")
+
+
+@dataclass(frozen=True)
+class LayoutParams:
+    """Geometry parameters: lanes per approach (through lanes on the arterial, main-line lanes
+    on the motorway), speed limit [m/s] of the approaches, approach length [m] (arm length from
+    the junction centre; on the motorway the main-line length upstream of the merge)."""
+
+    lanes: int
+    speed: float  # [m/s]
+    approach_length: float  # [m]
+
+
+@dataclass(frozen=True)
+class Movement:
+    """One background movement from a source: its route edges, the turn label ('straight',
+    'left', 'right'), its share of the source's vehicles (0..1), and whether heavy vehicles
+    (trucks, buses) may take it (see ``scenario.MAJOR_THROUGH_TYPE_SHARES`` for why not all)."""
+
+    turn: str
+    edges: tuple[str, ...]
+    share: float
+    heavy: bool
+
+
+@dataclass(frozen=True)
+class Source:
+    """An approach where background vehicles enter: its first edge, its number of lanes (the
+    per-lane density is multiplied by it), its movements, and whether it is a motorway (no
+    bicycles there)."""
+
+    edge: str
+    lanes: int
+    movements: tuple[Movement, ...]
+    motorway: bool = False
+
+
+@dataclass(frozen=True)
+class Layout:
+    """A network to build and the traffic it carries.
+
+    sources_xml: plain-XML file suffix ('nod', 'edg', 'con') -> root element;
+    netconvert_options: extra netconvert arguments; sources: background traffic entries;
+    ego_routes: manoeuvre -> ego route edges; crossings: (from edge, to edge) sidewalk pairs a
+    pedestrian walks between (each crosses one arm on its crossing); ego_depart, time_limit [s];
+    signalized: has traffic lights.
+    """
+
+    name: str
+    params: LayoutParams
+    sources_xml: Mapping[str, ET.Element]
+    netconvert_options: tuple[str, ...]
+    sources: tuple[Source, ...]
+    ego_routes: Mapping[str, tuple[str, ...]]
+    crossings: tuple[tuple[str, str], ...]
+    ego_depart: float  # [s]
+    time_limit: float  # [s]
+    signalized: bool
+    motorway: bool = False
+
+
+# ------------------------------------------------------------------------------------ helpers
+
+LANE_WIDTH = 3.5  # [m] room for 2.5 m wide trucks and buses
+SIDEWALK_WIDTH = 2.0  # [m]
+JUNCTION_RADIUS = 8.0  # [m] urban kerb radius that trucks and buses turn through
+URBAN_DEPART = 30.0  # [s] traffic has reached the junction on every arm by then
+URBAN_TIME_LIMIT = 120.0  # [s] ~400 m route (~30 s) plus waiting for gaps or a green
+#: Static signal timing (netconvert builds the phases): green per direction group [s], yellow,
+#: all-red clearance; as in the default four_way_signalized scenario.
+TLS_TIMES = ("--tls.green.time", "30", "--tls.yellow.time", "4", "--tls.allred.time", "1")
+
+#: Arm -> unit vector from the centre (x east, y north).
+ARMS: dict[str, tuple[int, int]] = {"N": (0, 1), "E": (1, 0), "S": (0, -1), "W": (-1, 0)}
+#: Entry arm -> turn -> exit arm (right-hand traffic).
+TURNS: dict[str, dict[str, str]] = {
+    "S": {"left": "W", "straight": "N", "right": "E"},
+    "N": {"left": "E", "straight": "S", "right": "W"},
+    "E": {"left": "S", "straight": "W", "right": "N"},
+    "W": {"left": "N", "straight": "E", "right": "S"},
+}
+#: Turning shares at a 4-way junction (as the default scenarios).
+FOUR_WAY_SHARES = {"straight": 0.6, "left": 0.2, "right": 0.2}
+MAJOR = ("E", "W")
+
+
+def _fmt(value: float) -> str:
+    """A number for XML without float noise (two decimals, trailing zeros removed)."""
+    text = f"{value:.2f}".rstrip("0").rstrip(".")
+    return "0" if text in ("-0", "") else text
+
+
+def _root(tag: str, comment: str) -> ET.Element:
+    root = ET.Element(tag)
+    root.append(ET.Comment(f" {comment} "))
+    return root
+
+
+def _node(root: ET.Element, nid: str, x: float, y: float, ntype: str, **extra: str) -> None:
+    ET.SubElement(root, "node", {"id": nid, "x": _fmt(x), "y": _fmt(y), "type": ntype, **extra})
+
+
+def _edge(root: ET.Element, eid: str, a: str, b: str, priority: int, lanes: int, speed: float,
+          **extra: str) -> None:
+    ET.SubElement(root, "edge", {"id": eid, "from": a, "to": b, "priority": str(priority),
+                                 "numLanes": str(lanes), "speed": _fmt(speed),
+                                 "width": _fmt(LANE_WIDTH), **extra})  # fmt: skip
+
+
+def _connection(root: ET.Element, a: str, b: str, from_lane: int, to_lane: int) -> None:
+    ET.SubElement(root, "connection", {"from": a, "to": b, "fromLane": str(from_lane), "toLane": str(to_lane)})
+
+
+def _in(arm: str) -> str:
+    return f"{arm}2C"
+
+
+def _out(arm: str) -> str:
+    return f"C2{arm}"
+
+
+def _four_way_sources(shares: Mapping[str, float], arms: tuple[str, ...], lanes: int,
+                      routes: Callable[[str, str], tuple[str, ...]], turns_of: Mapping[str, Mapping[str, str]],
+                      first_edge: Callable[[str], str], heavy_arms: tuple[str, ...] = MAJOR) -> tuple[Source, ...]:
+    """Sources of a junction whose entry arm ``arm`` has movements ``turns_of[arm]``."""
+    out = []
+    for arm in arms:
+        moves = tuple(
+            Movement(turn, routes(arm, exit_arm), shares[turn], heavy=(turn == "straight" and arm in heavy_arms))
+            for turn, exit_arm in turns_of[arm].items()
+        )
+        out.append(Source(first_edge(arm), lanes, moves))
+    return tuple(out)
+
+
+# ------------------------------------------------------------------------------------ layouts
+
+
+def _four_way(p: LayoutParams, signalized: bool) -> Layout:
+    name = "four_way_signalized" if signalized else "four_way_priority"
+    nodes = _root("nodes", f"{name}: built by sumo_uasmpc.sumo.layouts; metres, x east, y north")
+    centre = {"radius": _fmt(JUNCTION_RADIUS)}
+    if signalized:
+        centre["tlType"] = "static"
+    _node(nodes, "C", 0, 0, "traffic_light" if signalized else "priority", **centre)
+    for arm, (dx, dy) in ARMS.items():
+        _node(nodes, arm, dx * p.approach_length, dy * p.approach_length, "priority")
+    edges = _root("edges", f"major road E-W (priority 3), minor N-S (priority 1); {p.lanes} lane(s) per "
+                           f"approach, {_fmt(p.speed)} m/s" + (f", {_fmt(SIDEWALK_WIDTH)} m sidewalks" if signalized else ""))
+    extra = {"sidewalkWidth": _fmt(SIDEWALK_WIDTH)} if signalized else {}
+    for arm in ARMS:
+        prio = 3 if arm in MAJOR else 1
+        _edge(edges, _in(arm), arm, "C", prio, p.lanes, p.speed, **extra)
+        _edge(edges, _out(arm), "C", arm, prio, p.lanes, p.speed, **extra)
+    options: tuple[str, ...] = ()
+    if signalized:
+        # crossings on every arm; static plan, pedestrians walk with the parallel vehicle green
+        options = ("--crossings.guess", "true", "--tls.default-type", "static", *TLS_TIMES)
+    sources = _four_way_sources(FOUR_WAY_SHARES, tuple(ARMS), p.lanes, lambda a, b: (_in(a), _out(b)), TURNS, _in)
+    ego = {turn: (_in("S"), _out(exit_arm)) for turn, exit_arm in TURNS["S"].items()}
+    crossings = tuple((_in(arm), _out(arm)) for arm in ARMS) if signalized else ()
+    return Layout(name, p, {"nod": nodes, "edg": edges}, options, sources, ego, crossings,
+                  URBAN_DEPART, URBAN_TIME_LIMIT, signalized)
+
+
+def _t_junction(p: LayoutParams) -> Layout:
+    nodes = _root("nodes", "t_junction: built by sumo_uasmpc.sumo.layouts; metres, x east, y north")
+    _node(nodes, "C", 0, 0, "priority", radius=_fmt(JUNCTION_RADIUS))
+    arms = ("W", "E", "S")
+    for arm in arms:
+        dx, dy = ARMS[arm]
+        _node(nodes, arm, dx * p.approach_length, dy * p.approach_length, "priority")
+    edges = _root("edges", f"major road W-E (priority 3), minor stem from the south (priority 1) yields; "
+                           f"{p.lanes} lane(s) per approach, {_fmt(p.speed)} m/s")
+    for arm in arms:
+        prio = 3 if arm in MAJOR else 1
+        _edge(edges, _in(arm), arm, "C", prio, p.lanes, p.speed)
+        _edge(edges, _out(arm), "C", arm, prio, p.lanes, p.speed)
+    turns = {"W": {"straight": "E", "right": "S"}, "E": {"straight": "W", "left": "S"},
+             "S": {"left": "W", "right": "E"}}  # fmt: skip
+    shares = {"straight": 0.7, "left": 0.5, "right": 0.5}
+    sources = []
+    for arm, moves in turns.items():
+        major = arm in MAJOR
+        sources.append(Source(_in(arm), p.lanes, tuple(
+            Movement(t, (_in(arm), _out(b)), (shares["straight"] if t == "straight" else 0.3) if major else 0.5,
+                     heavy=major and t == "straight")
+            for t, b in moves.items())))
+    ego = {t: (_in("S"), _out(b)) for t, b in turns["S"].items()}
+    return Layout("t_junction", p, {"nod": nodes, "edg": edges}, (), tuple(sources), ego, (),
+                  URBAN_DEPART, URBAN_TIME_LIMIT, False)
+
+
+RING_RADIUS = 20.0  # [m] ring centreline radius of the roundabout
+RING_SPEED = 8.33  # [m/s] 30 km/h on the ring
+#: Ring nodes anticlockwise (right-hand traffic): south, east, north, west.
+_RING = ("S", "E", "N", "W")
+
+
+def _arc(a: str, b: str, radius: float, points: int = 6) -> str:
+    """Shape of the ring edge from ring node ``a`` to ``b``: a quarter arc, anticlockwise."""
+    ang = {"E": 0.0, "N": 90.0, "W": 180.0, "S": 270.0}
+    t0, t1 = ang[a], ang[b]
+    if t1 <= t0:
+        t1 += 360.0
+    pts = []
+    for k in range(points + 1):
+        t = math.radians(t0 + (t1 - t0) * k / points)
+        pts.append(f"{_fmt(radius * math.cos(t))},{_fmt(radius * math.sin(t))}")
+    return " ".join(pts)
+
+
+def _roundabout(p: LayoutParams) -> Layout:
+    nodes = _root("nodes", "roundabout: built by sumo_uasmpc.sumo.layouts; metres, x east, y north")
+    for arm in _RING:
+        dx, dy = ARMS[arm]
+        _node(nodes, f"R{arm}", dx * RING_RADIUS, dy * RING_RADIUS, "priority")
+        _node(nodes, arm, dx * p.approach_length, dy * p.approach_length, "priority")
+    edges = _root("edges", f"single-lane ring r={_fmt(RING_RADIUS)} m at {_fmt(RING_SPEED)} m/s (priority 3); "
+                           f"arms {p.lanes} lane(s), {_fmt(p.speed)} m/s (priority 1) yield to the ring")
+    ring_edges = []
+    for a, b in zip(_RING, _RING[1:] + _RING[:1]):
+        eid = f"R{a}R{b}"
+        ring_edges.append(eid)
+        _edge(edges, eid, f"R{a}", f"R{b}", 3, 1, RING_SPEED, shape=_arc(a, b, RING_RADIUS))
+    for arm in _RING:
+        _edge(edges, f"{arm}2R", arm, f"R{arm}", 1, p.lanes, p.speed)
+        _edge(edges, f"R2{arm}", f"R{arm}", arm, 1, p.lanes, p.speed)
+    ET.SubElement(edges, "roundabout", {"nodes": " ".join(f"R{a}" for a in _RING), "edges": " ".join(ring_edges)})
+
+    def route(arm: str, exits: int) -> tuple[str, ...]:
+        i = _RING.index(arm)
+        ring = [f"R{_RING[(i + k) % 4]}R{_RING[(i + k + 1) % 4]}" for k in range(exits)]
+        return (f"{arm}2R", *ring, f"R2{_RING[(i + exits) % 4]}")
+
+    exits = {"right": 1, "straight": 2, "left": 3}
+    sources = tuple(
+        Source(f"{arm}2R", p.lanes, tuple(
+            Movement(t, route(arm, n), FOUR_WAY_SHARES[t], heavy=(t == "straight" and arm in MAJOR))
+            for t, n in exits.items()))
+        for arm in _RING
+    )  # fmt: skip
+    ego = {t: route("S", n) for t, n in exits.items()}
+    return Layout("roundabout", p, {"nod": nodes, "edg": edges}, (), sources, ego, (),
+                  URBAN_DEPART, URBAN_TIME_LIMIT, False)
+
+
+TURN_LANE_LENGTH = 60.0  # [m] exclusive left-turn lane before the arterial stop line
+
+
+def _arterial(p: LayoutParams) -> Layout:
+    n = p.lanes
+    nodes = _root("nodes", "arterial: built by sumo_uasmpc.sumo.layouts; metres, x east, y north")
+    _node(nodes, "C", 0, 0, "traffic_light", tlType="static", radius=_fmt(JUNCTION_RADIUS))
+    for arm, (dx, dy) in ARMS.items():
+        _node(nodes, arm, dx * p.approach_length, dy * p.approach_length, "priority")
+        d = TURN_LANE_LENGTH + JUNCTION_RADIUS + 2 * LANE_WIDTH  # turn lane starts here (from the centre)
+        _node(nodes, f"{arm}t", dx * d, dy * d, "priority")
+    edges = _root("edges", f"two crossing arterials, {n} through lanes per direction at {_fmt(p.speed)} m/s; "
+                           f"each approach adds an exclusive left-turn lane over its last {_fmt(TURN_LANE_LENGTH)} m")
+    cons = _root("connections", "lane use: left lane -> left only; right lane -> straight and right")
+    for arm in ARMS:
+        prio = 3 if arm in MAJOR else 2
+        _edge(edges, f"{arm}2{arm}t", arm, f"{arm}t", prio, n, p.speed)
+        _edge(edges, _in(arm), f"{arm}t", "C", prio, n + 1, p.speed)
+        _edge(edges, _out(arm), "C", arm, prio, n, p.speed)
+        for k in range(n):  # the new leftmost lane branches off the leftmost through lane
+            _connection(cons, f"{arm}2{arm}t", _in(arm), k, k)
+        _connection(cons, f"{arm}2{arm}t", _in(arm), n - 1, n)
+        t = TURNS[arm]
+        for k in range(n):
+            _connection(cons, _in(arm), _out(t["straight"]), k, k)
+        _connection(cons, _in(arm), _out(t["right"]), 0, 0)
+        _connection(cons, _in(arm), _out(t["left"]), n, n - 1)
+    options = ("--tls.default-type", "static", *TLS_TIMES, "--tls.left-green.time", "8")
+    sources = _four_way_sources(FOUR_WAY_SHARES, tuple(ARMS), n,
+                                lambda a, b: (f"{a}2{a}t", _in(a), _out(b)), TURNS, lambda a: f"{a}2{a}t")
+    ego = {t: ("S2St", _in("S"), _out(b)) for t, b in TURNS["S"].items()}
+    return Layout("arterial", p, {"nod": nodes, "edg": edges, "con": cons}, options, sources, ego, (),
+                  URBAN_DEPART, URBAN_TIME_LIMIT, True)
+
+
+RAMP_LENGTH = 300.0  # [m]
+RAMP_SPEED = 22.22  # [m/s] 80 km/h
+ACCEL_LANE_LENGTH = 250.0  # [m]
+DOWNSTREAM_LENGTH = 400.0  # [m]
+MOTORWAY_CLASSES = "passenger truck bus motorcycle coach trailer delivery evehicle"
+
+
+def _highway_merge(p: LayoutParams) -> Layout:
+    n = p.lanes
+    nodes = _root("nodes", "highway_merge: built by sumo_uasmpc.sumo.layouts; metres, x east, y north")
+    _node(nodes, "W", -p.approach_length, 0, "priority")
+    _node(nodes, "R", -RAMP_LENGTH, -40.0, "priority")  # the ramp joins at a 7.6 degree angle
+    _node(nodes, "M", 0, 0, "priority")
+    # the acceleration lane ends in a zipper: ramp vehicles and the right main lane alternate
+    _node(nodes, "A", ACCEL_LANE_LENGTH, 0, "zipper")
+    _node(nodes, "E", ACCEL_LANE_LENGTH + DOWNSTREAM_LENGTH, 0, "priority")
+    edges = _root("edges", f"motorway {n} lanes at {_fmt(p.speed)} m/s; on-ramp 1 lane at {_fmt(RAMP_SPEED)} m/s "
+                           f"becomes a {_fmt(ACCEL_LANE_LENGTH)} m acceleration lane; pedestrians and bicycles not allowed")
+    allow = {"allow": MOTORWAY_CLASSES}
+    _edge(edges, "W2M", "W", "M", 3, n, p.speed, **allow)
+    _edge(edges, "R2M", "R", "M", 2, 1, RAMP_SPEED, **allow)
+    _edge(edges, "M2A", "M", "A", 3, n + 1, p.speed, **allow)
+    _edge(edges, "A2E", "A", "E", 3, n, p.speed, **allow)
+    cons = _root("connections", "ramp -> acceleration lane (lane 0); acceleration lane and the right main lane zip")
+    for k in range(n):
+        _connection(cons, "W2M", "M2A", k, k + 1)
+        _connection(cons, "M2A", "A2E", k + 1, k)
+    _connection(cons, "R2M", "M2A", 0, 0)
+    _connection(cons, "M2A", "A2E", 0, 0)
+    sources = (
+        Source("W2M", n, (Movement("straight", ("W2M", "M2A", "A2E"), 1.0, heavy=True),), motorway=True),
+        Source("R2M", 1, (Movement("merge", ("R2M", "M2A", "A2E"), 1.0, heavy=False),), motorway=True),
+    )
+    ego = {"merge": ("R2M", "M2A", "A2E"), "straight": ("W2M", "M2A", "A2E")}
+    return Layout("highway_merge", p, {"nod": nodes, "edg": edges, "con": cons}, (), sources, ego, (),
+                  30.0, 90.0, False, motorway=True)
+
+
+#: layout -> (builder, default parameters, manoeuvres offered).
+LAYOUTS: dict[str, tuple[Callable[[LayoutParams], Layout], LayoutParams, tuple[str, ...]]] = {
+    "four_way_priority": (lambda p: _four_way(p, False), LayoutParams(1, 13.89, 200.0), ("left", "straight", "right")),
+    "four_way_signalized": (lambda p: _four_way(p, True), LayoutParams(1, 13.89, 200.0), ("left", "straight", "right")),
+    "t_junction": (_t_junction, LayoutParams(1, 13.89, 200.0), ("left", "right")),
+    "roundabout": (_roundabout, LayoutParams(1, 13.89, 200.0), ("left", "straight", "right")),
+    "arterial": (_arterial, LayoutParams(2, 16.67, 250.0), ("left", "straight", "right")),
+    "highway_merge": (_highway_merge, LayoutParams(2, 27.78, 600.0), ("merge", "straight")),
+}
+
+#: Parameter ranges [lanes], [m/s], [m] accepted by :func:`build_layout`.
+LANES_RANGE = (1, 4)
+SPEED_RANGE = (5.0, 40.0)
+LENGTH_RANGE = (100.0, 2000.0)
+
+
+def default_params(layout: str) -> LayoutParams:
+    """The default geometry of ``layout`` (KeyError if unknown; see :data:`LAYOUTS`)."""
+    return LAYOUTS[layout][1]
+
+
+def build_layout(layout: str, lanes: Optional[int] = None, speed: Optional[float] = None,
+                 approach_length: Optional[float] = None) -> Layout:
+    """The :class:`Layout` ``layout`` with optional geometry overrides (None: the default).
+
+    Raises ``ValueError('<field>: <message>')`` for an unknown layout or an out-of-range
+    parameter; the suite turns it into a ScenarioError naming the field.
+    """
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout: unknown layout {layout!r}; choose one of {sorted(LAYOUTS)}")
+    builder, base, _ = LAYOUTS[layout]
+    p = LayoutParams(base.lanes if lanes is None else lanes, base.speed if speed is None else speed,
+                     base.approach_length if approach_length is None else approach_length)
+    if isinstance(p.lanes, bool) or not isinstance(p.lanes, int) or not LANES_RANGE[0] <= p.lanes <= LANES_RANGE[1]:
+        raise ValueError(f"lanes: must be an integer in [{LANES_RANGE[0]}, {LANES_RANGE[1]}], got {p.lanes!r}")
+    for field, value, (lo, hi), unit in (("speed", p.speed, SPEED_RANGE, "m/s"),
+                                         ("approach_length", p.approach_length, LENGTH_RANGE, "m")):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        if not (ok and lo <= value <= hi):
+            raise ValueError(f"{field}: must be a number in [{_fmt(lo)}, {_fmt(hi)}] {unit}, got {value!r}")
+    if layout == "arterial" and p.approach_length < 2 * (TURN_LANE_LENGTH + JUNCTION_RADIUS + 2 * LANE_WIDTH):
+        raise ValueError(f"approach_length: the arterial needs >= 2 x the turn-lane section, got {p.approach_length}")
+    if layout == "highway_merge" and p.approach_length < RAMP_LENGTH + 50:
+        raise ValueError(f"approach_length: the motorway needs >= {_fmt(RAMP_LENGTH + 50)} m upstream of the merge")
+    return builder(LayoutParams(int(p.lanes), float(p.speed), float(p.approach_length)))
