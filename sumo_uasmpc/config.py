@@ -102,6 +102,17 @@ class EgoConfig(_Strict):
     max_decel: float = Field(default=8.0, gt=0)
 
 
+class PerceptionConfig(_Strict):
+    """The simulated detector that turns each agent's true class into class probabilities
+    (``sumo_uasmpc.perception.PerceptionModel``): noise 0 gives one-hot vectors; correlation is
+    the per-step AR(1) coefficient of its errors; bias_scale the per-agent bias. Seeded with
+    the run's seed."""
+
+    noise: float = Field(default=0.5, ge=0, le=1)
+    correlation: float = Field(default=0.9, ge=0, lt=1)
+    bias_scale: float = Field(default=0.5, ge=0)
+
+
 class LoggingConfig(_Strict):
     """What the per-step log keeps. ``predictions`` stores each step's GMM means/covariances and
     the planned trajectory (needed by ``render``; costs disk)."""
@@ -118,6 +129,7 @@ class RunConfig(_Strict):
     predictor: PredictorConfig = PredictorConfig()
     planner: PlannerConfig = PlannerConfig()
     ego: EgoConfig = EgoConfig()
+    perception: PerceptionConfig = PerceptionConfig()
     logging: LoggingConfig = LoggingConfig()
 
     def to_dict(self) -> dict[str, Any]:

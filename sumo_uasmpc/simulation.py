@@ -28,7 +28,8 @@ import numpy as np
 import pandas as pd
 
 from sumo_uasmpc import __version__
-from sumo_uasmpc.config import PROJECT_ROOT, ConfigError, RunConfig
+from sumo_uasmpc.config import RunConfig
+from sumo_uasmpc.perception import PerceptionModel
 from sumo_uasmpc.recorder import EpisodeRecorder, StepRecord, write_json, write_table, write_yaml
 from sumo_uasmpc.types import EgoState, Horizon, Observation, Plan, PlannerInput
 
@@ -112,14 +113,21 @@ def _make_planner(cfg: RunConfig, horizon: Horizon):
     )
 
 
-def _make_predictor(cfg: RunConfig):
+def _make_predictor(cfg: RunConfig, horizon: Horizon):
+    """The configured predictor; a learned predictor's checkpoint must exist (ConfigError
+    naming the field otherwise, before anything starts)."""
+    from sumo_uasmpc.config import ConfigError
     from sumo_uasmpc.prediction.registry import make_predictor
 
     pc = cfg.predictor
     if pc.name == "constant_velocity":
         return make_predictor(pc.name, sigma2=pc.sigma2)
-    kwargs = {"checkpoint": pc.checkpoint} if pc.checkpoint else {}
-    return make_predictor(pc.name, **kwargs)
+    from sumo_uasmpc.prediction.learned import default_checkpoint
+
+    checkpoint = pc.checkpoint or default_checkpoint(pc.name, horizon)
+    if not Path(checkpoint).is_file():
+        raise ConfigError(str(checkpoint), "predictor.checkpoint", "checkpoint file not found")
+    return make_predictor(pc.name, checkpoint=Path(checkpoint))
 
 
 def run_episode(
@@ -148,7 +156,7 @@ def run_episode(
     with tempfile.TemporaryDirectory(prefix="sumo_uasmpc_") as work:
         scenario = resolve_scenario(cfg, Path(work))
         horizon = Horizon.named(cfg.planner.horizon)
-        predictor = _make_predictor(cfg)
+        predictor = _make_predictor(cfg, horizon)
         planner = _make_planner(cfg, horizon)
         ego_spec = EgoSpec(
             route_edges=tuple(scenario.ego_route),
@@ -173,7 +181,10 @@ def run_episode(
             path = RoutePath.from_lane_shapes([r[1] for r in route],
                                               speed_limits=[r[2] for r in route])
             lanes = bridge.lane_shapes()
-            loop = _Loop(cfg, horizon, bridge, path, predictor, planner, recorder, on_step)
+            perception = PerceptionModel(cfg.perception.noise, cfg.perception.correlation,
+                                         cfg.perception.bias_scale, seed=cfg.seed)
+            loop = _Loop(cfg, horizon, bridge, path, predictor, planner, perception, recorder,
+                         on_step)
             termination = loop.drive(scenario.time_limit, show)
             sumo_collisions = loop.sumo_collisions
         except SumoError as exc:
@@ -220,9 +231,10 @@ class _Loop:
     the episode's fixed parts between ``drive`` and ``_step``)."""
 
     def __init__(self, cfg: RunConfig, horizon: Horizon, bridge, path, predictor, planner,
-                 recorder: EpisodeRecorder, on_step) -> None:
+                 perception, recorder: EpisodeRecorder, on_step) -> None:
         self.cfg, self.horizon, self.bridge, self.path = cfg, horizon, bridge, path
         self.predictor, self.planner, self.recorder, self.on_step = predictor, planner, recorder, on_step
+        self.perception = perception
         self.sumo_collisions = 0
         self.yaw_rate = 0.0  # [rad/s] the actuator's state
 
@@ -236,7 +248,8 @@ class _Loop:
         try:
             while True:
                 t_obs = time.perf_counter()
-                obs = bridge.observe()
+                # perceived class probabilities replace the bridge's one-hot true classes
+                obs = self.perception.apply(bridge.observe(), len(self.recorder.steps))
                 s_now = path.project(obs.ego.position, s_hint=s_hint)
                 s_hint = s_now
                 contact = footprints_touch(obs)

@@ -3,6 +3,7 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -75,3 +76,38 @@ def test_same_config_and_seed_give_the_same_episode():
     b = run_episode(cfg).steps
     cols = ["t", "x", "y", "speed", "ux", "uy", "n_agents"]
     pd.testing.assert_frame_equal(a[cols], b[cols])
+
+
+def test_ego_stops_before_a_stalled_car_and_a_follower_waits_behind(tmp_path):
+    """A car stands still in the ego's lane (a stop of 1000 s); the ego stops behind it without
+    contact, and a SUMO car following the ego stops behind the ego (background traffic reacts)."""
+    from sumo_fixtures import straight_net, write_routes
+
+    net = straight_net(tmp_path, length=400.0)
+    routes = write_routes(
+        tmp_path / "stalled.rou.xml",
+        vtypes=[{"id": "car", "vClass": "passenger", "length": 4.5, "width": 1.8}],
+        vehicles=[
+            {"id": "stalled", "type": "car", "depart": 0, "departPos": 150, "route": ["AB"],
+             "stop": {"lane": "AB_0", "endPos": 150, "duration": 1000}},
+            {"id": "follower", "type": "car", "depart": 4, "departSpeed": "max", "route": ["AB"]},
+        ],
+    )
+    cfg = load_config(None, [
+        "scenario.name=null", f"scenario.net={net}", f"scenario.routes=[{routes}]",
+        "scenario.ego_route=[AB]", "scenario.ego_depart=1", "scenario.time_limit=30",
+        "logging.progress=false", "logging.predictions=false",
+    ])
+    result = run_episode(cfg)
+    steps = result.steps
+    assert result.termination == "time_limit", result.termination
+    assert not steps["collision"].any() and result.summary["at_fault_collisions"] == 0
+    final = steps.iloc[-1]
+    # stopped behind the stalled car: its rear is at 150 - 4.5 = 145.5 m; ego centre 2.4 m behind its front
+    assert final["speed"] < 0.1
+    assert 145.5 - 8.0 < final["x"] + 2.4 < 145.5
+    agents = result.agents
+    last = agents[np.isclose(agents["t"], final["t"])].set_index("agent_id")
+    # the follower came up behind the ego and waits there, without touching it
+    assert last.loc["follower", "speed"] < 0.1
+    assert last.loc["follower", "x"] < final["x"] - (4.8 + 4.5) / 2

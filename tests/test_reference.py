@@ -475,3 +475,32 @@ def test_stop_at_brings_the_reference_to_a_standstill_before_the_stop_line():
     # a stop line behind the ego (already passed) does not move the reference backwards
     passed = reference_trajectory(path, ego, hz, desired_speed=10.0, speed_limit=13.9, stop_at=5.0)
     assert np.all(np.diff(passed.positions[:, 0]) >= 0)
+
+
+def _agent(aid, x, y, heading=0.0, speed=0.0, length=4.5, width=1.8):
+    from sumo_uasmpc.types import AgentState
+
+    v = speed * np.array([math.cos(heading), math.sin(heading)])
+    return AgentState(aid, np.array([x, y]), v, heading=heading, speed=speed, length=length, width=width)
+
+
+def test_leader_stop_point_follows_in_lane_agents_only():
+    from sumo_uasmpc.planning.reference import LEADER_BRAKE, LEADER_GAP, is_follower, leader_stop_point
+
+    path = RoutePath(np.array([[0.0, 0.0], [300.0, 0.0]]), smoothing=0.0)
+    ego = EgoState(position=np.array([50.0, 0.0]), velocity=np.array([10.0, 0.0]), heading=0.0, speed=10.0)
+    hz = Horizon(0.3, 10)
+    stopped = _agent("stopped", 80.0, 0.3)
+    moving = _agent("moving", 70.0, -0.2, speed=8.0)
+    oncoming = _agent("oncoming", 60.0, -3.5, heading=math.pi, speed=10.0)   # other lane
+    crossing = _agent("crossing", 65.0, 0.0, heading=math.pi / 2, speed=5.0)  # not a leader
+    behind = _agent("behind", 40.0, 0.1, speed=12.0)
+    half = (ego.length + 4.5) / 2
+    # a stopped leader: stand LEADER_GAP behind it
+    assert leader_stop_point(path, 50.0, ego, [stopped], hz) == pytest.approx(80.0 - half - LEADER_GAP)
+    # a moving leader: its braking point, so the nearer stop of the two wins here
+    expect = 70.0 + 8.0 ** 2 / (2 * LEADER_BRAKE) - half - LEADER_GAP
+    assert leader_stop_point(path, 50.0, ego, [stopped, moving], hz) == pytest.approx(expect)
+    assert leader_stop_point(path, 50.0, ego, [oncoming, crossing, behind], hz) is None
+    assert is_follower(path, 50.0, ego, behind)
+    assert not any(is_follower(path, 50.0, ego, a) for a in (stopped, moving, oncoming, crossing))

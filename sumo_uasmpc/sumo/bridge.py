@@ -519,6 +519,33 @@ class SumoBridge:
             )
         return Observation(time=self._time, ego=ego, agents=tuple(agents))
 
+    def all_agents(self) -> tuple[AgentState, ...]:
+        """Every vehicle (the ego excluded) and every walking person in the network now, in
+        SUMO's id order: centre position [m], heading [rad], speed [m/s], size [m], true class,
+        one-hot ``class_probs``, no history (for offline datasets, whatever the radius).
+
+        Works whether or not the ego is still in the network. Persons riding in a vehicle are
+        skipped; a vehicle of an unmapped vClass raises ``ValueError`` (``classes.class_of``).
+        """
+        self._require()
+        ls, ego = self._ls, self.ego_spec.vehicle_id
+        out: list[AgentState] = []
+        with self._call("reading all agents"):
+            for domain, ids in ((ls.vehicle, ls.vehicle.getIDList()), (ls.person, ls.person.getIDList())):
+                for aid in ids:
+                    if aid == ego or (domain is ls.person and ls.person.getVehicle(aid)):
+                        continue  # the ego, or a person riding inside a vehicle
+                    heading = sumo_angle_to_heading(domain.getAngle(aid))
+                    length, width, vclass = self._person_type(domain.getTypeID(aid))  # cached vType sizes
+                    speed = float(domain.getSpeed(aid))
+                    cls = class_of(vclass)
+                    centre = front_to_centre(np.array(domain.getPosition(aid)[:2], dtype=float), heading, length)
+                    out.append(AgentState(
+                        agent_id=aid, position=centre, velocity=speed * unit_vector(heading), heading=heading,
+                        speed=speed, length=length, width=width, vclass=cls, class_probs=one_hot(cls),
+                    ))
+        return tuple(out)
+
     def _history_of(self, aid: str) -> tuple[np.ndarray, np.ndarray]:
         """(H, 2) positions and (H,) validity, H = history_steps + 1, oldest first."""
         rows = {n: (x, y) for n, x, y in self._history.get(aid, ())}

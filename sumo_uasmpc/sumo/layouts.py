@@ -73,13 +73,15 @@ class Movement:
 @dataclass(frozen=True)
 class Source:
     """An approach where background vehicles enter: its first edge, its number of lanes (the
-    per-lane density is multiplied by it), its movements, and whether it is a motorway (no
-    bicycles there)."""
+    per-lane density is multiplied by it), its movements, whether it is a motorway (no
+    bicycles there), and the fraction of the stated density it carries (1 on major roads,
+    MINOR_RATE_FACTOR on the minor road of a priority junction)."""
 
     edge: str
     lanes: int
     movements: tuple[Movement, ...]
     motorway: bool = False
+    rate_factor: float = 1.0  # this approach carries rate_factor x the density (minor roads)
 
 
 @dataclass(frozen=True)
@@ -112,10 +114,10 @@ LANE_WIDTH = 3.5  # [m] room for 2.5 m wide trucks and buses
 SIDEWALK_WIDTH = 2.0  # [m]
 JUNCTION_RADIUS = 8.0  # [m] urban kerb radius that trucks and buses turn through
 URBAN_DEPART = 30.0  # [s] traffic has reached the junction on every arm by then
-URBAN_TIME_LIMIT = 120.0  # [s] ~400 m route (~30 s) plus waiting for gaps or a green
+URBAN_TIME_LIMIT = 120.0  # [s] ~400 m route (~30 s) plus waiting for gaps, a green, or pedestrians
 #: Static signal timing (netconvert builds the phases): green per direction group [s], yellow,
 #: all-red clearance; as in the default four_way_signalized scenario.
-TLS_TIMES = ("--tls.green.time", "30", "--tls.yellow.time", "4", "--tls.allred.time", "1")
+TLS_TIMES = ("--tls.green.time", "30", "--tls.yellow.time", "4", "--tls.allred.time", "3")
 
 #: Arm -> unit vector from the centre (x east, y north).
 ARMS: dict[str, tuple[int, int]] = {"N": (0, 1), "E": (1, 0), "S": (0, -1), "W": (-1, 0)}
@@ -129,6 +131,11 @@ TURNS: dict[str, dict[str, str]] = {
 #: Turning shares at a 4-way junction (as the default scenarios).
 FOUR_WAY_SHARES = {"straight": 0.6, "left": 0.2, "right": 0.2}
 MAJOR = ("E", "W")
+#: The minor road of an unsignalized priority junction carries this fraction of the stated
+#: density: SUMO's gap acceptance gives a minor-road left turn only a few hundred veh/h of
+#: capacity against two busy major streams, and at the full density the minor approaches
+#: saturate and the (SUMO-driven) ego waits minutes for the queue ahead and beside it.
+MINOR_RATE_FACTOR = 0.5
 
 
 def _fmt(value: float) -> str:
@@ -168,15 +175,17 @@ def _out(arm: str) -> str:
 
 def _four_way_sources(shares: Mapping[str, float], arms: tuple[str, ...], lanes: int,
                       routes: Callable[[str, str], tuple[str, ...]], turns_of: Mapping[str, Mapping[str, str]],
-                      first_edge: Callable[[str], str], heavy_arms: tuple[str, ...] = MAJOR) -> tuple[Source, ...]:
-    """Sources of a junction whose entry arm ``arm`` has movements ``turns_of[arm]``."""
+                      first_edge: Callable[[str], str], heavy_arms: tuple[str, ...] = MAJOR,
+                      minor_factor: float = 1.0) -> tuple[Source, ...]:
+    """Sources of a junction whose entry arm ``arm`` has movements ``turns_of[arm]``; arms
+    outside MAJOR carry ``minor_factor`` x the density."""
     out = []
     for arm in arms:
         moves = tuple(
             Movement(turn, routes(arm, exit_arm), shares[turn], heavy=(turn == "straight" and arm in heavy_arms))
             for turn, exit_arm in turns_of[arm].items()
         )
-        out.append(Source(first_edge(arm), lanes, moves))
+        out.append(Source(first_edge(arm), lanes, moves, rate_factor=1.0 if arm in MAJOR else minor_factor))
     return tuple(out)
 
 
@@ -203,7 +212,8 @@ def _four_way(p: LayoutParams, signalized: bool) -> Layout:
     if signalized:
         # crossings on every arm; static plan, pedestrians walk with the parallel vehicle green
         options = ("--crossings.guess", "true", "--tls.default-type", "static", *TLS_TIMES)
-    sources = _four_way_sources(FOUR_WAY_SHARES, tuple(ARMS), p.lanes, lambda a, b: (_in(a), _out(b)), TURNS, _in)
+    sources = _four_way_sources(FOUR_WAY_SHARES, tuple(ARMS), p.lanes, lambda a, b: (_in(a), _out(b)), TURNS, _in,
+                                minor_factor=1.0 if signalized else MINOR_RATE_FACTOR)
     ego = {turn: (_in("S"), _out(exit_arm)) for turn, exit_arm in TURNS["S"].items()}
     crossings = tuple((_in(arm), _out(arm)) for arm in ARMS) if signalized else ()
     return Layout(name, p, {"nod": nodes, "edg": edges}, options, sources, ego, crossings,
@@ -232,7 +242,7 @@ def _t_junction(p: LayoutParams) -> Layout:
         sources.append(Source(_in(arm), p.lanes, tuple(
             Movement(t, (_in(arm), _out(b)), (shares["straight"] if t == "straight" else 0.3) if major else 0.5,
                      heavy=major and t == "straight")
-            for t, b in moves.items())))
+            for t, b in moves.items()), rate_factor=1.0 if major else MINOR_RATE_FACTOR))
     ego = {t: (_in("S"), _out(b)) for t, b in turns["S"].items()}
     return Layout("t_junction", p, {"nod": nodes, "edg": edges}, (), tuple(sources), ego, (),
                   URBAN_DEPART, URBAN_TIME_LIMIT, False)

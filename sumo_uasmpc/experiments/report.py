@@ -1,0 +1,391 @@
+"""Paper-style report of a sweep: Markdown + HTML tables and PNG plots from ``results.parquet``.
+
+Every number is ``mean ± standard error`` over the runs with ``status == 'ok'`` of a group,
+exactly what plain pandas gives::
+
+    df = pd.read_parquet("DIR/results.parquet")
+    ok = df[df.status == "ok"]
+    ok.groupby(["horizon", "predictor"])[["ego_progress", "mean_abs_jerk", "min_ttc_s",
+                                          "closed_loop_score"]].agg(["mean", "sem", "count"])
+
+(``sem`` is pandas' standard error, ddof = 1; a group of one run has none, shown as '-').
+
+Contents:
+
+* Closed-loop table (the paper's Table III shape): rows progress, jerk, TTC, closed-loop score;
+  columns predictor within horizon; the best value of each row within a horizon in bold.
+* Sensitivity tables (Tables IV and V shape): per predictor (and horizon, when the sweep has
+  several), columns alpha; again per density when the sweep has several densities.
+* Density tables: per predictor (and horizon), columns density.
+* Plots: each metric against alpha per predictor with error bars, one panel per density (rows:
+  horizons); the progress-safety trade-off (progress against TTC, one point per predictor,
+  horizon and alpha).
+
+Each table is also written as CSV (long format: group keys, metric, mean, sem, n) under
+``tables/``, which the tests compare with a direct pandas aggregation.
+"""
+
+from __future__ import annotations
+
+import html
+import logging
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import pandas as pd
+
+from sumo_uasmpc.recorder import _atomic_write
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Metric:
+    """A reported metric: results column, display name, unit, and whether higher is better."""
+
+    column: str
+    name: str
+    higher_is_better: bool
+
+    @property
+    def label(self) -> str:
+        return f"{self.name} [{'↑' if self.higher_is_better else '↓'}]"
+
+
+#: The paper's closed-loop rows (TTC is the minimum TTC of the episode, 10 s = none within 3 s).
+METRICS: tuple[Metric, ...] = (
+    Metric("ego_progress", "Ego progress", True),
+    Metric("mean_abs_jerk", "Jerk [m/s^3]", False),
+    Metric("min_ttc_s", "TTC [s]", True),
+    Metric("closed_loop_score", "Closed-loop score", True),
+)
+#: Display names and the paper's column order of the predictors.
+PREDICTOR_NAMES = {"trajectron": "T++", "haicu": "HAICU", "constant_velocity": "Const."}
+HORIZON_NAMES = {"short": "Short horizon (3 s)", "long": "Long horizon (8 s)"}
+DECIMALS = 3
+
+
+class ReportError(ValueError):
+    """The folder holds no usable results; ``str()`` is one line."""
+
+
+@dataclass(frozen=True)
+class Table:
+    """One report table: ``title``, the group keys fixed for it (``fixed``), the column key
+    ``by`` and its values in order, and the long-format numbers ``data`` (columns: by, metric,
+    mean, sem, n). ``groups`` optionally splits columns into super-columns (Table III)."""
+
+    title: str
+    slug: str
+    by: tuple[str, ...]
+    columns: tuple[tuple, ...]
+    data: pd.DataFrame
+    group_of: Optional[str] = None
+
+
+@dataclass(frozen=True)
+class ReportPaths:
+    """Files written by ``write_report``."""
+
+    markdown: Path
+    html: Path
+    figures: tuple[Path, ...]
+    tables: tuple[Path, ...]
+
+
+def _order(values: Sequence, key: str) -> list:
+    vals = list(dict.fromkeys(values))
+    if key == "predictor":
+        rank = {k: i for i, k in enumerate(PREDICTOR_NAMES)}
+        return sorted(vals, key=lambda v: (rank.get(v, len(rank)), str(v)))
+    if key == "horizon":
+        return sorted(vals, key=lambda v: ({"short": 0, "long": 1}.get(v, 2), str(v)))
+    try:
+        return sorted(vals, key=float)
+    except (TypeError, ValueError):
+        return sorted(vals, key=str)
+
+
+def aggregate(ok: pd.DataFrame, by: Sequence[str]) -> pd.DataFrame:
+    """Long format ``by..., metric, mean, sem, n`` over the metric columns (ok runs only)."""
+    cols = [m.column for m in METRICS if m.column in ok.columns]
+    grouped = ok.groupby(list(by), dropna=False)[cols].agg(["mean", "sem", "count"])
+    rows = []
+    for key, row in grouped.iterrows():
+        key = key if isinstance(key, tuple) else (key,)
+        for c in cols:
+            rows.append((*key, c, float(row[(c, "mean")]), float(row[(c, "sem")]), int(row[(c, "count")])))
+    return pd.DataFrame(rows, columns=[*by, "metric", "mean", "sem", "n"])
+
+
+def _fmt_alpha(a: float) -> str:
+    for den in (2, 3, 4, 5, 8):
+        if abs(a * den - round(a * den)) < 1e-3 and a < 1:
+            return f"{round(a * den)}/{den}"
+    return f"{a:g}"
+
+
+def _col_name(key: str, value) -> str:
+    if key == "predictor":
+        return PREDICTOR_NAMES.get(value, str(value))
+    if key == "horizon":
+        return HORIZON_NAMES.get(value, str(value))
+    if key == "alpha":
+        return f"α={_fmt_alpha(float(value))}"
+    if key == "density":
+        return "density n/a" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:g}"
+    return str(value)
+
+
+def _cell(mean: float, sem: float) -> str:
+    if not math.isfinite(mean):
+        return "-"
+    err = f"{sem:.{DECIMALS}f}" if math.isfinite(sem) else "-"
+    return f"{mean:.{DECIMALS}f} ± {err}"
+
+
+def _rows(table: Table) -> tuple[list[str], list[list[tuple[str, bool]]]]:
+    """Header names and, per metric, (cell text, bold) per column."""
+    header = [" / ".join(_col_name(k, v) for k, v in zip(table.by, col)) if table.group_of is None
+              else _col_name(table.by[-1], col[-1]) for col in table.columns]
+    d = table.data
+    body = []
+    for m in METRICS:
+        sub = d[d["metric"] == m.column]
+        cells: list[tuple[str, float, Optional[object]]] = []
+        for col in table.columns:
+            mask = np.ones(len(sub), dtype=bool)
+            for k, v in zip(table.by, col):
+                mask &= (sub[k].isna() if v is None or (isinstance(v, float) and math.isnan(v))
+                         else sub[k] == v).to_numpy()
+            hit = sub[mask]
+            if len(hit):
+                mean, sem = float(hit["mean"].iloc[0]), float(hit["sem"].iloc[0])
+            else:
+                mean, sem = float("nan"), float("nan")
+            group = col[table.by.index(table.group_of)] if table.group_of else None
+            cells.append((_cell(mean, sem), round(mean, DECIMALS) if math.isfinite(mean) else None, group))
+        marked = []
+        for text, value, group in cells:
+            peers = [v for _, v, g in cells if g == group and v is not None]
+            best = (max(peers) if m.higher_is_better else min(peers)) if peers else None
+            marked.append((text, value is not None and len(peers) > 1 and value == best))
+        body.append(marked)
+    return header, body
+
+
+def _markdown(table: Table) -> str:
+    header, body = _rows(table)
+    lines = [f"### {table.title}", ""]
+    if table.group_of:
+        groups = [_col_name(table.group_of, c[table.by.index(table.group_of)]) for c in table.columns]
+        header = [f"{g}: {h}" for g, h in zip(groups, header)]
+    lines.append("| Metric | " + " | ".join(header) + " |")
+    lines.append("|---|" + "---|" * len(header))
+    for m, cells in zip(METRICS, body):
+        lines.append(f"| {m.label} | " + " | ".join(f"**{t}**" if b else t for t, b in cells) + " |")
+    n = table.data.groupby(list(table.by), dropna=False)["n"].max()
+    counts = []
+    for col in table.columns:
+        try:
+            counts.append(str(int(n.loc[col if len(col) > 1 else col[0]])))
+        except KeyError:
+            counts.append("0")
+    lines.append("| runs | " + " | ".join(counts) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _html_table(table: Table) -> str:
+    header, body = _rows(table)
+    out = [f"<h3>{html.escape(table.title)}</h3>", "<table>", "<thead>"]
+    if table.group_of:
+        spans: list[list] = []
+        for col in table.columns:
+            g = _col_name(table.group_of, col[table.by.index(table.group_of)])
+            if spans and spans[-1][0] == g:
+                spans[-1][1] += 1
+            else:
+                spans.append([g, 1])
+        out.append("<tr><th></th>" + "".join(f'<th colspan="{n}">{html.escape(g)}</th>' for g, n in spans) + "</tr>")
+    out.append("<tr><th>Metric</th>" + "".join(f"<th>{html.escape(h)}</th>" for h in header) + "</tr>")
+    out.append("</thead><tbody>")
+    for m, cells in zip(METRICS, body):
+        tds = "".join(f"<td><b>{html.escape(t)}</b></td>" if b else f"<td>{html.escape(t)}</td>" for t, b in cells)
+        out.append(f"<tr><th>{html.escape(m.label)}</th>{tds}</tr>")
+    out.append("</tbody></table>")
+    return "\n".join(out)
+
+
+def build_tables(ok: pd.DataFrame) -> list[Table]:
+    """All report tables of the ok runs (see the module docstring)."""
+    tables: list[Table] = []
+    horizons = _order(ok["horizon"], "horizon")
+    predictors = _order(ok["predictor"], "predictor")
+    densities = _order(ok["density"].dropna(), "density") if "density" in ok else []
+    data = aggregate(ok, ["horizon", "predictor"])
+    cols = tuple((h, p) for h in horizons for p in predictors
+                 if ((data["horizon"] == h) & (data["predictor"] == p)).any())
+    tables.append(Table("Closed-loop planning per horizon and predictor (Table III shape)",
+                        "closed_loop", ("horizon", "predictor"), cols, data, group_of="horizon"))
+    for p in predictors:
+        for h in horizons:
+            sel = ok[(ok["predictor"] == p) & (ok["horizon"] == h)]
+            if sel.empty:
+                continue
+            where = PREDICTOR_NAMES.get(p, p) + (f", {HORIZON_NAMES.get(h, h).lower()}" if len(horizons) > 1 else "")
+            slug = f"{p}_{h}"
+            data = aggregate(sel, ["alpha"])
+            tables.append(Table(f"Sensitivity to alpha: {where} (Tables IV/V shape)", f"alpha_{slug}",
+                                ("alpha",), tuple((a,) for a in _order(sel["alpha"], "alpha")), data))
+            if len(densities) > 1:
+                for d in densities:
+                    sub = sel[sel["density"] == d]
+                    if sub.empty:
+                        continue
+                    data = aggregate(sub, ["alpha"])
+                    tables.append(Table(f"Sensitivity to alpha: {where}, density {d:g}",
+                                        f"alpha_{slug}_density_{d:g}", ("alpha",),
+                                        tuple((a,) for a in _order(sub["alpha"], "alpha")), data))
+                data = aggregate(sel[sel["density"].notna()], ["density"])
+                tables.append(Table(f"Per density: {where}", f"density_{slug}", ("density",),
+                                    tuple((d,) for d in densities if (data["density"] == d).any()), data))
+    return tables
+
+
+def _plots(ok: pd.DataFrame, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figures: list[Path] = []
+    horizons = _order(ok["horizon"], "horizon")
+    predictors = _order(ok["predictor"], "predictor")
+    dens = ok["density"].fillna(-1.0)
+    densities = _order(dens, "density")
+    colors = dict(zip(predictors, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
+    for m in METRICS:
+        fig, axes = plt.subplots(len(horizons), len(densities), squeeze=False, sharex=True,
+                                 figsize=(4.2 * len(densities), 3.2 * len(horizons)))
+        for i, h in enumerate(horizons):
+            for j, d in enumerate(densities):
+                ax = axes[i][j]
+                for p in predictors:
+                    sel = ok[(ok["horizon"] == h) & (ok["predictor"] == p) & (dens == d)]
+                    if sel.empty:
+                        continue
+                    agg = sel.groupby("alpha")[m.column].agg(["mean", "sem"]).sort_index()
+                    ax.errorbar(agg.index, agg["mean"], yerr=agg["sem"].fillna(0.0), marker="o",
+                                capsize=3, color=colors[p], label=PREDICTOR_NAMES.get(p, p))
+                ax.set_xscale("log")
+                alphas = _order(ok["alpha"], "alpha")
+                ax.set_xticks(alphas, [_fmt_alpha(a) for a in alphas])
+                ax.minorticks_off()
+                ax.set_title(f"{HORIZON_NAMES.get(h, h)}, density {'n/a' if d < 0 else f'{d:g}'}", fontsize=9)
+                ax.set_xlabel("alpha (covariance scale)")
+                ax.set_ylabel(m.name)
+                ax.grid(alpha=0.3)
+        axes[0][0].legend(fontsize=8)
+        fig.tight_layout()
+        path = out / f"alpha_{m.column}.png"
+        _save(fig, path)
+        plt.close(fig)
+        figures.append(path)
+
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    markers = dict(zip(horizons, "os^Dv"))
+    for p in predictors:
+        for h in horizons:
+            sel = ok[(ok["horizon"] == h) & (ok["predictor"] == p)]
+            if sel.empty:
+                continue
+            agg = sel.groupby("alpha")[["min_ttc_s", "ego_progress"]].agg(["mean", "sem"]).sort_index()
+            ax.errorbar(agg[("min_ttc_s", "mean")], agg[("ego_progress", "mean")],
+                        xerr=agg[("min_ttc_s", "sem")].fillna(0.0), yerr=agg[("ego_progress", "sem")].fillna(0.0),
+                        marker=markers[h], linestyle="-", capsize=2, color=colors[p],
+                        label=f"{PREDICTOR_NAMES.get(p, p)}, {h}")
+            for a, x, y in zip(agg.index, agg[("min_ttc_s", "mean")], agg[("ego_progress", "mean")]):
+                ax.annotate(_fmt_alpha(a), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax.set_xlabel("TTC [s] (higher is safer)")
+    ax.set_ylabel("Ego progress")
+    ax.set_title("Progress-safety trade-off (labels: alpha)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = out / "tradeoff_progress_ttc.png"
+    _save(fig, path)
+    plt.close(fig)
+    figures.append(path)
+    return figures
+
+
+def _save(fig, path: Path) -> None:
+    _atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+
+
+def _write_text(path: Path, text: str) -> None:
+    _atomic_write(path, lambda tmp: tmp.write_text(text))
+
+
+_CSS = ("body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}"
+        "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;"
+        "text-align:center}img{max-width:100%}")
+
+
+def write_report(sweep_dir: Path | str, out: Optional[Path | str] = None) -> ReportPaths:
+    """Write ``report.md``, ``report.html``, PNG plots and ``tables/*.csv`` into ``out``
+    (default ``SWEEP_DIR/report``). Raises ``ReportError`` if there is no results table or no
+    successful run."""
+    sweep_dir = Path(sweep_dir)
+    path = sweep_dir / "results.parquet"
+    if not path.is_file():
+        raise ReportError(f"{path}: no results table (run `sumo-uasmpc sweep` into this folder first)")
+    df = pd.read_parquet(path)
+    missing = [c for c in ("status", "horizon", "predictor", "alpha") if c not in df.columns]
+    if missing:
+        raise ReportError(f"{path}: column {missing[0]} missing: not a sweep results table")
+    if "density" not in df.columns:
+        df["density"] = np.nan
+    ok = df[df["status"] == "ok"]
+    if ok.empty:
+        raise ReportError(f"{path}: no successful run to report ({len(df)} runs, all failed)")
+    out = Path(out) if out is not None else sweep_dir / "report"
+    (out / "tables").mkdir(parents=True, exist_ok=True)
+    tables = build_tables(ok)
+    figures = _plots(ok, out)
+    csvs = []
+    for t in tables:
+        csv = out / "tables" / f"{re.sub(r'[^A-Za-z0-9_.-]', '_', t.slug)}.csv"
+        _atomic_write(csv, lambda tmp, t=t: t.data.to_csv(tmp, index=False))
+        csvs.append(csv)
+
+    failed = df[df["status"] != "ok"]
+    head = [f"# Sweep report: {sweep_dir.name}", "",
+            f"{len(df)} runs: {len(ok)} ok, {len(failed)} failed. Values: mean ± standard error over "
+            "the ok runs (pandas `sem`, ddof 1); bold: best of the row (within a horizon in the "
+            "first table). TTC: minimum time-to-collision of the episode (10 s = none projected "
+            "within 3 s). Numbers as CSV in `tables/`.", ""]
+    md = head + [_markdown(t) for t in tables] + ["## Plots", ""]
+    md += [f"![{p.stem}]({p.name})" for p in figures]
+    if len(failed):
+        md += ["", "## Failed runs", "", "| run_id | error |", "|---|---|"]
+        md += [f"| {r.run_id} | {str(r.error).replace('|', '/')} |" for r in failed.itertuples()]
+    md_path = out / "report.md"
+    _write_text(md_path, "\n".join(md) + "\n")
+
+    body = [f"<h1>Sweep report: {html.escape(sweep_dir.name)}</h1>", f"<p>{html.escape(head[2])}</p>"]
+    body += [_html_table(t) for t in tables]
+    body += ["<h2>Plots</h2>"] + [f'<p><img src="{p.name}" alt="{p.stem}"></p>' for p in figures]
+    if len(failed):
+        body += ["<h2>Failed runs</h2><table><tr><th>run_id</th><th>error</th></tr>"]
+        body += [f"<tr><td>{r.run_id}</td><td>{html.escape(str(r.error))}</td></tr>" for r in failed.itertuples()]
+        body += ["</table>"]
+    page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>Sweep report {html.escape(sweep_dir.name)}"
+            f"</title><style>{_CSS}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n")
+    html_path = out / "report.html"
+    _write_text(html_path, page)
+    return ReportPaths(md_path, html_path, tuple(figures), tuple(csvs))

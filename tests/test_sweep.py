@@ -1,0 +1,269 @@
+"""Sweeps: grid expansion and validation, faults, SIGKILL and resume, the Ray backend (real SUMO)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import yaml
+
+from sumo_uasmpc.cli import EXIT_BAD_INPUT, main
+from sumo_uasmpc.config import ConfigError, RunConfig
+from sumo_uasmpc.experiments.grid import load_sweep
+from sumo_uasmpc.experiments.store import ResultStore, results_frame
+from sumo_uasmpc.experiments.worker import FAULT_ENV, faults_from_env
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT = str(ROOT / "configs" / "default.yaml")
+
+#: Columns that measure time, not behaviour: they differ between identical runs.
+TIMING = {"wall_time_s", "real_time_factor", "plan_time_ms_median", "plan_time_ms_p95",
+          "predict_time_ms_median", "run_time_s", "process_time_s", "started_at", "finished_at", "worker"}
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("SUMO_UASMPC_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
+    monkeypatch.delenv(FAULT_ENV, raising=False)
+
+
+def _sweep_file(tmp: Path, grid: dict, name: str = "t", time_limit: float = 6.0, **extra) -> Path:
+    spec = {"name": name, "base": DEFAULT,
+            "set": {"scenario.time_limit": time_limit, "logging.predictions": False}, "grid": grid, **extra}
+    path = tmp / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+# --- grid expansion and bad sweep files (no SUMO) ---------------------------------------------
+
+
+def test_grid_expands_to_validated_runs_with_config_hash_ids(tmp_path):
+    path = _sweep_file(tmp_path, {"planner.alpha": [0.25, 1, 5], "planner.horizon": ["short", "long"],
+                                  "seed": [0, 1]})
+    sweep = load_sweep(path)
+    assert len(sweep.runs) == 12 and sweep.keys == ("planner.alpha", "planner.horizon", "seed")
+    ids = [r.run_id for r in sweep.runs]
+    assert len(set(ids)) == 12
+    for run in sweep.runs:
+        assert isinstance(run.config, RunConfig) and run.run_id == run.config.config_hash()
+        p = run.param_dict
+        assert run.config.planner.alpha == p["planner.alpha"] and run.config.seed == p["seed"]
+        assert run.config.scenario.time_limit == 6.0 and not run.config.logging.predictions
+    # the id is a function of the resolved config alone: same file, same ids; the seed matters
+    assert [r.run_id for r in load_sweep(path).runs] == ids
+    assert sweep.runs[0].param_dict["seed"] == 0 and sweep.runs[1].param_dict["seed"] == 1
+    assert sweep.runs[0].run_id != sweep.runs[1].run_id
+
+
+def test_inline_base_and_scenario_folders(tmp_path):
+    folders = [tmp_path / "suite" / n for n in ("a", "b")]
+    for f in folders:
+        f.mkdir(parents=True)
+    spec = {"base": {"planner": {"p": 0.9}}, "grid": {"seed": [3]}, "scenarios": ["suite/*"]}
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    from sumo_uasmpc.config import ScenarioConfig
+
+    if "dir" not in ScenarioConfig.model_fields:  # a colleague adds ScenarioConfig.dir
+        with pytest.raises(ConfigError, match="scenario.dir: unknown key"):
+            load_sweep(path)
+        pytest.skip("ScenarioConfig.dir does not exist yet: scenario folders cannot be validated")
+    sweep = load_sweep(path)
+    assert [r.param_dict["scenario.dir"] for r in sweep.runs] == [str(f.resolve()) for f in folders]
+    assert all(r.config.planner.p == 0.9 for r in sweep.runs)
+
+
+@pytest.mark.parametrize(
+    "spec, needle",
+    [
+        ({"base": DEFAULT, "grid": {"planner.bogus": [1, 2]}}, "grid.planner.bogus: unknown key"),
+        ({"base": DEFAULT, "grid": {}}, "grid: empty grid"),
+        ({"base": DEFAULT}, "grid: empty grid"),
+        ({"base": DEFAULT, "grid": {"seed": []}}, "grid.seed: empty list"),
+        ({"base": DEFAULT, "grid": {"planner.alpha": [0.5, 0]}}, "grid.planner.alpha"),
+        ({"base": DEFAULT, "grid": {"planner.alpha": [-1]}}, "greater than 0"),
+        ({"base": DEFAULT, "set": {"planner.alpha": 0}, "grid": {"seed": [0]}}, "set.planner.alpha"),
+        ({"base": DEFAULT, "grid": {"seed": 3}}, "grid.seed: must be a list"),
+        ({"base": DEFAULT, "grids": {"seed": [0]}}, "grids: unknown key"),
+        ({"base": "nowhere.yaml", "grid": {"seed": [0]}}, "base: run config not found"),
+        ({"base": DEFAULT, "grid": {"seed": [0, 0]}}, "grid: duplicate grid points"),
+        ({"base": DEFAULT, "grid": {"seed": [0]}, "scenarios": ["no/such/folder"]}, "scenarios[0]"),
+    ],
+)
+def test_bad_sweep_file_exits_2_and_writes_nothing(spec, needle, tmp_path, capsys):
+    path = tmp_path / "bad_sweep.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--out", str(out), "--quiet"]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "bad_sweep.yaml" in err and needle in err and err.count("\n") == 1, err
+    assert not out.exists()
+
+
+def test_missing_sweep_file_exits_2(tmp_path, capsys):
+    assert main(["sweep", str(tmp_path / "gone.yaml"), "--out", str(tmp_path / "o")]) == EXIT_BAD_INPUT
+    assert "gone.yaml" in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
+def test_fault_hook_parsing():
+    assert faults_from_env({FAULT_ENV: "ab12:raise, cd:kill@3"}) == {"ab12": "raise", "cd": "kill@3"}
+    with pytest.raises(ValueError, match=FAULT_ENV):
+        faults_from_env({FAULT_ENV: "ab12:explode"})
+
+
+def test_results_table_from_records_keeps_failed_rows_numeric():
+    ok = {"run_id": "b", "status": "ok", "error": "", "params": {"seed": 1}, "density": 200.0,
+          "summary": {"ego_progress": 0.5, "arrived": True, "seed": 1}, "timings": {"run_time_s": 2.0},
+          "provenance": {"package_version": "0.1.0", "sumo_version": "1.2", "config_hash": "b"}}
+    bad = {"run_id": "a", "status": "failed", "error": "boom", "params": {"seed": 0}, "summary": {},
+           "timings": {}, "provenance": {"config_hash": "a"}}
+    df = results_frame([ok, bad], ["seed"])
+    assert list(df["run_id"]) == ["a", "b"] and list(df.columns[:4]) == ["run_id", "status", "error", "seed"]
+    assert df["ego_progress"].dtype.kind == "f" and pd.isna(df.loc[0, "ego_progress"])
+    assert df.loc[1, "sumo_version"] == "1.2" and df.loc[0, "error"] == "boom"
+
+
+# --- real SUMO ----------------------------------------------------------------------------------
+
+
+def _records(out: Path) -> dict[str, dict]:
+    return {p.parent.name: json.loads(p.read_text()) for p in (out / "runs").glob("*/record.json")}
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_failing_runs_are_recorded_and_the_others_finish(tmp_path, monkeypatch, capsys):
+    path = _sweep_file(tmp_path, {"planner.alpha": [0.5, 2.0], "seed": [0, 1]})
+    ids = [r.run_id for r in load_sweep(path).runs]
+    raise_id, kill_id, exit_id, ok_id = ids
+    monkeypatch.setenv(FAULT_ENV, f"{raise_id}:raise@4,{kill_id}:kill,{exit_id[:6]}:exit@2")
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--workers", "2", "--out", str(out), "--quiet"]) == 1
+    df = pd.read_parquet(out / "results.parquet").set_index("run_id")
+    assert sorted(df.index) == sorted(ids)
+    assert df.loc[ok_id, "status"] == "ok" and df.loc[ok_id, "error"] == ""
+    assert df.loc[raise_id, "status"] == "failed"
+    assert df.loc[raise_id, "error"] == "InjectedFault: injected fault at step 4"
+    assert "InjectedFault" in (out / "runs" / raise_id / "error.txt").read_text()
+    assert df.loc[kill_id, "status"] == "failed" and "killed by SIGKILL" in df.loc[kill_id, "error"]
+    assert df.loc[exit_id, "status"] == "failed" and "exit code 3" in df.loc[exit_id, "error"]
+    assert pd.isna(df.loc[kill_id, "closed_loop_score"]) and df.loc[ok_id, "closed_loop_score"] >= 0
+    assert df.loc[kill_id, "config_hash"] == kill_id
+    printed = capsys.readouterr().out
+    assert "3 failed" in printed and kill_id in printed
+
+    # nothing is retried silently: the same command runs nothing
+    before = _records(out)
+    monkeypatch.delenv(FAULT_ENV)
+    assert main(["sweep", str(path), "--out", str(out), "--quiet"]) == 1
+    assert _records(out) == before and "(4 already finished, 0 run now)" in capsys.readouterr().out
+    # ... unless asked to
+    assert main(["sweep", str(path), "--workers", "2", "--out", str(out), "--quiet", "--retry-failed"]) == 0
+    after = _records(out)
+    assert after[ok_id] == before[ok_id]
+    assert all(r["status"] == "ok" for r in after.values())
+
+
+def _children(pid: int) -> set[int]:
+    out = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.add(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_sigkill_mid_sweep_then_resume_runs_each_run_once(tmp_path):
+    path = _sweep_file(tmp_path, {"planner.alpha": [0.5, 1.0, 2.0], "seed": [0, 1]}, time_limit=8.0)
+    ids = {r.run_id for r in load_sweep(path).runs}
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "sumo_uasmpc", "sweep", str(path), "--workers", "2", "--out", str(out), "--quiet"]
+    env = dict(os.environ)
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 240
+    while len(_records(out)) < 2 and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    workers = _children(proc.pid)
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    finished = _records(out)
+    assert 2 <= len(finished) < len(ids), "the kill must land mid-sweep"
+    # the workers die with the sweep: no orphan finishes a run behind the restarted sweep's back
+    t0 = time.time()
+    while any(_alive(w) for w in workers) and time.time() - t0 < 10:
+        time.sleep(0.1)
+    assert not any(_alive(w) for w in workers)
+
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert f"({len(finished)} already finished, {len(ids) - len(finished)} run now)" in done.stdout
+    records = _records(out)
+    for run_id, rec in finished.items():  # finished runs were not run again
+        assert records[run_id] == rec
+    df = pd.read_parquet(out / "results.parquet")
+    assert len(df) == len(ids) and set(df["run_id"]) == ids and df["run_id"].is_unique
+    assert (df["status"] == "ok").all()
+    assert not list(out.rglob(".*.tmp*")) and not [p for p in out.rglob(".*") if p.name != ".lock"]
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_ray_backend_gives_the_local_table(tmp_path, monkeypatch):
+    pytest.importorskip("ray", reason="Ray is not installed (pip install 'sumo-uasmpc[ray]')")
+    path = _sweep_file(tmp_path, {"planner.alpha": [0.5, 3.0], "seed": [0, 2]})
+    ids = [r.run_id for r in load_sweep(path).runs]
+    assert main(["sweep", str(path), "--workers", "2", "--out", str(tmp_path / "local"), "--quiet"]) == 0
+    monkeypatch.setenv(FAULT_ENV, f"{ids[3]}:kill")  # a Ray worker that dies is recorded as well
+    code = main(["sweep", str(path), "--backend", "ray", "--workers", "2", "--out", str(tmp_path / "ray"), "--quiet"])
+    assert code == 1
+    local = pd.read_parquet(tmp_path / "local" / "results.parquet").set_index("run_id")
+    ray_df = pd.read_parquet(tmp_path / "ray" / "results.parquet").set_index("run_id")
+    assert sorted(ray_df.index) == sorted(local.index) == sorted(ids)
+    assert ray_df.loc[ids[3], "status"] == "failed" and ray_df.loc[ids[3], "error"]
+    same = [i for i in ids if i != ids[3]]
+    assert (ray_df.loc[same, "status"] == "ok").all()
+    metrics = [c for c in local.columns if c not in TIMING]
+    pd.testing.assert_frame_equal(ray_df.loc[same, metrics], local.loc[same, metrics], check_dtype=False)
+    # the Ray task ships the episode files back: each run folder is complete
+    for run_id in same:
+        assert (tmp_path / "ray" / "runs" / run_id / "steps.parquet").is_file()
+
+
+def test_unknown_ray_address_is_bad_input(tmp_path, capsys):
+    path = _sweep_file(tmp_path, {"seed": [0]})
+    assert main(["sweep", str(path), "--address", "x:1", "--out", str(tmp_path / "o")]) == EXIT_BAD_INPUT
+    assert "--address" in capsys.readouterr().err
+
+
+def test_store_lock_refuses_a_second_writer(tmp_path):
+    a, b = ResultStore(tmp_path), ResultStore(tmp_path)
+    a.lock()
+    try:
+        with pytest.raises(RuntimeError, match="another sweep"):
+            b.lock()
+    finally:
+        a.unlock()
+    b.lock()
+    b.unlock()
