@@ -37,7 +37,7 @@ def main() -> None:
     cfg = load_config(args.config, args.overrides + ["logging.progress=false"])
     # run once so the expert is cached and its time is not in the figures
     result = run_episode(cfg)
-    steps = result.steps
+    steps = result.steps.iloc[:-1]  # the last row is the final state, without a plan
     parts = {
         "observe": steps["observe_ms"], "predict": steps["predict_ms"],
         "plan": steps["plan_ms"], "sumo": steps["sumo_ms"],

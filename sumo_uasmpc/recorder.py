@@ -40,7 +40,8 @@ class StepRecord:
     route_s [m] ego arc length along its route; lane_id / speed_limit [m/s] of the ego lane;
     observe_ms (observation + route projection) / predict_ms / plan_ms (reference + solve) /
     sumo_ms (inject + SUMO step) [ms] wall times; solver_status, solver_iterations,
-    solver_success, fallback ('none' | 'shifted' | 'brake'); n_agents observed; collision: the
+    solver_success, fallback ('none' | 'shifted' | 'brake'); n_agents observed, n_planned of
+    them given to the planner; collision: the
     ego's footprint touches an agent's at this observation (ground truth); sumo_collision: SUMO
     reported an ego collision in the step that follows (cross-check). Columns derived after
     the episode (``min_dist``, ``ttc``, ``accel``, ``jerk``) are added by the runner.
@@ -68,6 +69,7 @@ class StepRecord:
     solver_success: bool
     fallback: str
     n_agents: int
+    n_planned: int
     collision: bool
     sumo_collision: bool
 

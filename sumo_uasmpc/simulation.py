@@ -48,6 +48,8 @@ MAX_YAW_ACCEL = 1.5
 ARRIVAL_TOLERANCE = 0.5
 #: [m] the ego's front bumper stops this far before a red light's stop line.
 STOP_LINE_MARGIN = 1.0
+#: agents observed beyond planner.a_max (followers are observed and scored, not planned around)
+OBSERVE_EXTRA = 4
 #: [m/s^2] deceleration the reference uses to stop (``reference_trajectory``'s max_decel).
 COMFORT_DECEL = 3.0
 
@@ -94,6 +96,16 @@ def actuate(
     heading = (ego.heading + rate * step + math.pi) % (2 * math.pi) - math.pi
     position = ego.position + speed * step * np.array([math.cos(heading), math.sin(heading)])
     return position, heading, speed, rate
+
+
+def _seed_everything(seed: int) -> None:
+    """numpy's and (when loaded) torch's global seeds; SUMO gets ``--seed`` from the bridge and
+    the perception model its own seeded generator."""
+    import sys
+
+    np.random.seed(seed)
+    if "torch" in sys.modules:
+        sys.modules["torch"].manual_seed(seed)
 
 
 def _make_planner(cfg: RunConfig, horizon: Horizon):
@@ -158,6 +170,7 @@ def run_episode(
         horizon = Horizon.named(cfg.planner.horizon)
         predictor = _make_predictor(cfg, horizon)
         planner = _make_planner(cfg, horizon)
+        _seed_everything(cfg.seed)  # after the predictor, which may import torch
         ego_spec = EgoSpec(
             route_edges=tuple(scenario.ego_route),
             depart=scenario.ego_depart,
@@ -172,8 +185,9 @@ def run_episode(
         sumo_collisions = 0
         path = lanes = None
         wall0 = time.perf_counter()
+        # observe a few more agents than the planner takes: followers are left out of the plan
         bridge = SumoBridge(run, ego_spec, controlled=True, radius=cfg.scenario.radius,
-                            a_max=max(cfg.planner.a_max, 1))
+                            a_max=cfg.planner.a_max + OBSERVE_EXTRA)
         planner.reset()
         try:
             bridge.start()
@@ -273,20 +287,22 @@ class _Loop:
         from sumo_uasmpc.planning.reference import is_follower, leader_stop_point, reference_trajectory
 
         t0 = time.perf_counter()
-        agents = obs.agents[: cfg.planner.a_max]
-        predictions = self.predictor.predict(Observation(obs.time, obs.ego, agents), self.horizon)
+        predictions = self.predictor.predict(obs, self.horizon)
         t1 = time.perf_counter()
+        # the planner gets the nearest A_max agents that are not followers in the ego's lane
+        keep = [i for i, a in enumerate(obs.agents)
+                if not is_follower(self.path, s_now, obs.ego, a)][: cfg.planner.a_max]
+        agents = tuple(obs.agents[i] for i in keep)
         limit = bridge.speed_limit()
         stops = [p for p in (self._stop_line(s_now, obs.ego.speed),
-                             leader_stop_point(self.path, s_now, obs.ego, obs.agents, self.horizon))
+                             leader_stop_point(self.path, s_now, obs.ego, agents, self.horizon))
                  if p is not None]
         reference = reference_trajectory(
             self.path, obs.ego, self.horizon, desired_speed=cfg.ego.desired_speed,
             speed_limit=limit, s_hint=s_now, stop_at=min(stops) if stops else None,
         )
-        keep = [i for i, a in enumerate(agents) if not is_follower(self.path, s_now, obs.ego, a)]
         plan: Plan = self.planner.plan(PlannerInput(
-            obs.ego, tuple(agents[i] for i in keep), tuple(predictions[i] for i in keep), reference
+            obs.ego, agents, tuple(predictions[i] for i in keep), reference
         ))
         t2 = time.perf_counter()
         position, heading, speed, self.yaw_rate = actuate(
@@ -301,9 +317,8 @@ class _Loop:
         collisions = bridge.ego_collisions()
         self.sumo_collisions += len(collisions)
         timing = (t0 - t_obs, t1 - t0, t2 - t1, t3 - t2)
-        obs_agents = Observation(obs.time, obs.ego, agents)
-        self._record(obs_agents, s_now, t_obs, plan, speed, predictions, timing, contact,
-                     bool(collisions), limit)
+        self._record(obs, s_now, t_obs, plan, speed, predictions, timing, contact,
+                     bool(collisions), limit, planned=len(agents))
 
     def _stop_line(self, s_now: float, speed: float) -> Optional[float]:
         """Arc length [m] where the ego's centre must stop for the next traffic light, or None.
@@ -322,7 +337,7 @@ class _Loop:
 
     def _record(self, obs: Observation, s_now: float, t_obs: float, plan: Optional[Plan],
                 applied: Optional[float], predictions, timing, contact: bool,
-                sumo_collision: bool, limit: Optional[float] = None) -> None:
+                sumo_collision: bool, limit: Optional[float] = None, planned: int = 0) -> None:
         """One row of the history. Without a plan (the final state) the plan fields are NaN."""
         nan = float("nan")
         observe_ms, predict_ms, plan_ms, sumo_ms = (
@@ -344,7 +359,8 @@ class _Loop:
                 solver_iterations=plan.iterations if plan else 0,
                 solver_success=plan.success if plan else True,
                 fallback=plan.fallback if plan else "none",
-                n_agents=len(obs.agents), collision=contact, sumo_collision=sumo_collision,
+                n_agents=len(obs.agents), n_planned=planned, collision=contact,
+                sumo_collision=sumo_collision,
             ),
             obs, predictions, plan,
         )
