@@ -21,7 +21,7 @@ from typing import Optional, Sequence
 EXIT_BAD_INPUT = 2
 
 #: Modules that add further commands (``register(subparsers)``), imported when the CLI starts.
-COMMAND_MODULES: tuple[str, ...] = ("sumo_uasmpc.cli_experiments",)
+COMMAND_MODULES: tuple[str, ...] = ("sumo_uasmpc.cli_experiments", "sumo_uasmpc.cli_generate", "sumo_uasmpc.cli_predict")
 
 #: Summary metrics printed after a run, in this order, with their display names.
 TABLE_ROWS = [
@@ -76,6 +76,8 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="override a config field, e.g. planner.alpha=2 (repeatable)")
     run.add_argument("--out", type=Path, help="output folder (default: runs/<scenario>-<hash>)")
     run.add_argument("--net", type=Path, help="any SUMO .net.xml (user network)")
+    run.add_argument("--scenario", type=Path, metavar="DIR",
+                     help="a scenario folder written by `sumo-uasmpc generate`")
     run.add_argument("--ego-from", help="ego start edge on --net")
     run.add_argument("--ego-to", help="ego destination edge on --net")
     run.add_argument("--routes", type=Path, action="append", default=[],
@@ -90,8 +92,12 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 def _run_overrides(args: argparse.Namespace) -> list[str]:
-    """Translate the --net family of flags into config overrides."""
+    """Translate --scenario and the --net family of flags into config overrides."""
     out = list(args.overrides)
+    if args.scenario is not None:
+        if args.net is not None:
+            raise BadInput("--scenario: cannot be combined with --net")
+        out += ["scenario.name=null", f"scenario.dir={args.scenario}"]
     if args.net is not None:
         out += ["scenario.name=null", f"scenario.net={args.net}"]
         if args.ego_from:
@@ -121,7 +127,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, _run_overrides(args))
     if args.quiet:
         cfg = cfg.model_copy(update={"logging": cfg.logging.model_copy(update={"progress": False})})
-    name = cfg.scenario.name or (cfg.scenario.net.name.split(".")[0] if cfg.scenario.net else "run")
+    name = cfg.scenario.name or (cfg.scenario.net.name.split(".")[0] if cfg.scenario.net else
+                                 cfg.scenario.dir.name if cfg.scenario.dir else "run")
     out = args.out or Path("runs") / f"{name}-{cfg.config_hash()[:8]}"
     result = run_episode(cfg, out)
     print(format_summary(result.summary))

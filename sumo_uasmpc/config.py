@@ -38,15 +38,19 @@ class _Strict(BaseModel):
 class ScenarioConfig(_Strict):
     """Which network, traffic and ego route to run.
 
-    Either ``name`` (a default scenario shipped in ``networks/`` and ``routes/``), or ``net``
-    (any SUMO ``.net.xml``) with ``ego_from``/``ego_to`` edges (or an explicit ``ego_route``)
-    and either ``routes`` files or a ``density`` for generated background traffic.
+    Either ``name`` (a default scenario shipped in ``networks/`` and ``routes/``; with
+    ``density`` [veh/h/lane] its traffic is regenerated at that density), or ``dir`` (a
+    scenario folder written by ``sumo-uasmpc generate``), or ``net`` (any SUMO ``.net.xml``)
+    with ``ego_from``/``ego_to`` edges (or an explicit ``ego_route``) and either ``routes``
+    files or a ``density`` [veh/h] for generated background traffic.
     """
 
     name: Optional[str] = "four_way_priority"
+    dir: Optional[Path] = Field(default=None, description="scenario folder (sumo-uasmpc generate)")
     net: Optional[Path] = None
     routes: tuple[Path, ...] = ()
-    density: Optional[float] = Field(default=None, gt=0, description="[veh/h] generated traffic")
+    density: Optional[float] = Field(default=None, gt=0,
+                                     description="[veh/h/lane] with name, [veh/h] with net: generated traffic")
     ego_from: Optional[str] = None
     ego_to: Optional[str] = None
     ego_route: tuple[str, ...] = ()
@@ -57,6 +61,15 @@ class ScenarioConfig(_Strict):
 
     @model_validator(mode="after")
     def _one_source(self) -> "ScenarioConfig":
+        if self.dir is not None:
+            if self.net is not None:
+                raise ValueError("give either a scenario folder (dir) or a net file, not both")
+            if "name" in self.model_fields_set and self.name:
+                raise ValueError("give either a default scenario name or a scenario folder (dir), not both")
+            if self.routes or self.ego_from or self.ego_to or self.density is not None:
+                raise ValueError("a scenario folder (dir) brings its own traffic and ego route; "
+                                 "routes, ego_from, ego_to and density are not allowed with it")
+            return self
         if self.net is not None:
             if not self.ego_route and not (self.ego_from and self.ego_to):
                 raise ValueError("a user network (net) needs ego_route or both ego_from and ego_to")
@@ -228,7 +241,8 @@ def _resolve(p: Optional[Path], base: Path) -> Optional[Path]:
 def _resolve_paths(cfg: RunConfig, base: Path) -> RunConfig:
     sc = cfg.scenario
     sc = sc.model_copy(
-        update={"net": _resolve(sc.net, base), "routes": tuple(_resolve(r, base) for r in sc.routes)}
+        update={"net": _resolve(sc.net, base), "dir": _resolve(sc.dir, base),
+                "routes": tuple(_resolve(r, base) for r in sc.routes)}
     )
     pred = cfg.predictor.model_copy(update={"checkpoint": _resolve(cfg.predictor.checkpoint, base)})
     return cfg.model_copy(update={"scenario": sc, "predictor": pred})

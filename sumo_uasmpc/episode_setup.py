@@ -1,8 +1,10 @@
 """Turn a validated ``RunConfig`` into the concrete files and ego route of one episode.
 
-Two sources: a default scenario shipped with the project (``scenario.name``), or any user
-network (``scenario.net``) with the ego route computed between two edges and background
-traffic from route files or generated at a density. All checks (files exist, edges exist
+Three sources: a default scenario shipped with the project (``scenario.name``; with
+``scenario.density`` its traffic is regenerated at that density, seeded by ``cfg.seed``), a
+scenario folder written by ``sumo-uasmpc generate`` (``scenario.dir``), or any user network
+(``scenario.net``) with the ego route computed between two edges and background traffic from
+route files or generated at a density. All checks (files exist, edges exist
 and connect) run here, before SUMO starts and before anything is written.
 """
 
@@ -67,16 +69,28 @@ def resolve_scenario(cfg: RunConfig, work: Path) -> ResolvedScenario:
     from sumo_uasmpc.sumo import scenario as sc
 
     s = cfg.scenario
-    if s.net is None:
-        base = sc.default_scenario(s.name, PROJECT_ROOT)
+    if s.dir is not None or s.net is None:
+        if s.dir is not None:
+            from sumo_uasmpc.sumo.suite import load_scenario_dir
+
+            base = load_scenario_dir(s.dir)
+        else:
+            base = sc.default_scenario(s.name, PROJECT_ROOT)
+        route_files = tuple(Path(p) for p in base.route_files)
+        density = base.density_veh_h_lane
+        if s.dir is None and s.density is not None:  # the default scenario's traffic at another density
+            out = work / f"{base.name}-{s.density:g}.rou.xml"
+            route_files = (sc.write_default_traffic(base.name, out, s.density, seed=cfg.seed),)
+            density = float(s.density)
+        ego_route = sc.check_route(base.net_file, tuple(s.ego_route)) if s.ego_route else tuple(base.ego_route)
         return ResolvedScenario(
             name=base.name,
             net_file=Path(base.net_file),
-            route_files=tuple(Path(p) for p in base.route_files),
-            ego_route=tuple(s.ego_route) or tuple(base.ego_route),
+            route_files=route_files,
+            ego_route=ego_route,
             ego_depart=s.ego_depart if s.ego_depart is not None else base.ego_depart,
             time_limit=s.time_limit if s.time_limit is not None else base.time_limit,
-            density=base.density_veh_h_lane,
+            density=density,
             density_unit="veh/h/lane",
         )
 

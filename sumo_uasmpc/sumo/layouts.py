@@ -10,8 +10,9 @@ Layouts (defaults in brackets; ``lanes``, ``speed`` and ``approach_length`` can 
 
 * ``four_way_priority``: unsignalized cross, major road E-W, minor N-S yields [1 lane per
   approach, 13.89 m/s, 200 m arms]. Ego from the south (minor) arm: left, straight, right.
-* ``four_way_signalized``: the same cross with a fixed-time signal (70 s cycle), 2 m sidewalks
-  and zebra crossings on all four arms (pedestrians walk across them). Ego as above.
+* ``four_way_signalized``: the same cross with a fixed-time signal (92 s cycle ending in an
+  exclusive pedestrian phase, permissive left turns), 2 m sidewalks and zebra crossings on
+  all four arms (pedestrians walk across them). Ego as above.
 * ``t_junction``: major road W-E, a minor stem from the south that yields [1 lane, 13.89 m/s,
   200 m]. Ego from the stem: left, right (there is no straight on).
 * ``roundabout``: single-lane ring (20 m radius, 8.33 m/s), four arms [1 lane, 13.89 m/s,
@@ -19,7 +20,8 @@ Layouts (defaults in brackets; ``lanes``, ``speed`` and ``approach_length`` can 
   (1st exit), straight (2nd), left (3rd).
 * ``arterial``: signalized cross of two 2-lane-per-direction roads, each approach widening
   to 3 lanes over its last 60 m: an exclusive left-turn lane (protected left phase), a
-  through lane, a through-and-right lane [2 through lanes, 16.67 m/s, 250 m arms]. Ego from
+  through lane, a through-and-right lane [2 through lanes, 16.67 m/s, 250 m arms]; signal: through green
+  30 s with permissive lefts, then a protected 8 s left phase, per direction group. Ego from
   the south: left, straight, right.
 * ``highway_merge``: a 2-lane motorway (27.78 m/s, 600 m upstream) with a 1-lane on-ramp
   (300 m, 22.22 m/s) that becomes a 250 m acceleration lane ending in a zipper merge, then
@@ -42,6 +44,7 @@ __all__ = [
     "Source",
     "build_layout",
     "default_params",
+    "exclusive_pedestrian_programme",
 ]
 
 MANEUVERS: tuple[str, ...] = ("left", "straight", "right", "merge")
@@ -92,7 +95,9 @@ class Layout:
     netconvert_options: extra netconvert arguments; sources: background traffic entries;
     ego_routes: manoeuvre -> ego route edges; crossings: (from edge, to edge) sidewalk pairs a
     pedestrian walks between (each crosses one arm on its crossing); ego_depart, time_limit [s];
-    signalized: has traffic lights.
+    signalized: has traffic lights; motorway: a motorway (its own density levels);
+    pedestrian_phase: if set, the signal programme is rebuilt with an exclusive pedestrian
+    phase (:func:`exclusive_pedestrian_programme`) and kept as ``network.tll.xml``.
     """
 
     name: str
@@ -106,6 +111,7 @@ class Layout:
     time_limit: float  # [s]
     signalized: bool
     motorway: bool = False
+    pedestrian_phase: Optional[tuple[float, float, float]] = None  # [s] (walk, clearance, offset)
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -116,7 +122,8 @@ JUNCTION_RADIUS = 8.0  # [m] urban kerb radius that trucks and buses turn throug
 URBAN_DEPART = 30.0  # [s] traffic has reached the junction on every arm by then
 URBAN_TIME_LIMIT = 120.0  # [s] ~400 m route (~30 s) plus waiting for gaps, a green, or pedestrians
 #: Static signal timing (netconvert builds the phases): green per direction group [s], yellow,
-#: all-red clearance; as in the default four_way_signalized scenario.
+#: all-red clearance. The all-red is 3 s (the default scenarios' 1 s let a left turner still
+#: clearing the junction meet the next group's left turner: a background collision).
 TLS_TIMES = ("--tls.green.time", "30", "--tls.yellow.time", "4", "--tls.allred.time", "3")
 
 #: Arm -> unit vector from the centre (x east, y north).
@@ -217,7 +224,57 @@ def _four_way(p: LayoutParams, signalized: bool) -> Layout:
     ego = {turn: (_in("S"), _out(exit_arm)) for turn, exit_arm in TURNS["S"].items()}
     crossings = tuple((_in(arm), _out(arm)) for arm in ARMS) if signalized else ()
     return Layout(name, p, {"nod": nodes, "edg": edges}, options, sources, ego, crossings,
-                  URBAN_DEPART, URBAN_TIME_LIMIT, signalized)
+                  URBAN_DEPART, URBAN_TIME_LIMIT, signalized,
+                  pedestrian_phase=(*PEDESTRIAN_PHASE, SIGNAL_OFFSET) if signalized else None)
+
+
+#: [s] walk and clearance time of the exclusive pedestrian phase of four_way_signalized.
+#: Pedestrians cross only while every vehicle has red: with crossings green beside the
+#: vehicle greens, turning vehicles wait for pedestrians inside the junction, and SUMO's
+#: junction model then lets a second turning vehicle run into the waiting one (seen as
+#: background-background junction collisions at 300 veh/h/lane).
+PEDESTRIAN_PHASE = (12.0, 6.0)
+#: [s] programme offset of four_way_signalized (92 s cycle: E-W green 30, yellow 4, all-red 3,
+#: N-S green 30, yellow 4, all-red 3, pedestrians 12, clearance 6). With it the ego (departing
+#: at 30 s from the south) reaches the stop line on red, waits about 14 s, then goes on the
+#: N-S green (a left turn then yields to oncoming traffic).
+SIGNAL_OFFSET = 20.0
+
+
+def exclusive_pedestrian_programme(net_xml: bytes, walk: float, clearance: float,
+                                   offset: float = 0.0) -> ET.Element:
+    """A ``<tlLogic>`` file for every traffic light of ``net_xml`` (a built network) whose
+    crossings get green only in an added all-vehicles-red phase.
+
+    The vehicle phases are netconvert's, with every crossing link set to red (consecutive
+    phases that become identical are merged); then ``walk`` [s] with all crossings green and
+    ``clearance`` [s] with everything red; ``offset`` [s] is the programme offset. Link indices
+    are those of ``net_xml``: build the final network from the same sources plus this file.
+    """
+    net = ET.fromstring(net_xml)
+    walking = {e.get("id") for e in net.findall("edge") if e.get("function") == "walkingarea"}
+    crossing_links: dict[str, set[int]] = {}
+    for c in net.findall("connection"):
+        if c.get("tl") is not None and c.get("from") in walking:
+            crossing_links.setdefault(c.get("tl"), set()).add(int(c.get("linkIndex")))
+    root = _root("tlLogics", "exclusive pedestrian phase: crossings green only while all vehicles have red")
+    for tl in net.findall("tlLogic"):
+        cross = crossing_links.get(tl.get("id"), set())
+        phases: list[list] = []
+        for ph in tl.findall("phase"):
+            state = "".join("r" if i in cross else ch for i, ch in enumerate(ph.get("state")))
+            if phases and phases[-1][1] == state:
+                phases[-1][0] += float(ph.get("duration"))
+            else:
+                phases.append([float(ph.get("duration")), state])
+        n = len(phases[0][1]) if phases else 0
+        phases.append([walk, "".join("G" if i in cross else "r" for i in range(n))])
+        phases.append([clearance, "r" * n])
+        out = ET.SubElement(root, "tlLogic", {"id": tl.get("id"), "type": "static",
+                                              "programID": tl.get("programID"), "offset": _fmt(offset)})
+        for duration, state in phases:
+            ET.SubElement(out, "phase", {"duration": _fmt(duration), "state": state})
+    return root
 
 
 def _t_junction(p: LayoutParams) -> Layout:

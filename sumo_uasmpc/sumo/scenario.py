@@ -21,6 +21,10 @@ User networks (``--net``): :func:`ego_route_between` finds a passenger-car route
 edges with sumolib, :func:`generate_traffic` writes random traffic with SUMO's
 ``randomTrips.py``. Bad input raises :class:`ScenarioError`, and no output file is written.
 
+Generated scenarios (six layouts, manoeuvres, density levels, the standard suite) are built
+on this module by ``sumo_uasmpc.sumo.layouts`` (network builders) and
+``sumo_uasmpc.sumo.suite`` (traffic, scenario folders, suites); see docs/scenarios.md.
+
 This module never imports libsumo (only ``bridge`` does): it uses sumolib and the SUMO
 binaries through subprocesses.
 """

@@ -33,7 +33,6 @@ import os
 import random
 import re
 import shutil
-import subprocess
 import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -94,6 +93,7 @@ MIX_THROUGH = {"car": 0.70, "truck": 0.10, "bus": 0.06, "motorcycle": 0.08, "bic
 MIX_LIGHT = {"car": 0.86, "motorcycle": 0.08, "bicycle": 0.06}
 MIX_MOTORWAY = {"car": 0.80, "truck": 0.13, "bus": 0.03, "motorcycle": 0.04}
 MIX_RAMP = {"car": 0.95, "motorcycle": 0.05}
+MIXES = {"through": MIX_THROUGH, "light": MIX_LIGHT, "motorway": MIX_MOTORWAY, "ramp": MIX_RAMP}
 
 #: Further vehicle types (SUMO Krauss): sizes [m], accel/decel [m/s^2], maxSpeed [m/s].
 EXTRA_VEHICLE_TYPES: tuple[dict[str, str], ...] = (
@@ -220,10 +220,11 @@ def _departures(count: int, begin: float, end: float, phase: float, rng: random.
     return sorted(out)
 
 
-def _mix_for(source: lay.Source, move: lay.Movement) -> dict[str, float]:
+def _mix_for(source: lay.Source, move: lay.Movement) -> str:
+    """Name of the class mix (in MIXES) of a movement."""
     if source.motorway:
-        return MIX_MOTORWAY if move.heavy else MIX_RAMP
-    return MIX_THROUGH if move.heavy else MIX_LIGHT
+        return "motorway" if move.heavy else "ramp"
+    return "through" if move.heavy else "light"
 
 
 def _vehicle_counts(r: _Resolved, window: float) -> dict[str, int]:
@@ -241,9 +242,14 @@ def _traffic_xml(r: _Resolved, edge_lengths: Mapping[str, float]) -> tuple[ET.El
     counts = _vehicle_counts(r, window)
     ped_rate = PEDESTRIAN_RATIO * r.density if lo.crossings else 0.0
 
+    minor = sorted(s.edge for s in lo.sources if s.rate_factor != 1.0)
+    scaled = ""
+    if minor:
+        factor = next(s.rate_factor for s in lo.sources if s.rate_factor != 1.0)
+        scaled = f" (minor approaches {' '.join(minor)}: {_fmt(factor)} x that)"
     root = ET.Element("routes")
     root.append(ET.Comment(
-        f" {lo.name}: background traffic {_fmt(r.density)} {DENSITY_UNIT} on every approach lane, departures in "
+        f" {lo.name}: background traffic {_fmt(r.density)} {DENSITY_UNIT} on every approach lane{scaled}, departures in "
         f"[0, {_fmt(window)}) s, seed {r.spec.seed}; pedestrians {_fmt(ped_rate)} {PEDESTRIAN_UNIT}. "
         f"Ego (added by the bridge, not in this file): {r.spec.maneuver}, route {' '.join(ego_route)}, "
         f"depart {_fmt(depart)} s. "))
@@ -256,23 +262,26 @@ def _traffic_xml(r: _Resolved, edge_lengths: Mapping[str, float]) -> tuple[ET.El
             ET.SubElement(root, "route", {"id": f"{source.edge}.{move.turn}", "edges": " ".join(move.edges)})
 
     items: list[tuple[float, int, str, ET.Element]] = []  # (depart, kind order, id, element)
-    by_class: dict[str, int] = {}
+    slots: list[tuple[float, str, str, str]] = []  # (depart, vehicle id, route id, mix name)
     for i, source in enumerate(lo.sources):
         gap = (depart - EGO_LEAD_GAP, depart + EGO_CLEAR_WINDOW) if source.edge == ego_route[0] else None
         times = _departures(counts[source.edge], 0.0, window, (i * 0.37) % 1.0, rng, gap)
         turns = _weighted_cycle({m.turn: m.share for m in source.movements}, len(times), rng)
         moves = {m.turn: m for m in source.movements}
-        types = [""] * len(times)
-        for turn, move in moves.items():  # exact class shares per movement, seeded order
-            idx = [k for k, t in enumerate(turns) if t == turn]
-            for k, vtype in zip(idx, _weighted_cycle(_mix_for(source, move), len(idx), rng)):
-                types[k] = vtype
-        for k, (t, turn, vtype) in enumerate(zip(times, turns, types)):
-            vid = f"{source.edge}.{k}"
-            el = ET.Element("vehicle", {"id": vid, "type": vtype, "route": f"{source.edge}.{turn}",
-                                        "depart": f"{t:.1f}", "departLane": "best", "departSpeed": "max"})
-            items.append((t, 0, vid, el))
-            by_class[vtype] = by_class.get(vtype, 0) + 1
+        for k, (t, turn) in enumerate(zip(times, turns)):
+            slots.append((t, f"{source.edge}.{k}", f"{source.edge}.{turn}", _mix_for(source, moves[turn])))
+    # classes with exact shares per mix over the whole scenario (per movement, the small counts
+    # would round the rare classes away), in a seeded order
+    types: dict[str, str] = {}
+    for mix_name in sorted({m for *_, m in slots}):
+        ids = [vid for _t, vid, _r, m in slots if m == mix_name]
+        types.update(zip(ids, _weighted_cycle(MIXES[mix_name], len(ids), rng)))
+    by_class: dict[str, int] = {}
+    for t, vid, route, _mix in slots:
+        el = ET.Element("vehicle", {"id": vid, "type": types[vid], "route": route, "depart": f"{t:.1f}",
+                                    "departLane": "best", "departSpeed": "max"})
+        items.append((t, 0, vid, el))
+        by_class[types[vid]] = by_class.get(types[vid], 0) + 1
     n_persons = 0
     if lo.crossings:
         per_crossing = int(round(ped_rate * window / 3600.0))
@@ -308,12 +317,12 @@ def _sumo_version() -> str:
     return match.group(1) if match else first.strip()
 
 
-def _sumocfg(has_routes: bool = True) -> ET.Element:
+def _sumocfg() -> ET.Element:
+    """``scenario.sumocfg`` (paths relative to the folder) with the project's safety options."""
     root = ET.Element("configuration")
     inp = ET.SubElement(root, "input")
     ET.SubElement(inp, "net-file", {"value": f"{NET_NAME}.net.xml"})
-    if has_routes:
-        ET.SubElement(inp, "route-files", {"value": ROUTES_NAME})
+    ET.SubElement(inp, "route-files", {"value": ROUTES_NAME})
     proc = ET.SubElement(root, "processing")
     for key, value in (("collision.action", "warn"), ("collision.mingap-factor", "0"),
                        ("collision.check-junctions", "true"), ("time-to-teleport", "-1")):  # fmt: skip
@@ -334,12 +343,16 @@ def _build_files(r: _Resolved, name: str, net_cache: Optional[dict] = None) -> t
     lo = r.layout
     sources = {k: _xml_bytes(v) for k, v in lo.sources_xml.items()}
     key = (lo.name, lo.params, lo.netconvert_options)
-    if net_cache is not None and key in net_cache:
-        net = net_cache[key]
-    else:
+    if net_cache is None or key not in net_cache:
         net = netconvert_plain(NET_NAME, sources, lo.netconvert_options)
+        if lo.pedestrian_phase is not None:  # rebuild with the signal programme of the crossings
+            tll = _xml_bytes(lay.exclusive_pedestrian_programme(net, *lo.pedestrian_phase))
+            net = netconvert_plain(NET_NAME, {**sources, "tll": tll}, lo.netconvert_options)
+            sources["tll"] = tll
         if net_cache is not None:
-            net_cache[key] = net
+            net_cache[key] = (net, sources)
+    if net_cache is not None:
+        net, sources = net_cache[key]
     traffic, summary = _traffic_xml(r, _edge_lengths(net))
     files = {f"{NET_NAME}.{k}.xml": v for k, v in sources.items()}
     files[f"{NET_NAME}.net.xml"] = net
@@ -540,6 +553,9 @@ SAFETY_OPTIONS = (
 )  # fmt: skip
 
 
+MEET_RADIUS = 30.0  # [m] an agent this close to the ego (centre distance of front points) "met" it
+
+
 @dataclass(frozen=True)
 class ExpertCheck:
     """Result of running a scenario with SUMO's own driver as the ego (the ``sumo`` binary).
@@ -547,7 +563,8 @@ class ExpertCheck:
     arrived: the ego reached the end of its route within the time limit; travel_time [s] (nan
     if not); teleports, collisions: totals over all agents; loaded/inserted: vehicles (ego
     included) in the window; persons: persons loaded; errors: SUMO error lines;
-    collision_report: one line per collision from SUMO's collision output."""
+    collision_report: one line per collision from SUMO's collision output; met: ids of the
+    vehicles and persons that came within MEET_RADIUS of the driving ego (sorted)."""
 
     arrived: bool
     travel_time: float  # [s]
@@ -558,6 +575,7 @@ class ExpertCheck:
     persons: int
     errors: tuple[str, ...] = field(default_factory=tuple)
     collision_report: tuple[str, ...] = field(default_factory=tuple)  # 'time collider victim type lane'
+    met: tuple[str, ...] = field(default_factory=tuple)  # agents within MEET_RADIUS of the ego
 
     @property
     def ok(self) -> bool:
@@ -584,12 +602,13 @@ def expert_check(folder: Path | str, seed: int = 1, ego_length: float = 4.8, ego
         (d / "ego.rou.xml").write_bytes(_xml_bytes(root))
         cmd = [sumo_binary("sumo"), "-n", sc.net_file, "-r", ",".join(str(p) for p in (*sc.route_files, d / "ego.rou.xml")),
                "--end", _fmt(sc.end_time), "--seed", str(seed), "--statistic-output", d / "stats.xml",
-               "--tripinfo-output", d / "trips.xml", "--collision-output", d / "coll.xml", "--no-warnings", "true", *SAFETY_OPTIONS]
+               "--tripinfo-output", d / "trips.xml", "--collision-output", d / "coll.xml", "--fcd-output", d / "fcd.xml", "--no-warnings", "true", *SAFETY_OPTIONS]
         proc = _run(cmd)
         if proc.returncode != 0:
             raise RuntimeError(f"sumo failed on {folder}: {_last_error_line(proc)}")
         st = ET.parse(d / "stats.xml").getroot()
         ego = ET.parse(d / "trips.xml").getroot().find("tripinfo[@id='ego']")
+        met = _met(d / "fcd.xml")
         report = tuple(f"{c.get('time')} {c.get('collider')} {c.get('victim')} {c.get('type')} {c.get('lane')}"
                        for c in ET.parse(d / "coll.xml").getroot().iter("collision"))
     errors = tuple(ln for ln in proc.stderr.splitlines() if "error" in ln.lower())
@@ -604,16 +623,54 @@ def expert_check(folder: Path | str, seed: int = 1, ego_length: float = 4.8, ego
         persons=int(st.find("persons").get("loaded")) if st.find("persons") is not None else 0,
         errors=errors,
         collision_report=report,
+        met=met,
     )
+
+
+def _met(fcd: Path) -> tuple[str, ...]:
+    """Agents within MEET_RADIUS [m] of the ego in an FCD file (streamed: files can be large)."""
+    met: set[str] = set()
+    for _event, ts in ET.iterparse(fcd):
+        if ts.tag != "timestep":
+            continue
+        pos = {a.get("id"): (float(a.get("x")), float(a.get("y"))) for a in ts}
+        ego = pos.pop("ego", None)
+        if ego is not None:
+            met.update(a for a, (x, y) in pos.items() if math.hypot(x - ego[0], y - ego[1]) < MEET_RADIUS)
+        ts.clear()
+    return tuple(sorted(met))
 
 
 # ----------------------------------------------------------------------------------- figures
 
 
-def plot_scenario(folder: Path | str, out_png: Path | str, *, margin: float = 40.0) -> Path:
+def _route_shape(net, edges: tuple[str, ...]) -> list[tuple[float, float]]:
+    """Centreline [m] of a car route through ``net`` (sumolib, internal lanes loaded): each
+    edge's lane that connects to the next edge, and the junction-internal lanes between."""
+    pts: list[tuple[float, float]] = []
+    lane = None
+    for a, b in zip(edges, edges[1:]):
+        conns = [c for c in net.getEdge(a).getOutgoing()[net.getEdge(b)] if c.getFromLane().allows("passenger")]
+        conn = min(conns, key=lambda c: abs(c.getFromLane().getIndex() - (lane.getIndex() if lane else 0)))
+        pts += list(conn.getFromLane().getShape())
+        via = conn.getViaLaneID()
+        while via:  # a junction can split a movement into several internal lanes
+            internal = net.getLane(via)
+            pts += list(internal.getShape())
+            nxt = [c for c in internal.getOutgoing() if c.getViaLaneID()]
+            via = nxt[0].getViaLaneID() if nxt else ""
+        lane = conn.getToLane()
+    last = lane or [ln for ln in net.getEdge(edges[-1]).getLanes() if ln.allows("passenger")][0]
+    pts += list(last.getShape())
+    return pts
+
+
+def plot_scenario(folder: Path | str, out_png: Path | str, *, view_radius: float = 70.0,
+                  margin: float = 40.0) -> Path:
     """Draw the scenario's network from its lane shapes (roads grey, sidewalks and crossings
     light, junctions dark) with the ego route in red, to ``out_png`` (matplotlib, Agg).
-    The view is the ego route's bounding box plus ``margin`` [m]."""
+    The view is the square of half-width ``view_radius`` [m] around the junction, or for the
+    motorway merge the ego route's bounding box plus ``margin`` [m]."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -625,48 +682,46 @@ def plot_scenario(folder: Path | str, out_png: Path | str, *, margin: float = 40
     sc = load_scenario_dir(folder)
     desc = yaml.safe_load((Path(folder) / YAML_NAME).read_text())
     net = sumolib.net.readNet(str(sc.net_file), withInternal=True, withPedestrianConnections=True)
-    fig, ax = plt.subplots(figsize=(6, 6), dpi=120)
+    wide = desc["layout"] == "highway_merge"
+    fig, ax = plt.subplots(figsize=(10, 3.4) if wide else (6, 6), dpi=120)
 
-    def draw(shape, width, color, z):
+    def draw(shape, width, color, z, hatch=None):
         if len(shape) < 2:
             return
         poly = LineString(shape).buffer(width / 2.0, cap_style="flat", join_style="round")
         for geom in getattr(poly, "geoms", [poly]):
             if not geom.is_empty:
-                ax.add_patch(MplPolygon(list(geom.exterior.coords), closed=True, fc=color, ec="none", zorder=z))
+                ax.add_patch(MplPolygon(list(geom.exterior.coords), closed=True, fc=color, zorder=z, hatch=hatch,
+                                        ec="#555555" if hatch else "none", lw=0.3))
 
     for edge in net.getEdges(withInternal=True):
         for lane in edge.getLanes():
             ped_only = lane.allows("pedestrian") and not lane.allows("passenger")
             func = edge.getFunction()
             color = "#d9d9d9" if ped_only else ("#8c8c8c" if func == "internal" else "#6f6f6f")
-            if func == "crossing":
-                color = "#f0f0f0"
+            if func == "crossing":  # zebra stripes across the road
+                draw(lane.getShape(), lane.getWidth(), "white", 3, hatch="---")
+                continue
             draw(lane.getShape(), lane.getWidth(), color, 1 if ped_only else 2)
     for node in net.getNodes():
         shape = node.getShape()
         if len(shape) >= 3:
             ax.add_patch(MplPolygon(shape, closed=True, fc="#7a7a7a", ec="none", zorder=0))
-    pts = []
-    for eid in sc.ego_route:
-        edge = net.getEdge(eid)
-        lanes = [ln for ln in edge.getLanes() if ln.allows("passenger")]
-        pts += list(lanes[0].getShape())
-    route = [pts[0]]
-    for a, b in zip(sc.ego_route, sc.ego_route[1:]):
-        pass
-    route = pts
+    route = _route_shape(net, sc.ego_route)
     xs, ys = zip(*route)
+    if wide:  # the whole merge section, in a wide figure
+        cx, cy = (min(xs) + max(xs)) / 2.0, (min(ys) + max(ys)) / 2.0
+        half = (max(xs) - min(xs)) / 2.0 + margin
+        half_y = half * 3.0 / 10.0
+    else:  # the junction, where the manoeuvre happens
+        cx, cy, half = 0.0, 0.0, view_radius
+        half_y = half
+    inside = [p for p in route if abs(p[0] - cx) <= half and abs(p[1] - cy) <= half_y] or route
     ax.plot(xs, ys, color="red", lw=2.5, zorder=5, label=f"ego route ({desc['maneuver']})")
-    ax.annotate("", xy=route[-1], xytext=route[-2], zorder=6,
-                arrowprops={"arrowstyle": "-|>", "color": "red", "lw": 2.5, "mutation_scale": 18})
-    ax.plot(*route[0], "o", color="red", zorder=6)
-    lo_x, hi_x = min(xs) - margin, max(xs) + margin
-    lo_y, hi_y = min(ys) - margin, max(ys) + margin
-    half = max(hi_x - lo_x, hi_y - lo_y) / 2.0
-    cx, cy = (lo_x + hi_x) / 2.0, (lo_y + hi_y) / 2.0
+    ax.annotate("", xy=inside[-1], xytext=inside[-2], zorder=6,
+                arrowprops={"arrowstyle": "-|>", "color": "red", "lw": 2.5, "mutation_scale": 22})
     ax.set_xlim(cx - half, cx + half)
-    ax.set_ylim(cy - half, cy + half)
+    ax.set_ylim(cy - half_y, cy + half_y)
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
