@@ -9,6 +9,7 @@ Exit status: 0 done; 1 a sweep finished but some runs failed (recorded in the ta
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import logging
 from pathlib import Path
 
@@ -64,6 +65,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         raise BadInput("--address: only valid with --backend ray")
     if args.timeout is not None and args.timeout <= 0:
         raise BadInput(f"--timeout: must be > 0 s (got {args.timeout})")
+    if args.backend == "ray" and importlib.util.find_spec("ray") is None:
+        raise BadInput("--backend ray: Ray is not installed (pip install 'sumo-uasmpc[ray]')")
     out = args.out or Path("sweeps") / sweep.name
     try:
         outcome = run_sweep(sweep, out, backend=args.backend, workers=args.workers, address=args.address,

@@ -25,7 +25,8 @@ DEFAULT = str(ROOT / "configs" / "default.yaml")
 
 #: Columns that measure time, not behaviour: they differ between identical runs.
 TIMING = {"wall_time_s", "real_time_factor", "plan_time_ms_median", "plan_time_ms_p95",
-          "predict_time_ms_median", "run_time_s", "process_time_s", "started_at", "finished_at", "worker"}
+          "predict_time_ms_median", "run_time_s", "process_time_s", "cpu_time_s", "peak_rss_mb",
+          "started_at", "finished_at", "worker"}
 
 
 @pytest.fixture(autouse=True)
@@ -267,3 +268,12 @@ def test_store_lock_refuses_a_second_writer(tmp_path):
         a.unlock()
     b.lock()
     b.unlock()
+
+
+@pytest.mark.sumo
+def test_a_run_over_the_timeout_is_killed_and_recorded(tmp_path, capsys):
+    path = _sweep_file(tmp_path, {"seed": [0]}, time_limit=60.0)
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--workers", "1", "--timeout", "1", "--out", str(out), "--quiet"]) == 1
+    df = pd.read_parquet(out / "results.parquet")
+    assert list(df["status"]) == ["failed"] and df["error"][0] == "timed out after 1 s (worker killed)"

@@ -336,6 +336,20 @@ _CSS = ("body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 
         "text-align:center}img{max-width:100%}")
 
 
+#: Swept keys the tables split by (everything else swept is pooled into the means).
+_SPLIT_KEYS = {"planner.alpha", "planner.horizon", "predictor.name", "scenario.density"}
+
+
+def _pooled_keys(sweep_dir: Path) -> list[str]:
+    import json
+
+    try:
+        keys = json.loads((sweep_dir / "sweep.json").read_text()).get("keys", [])
+    except (OSError, ValueError):
+        return []
+    return [k for k in keys if k not in _SPLIT_KEYS]
+
+
 def write_report(sweep_dir: Path | str, out: Optional[Path | str] = None) -> ReportPaths:
     """Write ``report.md``, ``report.html``, PNG plots and ``tables/*.csv`` into ``out``
     (default ``SWEEP_DIR/report``). Raises ``ReportError`` if there is no results table or no
@@ -364,11 +378,13 @@ def write_report(sweep_dir: Path | str, out: Optional[Path | str] = None) -> Rep
         csvs.append(csv)
 
     failed = df[df["status"] != "ok"]
+    pooled = _pooled_keys(sweep_dir)
     head = [f"# Sweep report: {sweep_dir.name}", "",
             f"{len(df)} runs: {len(ok)} ok, {len(failed)} failed. Values: mean ± standard error over "
             "the ok runs (pandas `sem`, ddof 1); bold: best of the row (within a horizon in the "
             "first table). TTC: minimum time-to-collision of the episode (10 s = none projected "
-            "within 3 s). Numbers as CSV in `tables/`.", ""]
+            "within 3 s). Numbers as CSV in `tables/`."
+            + (f" Pooled over the swept keys {', '.join(pooled)}." if pooled else ""), ""]
     md = head + [_markdown(t) for t in tables] + ["## Plots", ""]
     md += [f"![{p.stem}]({p.name})" for p in figures]
     if len(failed):

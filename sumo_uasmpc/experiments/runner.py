@@ -70,6 +70,7 @@ def run_sweep(
     store = ResultStore(out)
     store.lock()
     try:
+        store.remove_stale_temp_files()
         old = store.read_manifest()
         if old is not None and set(r["run_id"] for r in old.get("runs", [])) != {r.run_id for r in sweep.runs}:
             log.info("%s held a different sweep (%s); finished runs shared with it are reused",

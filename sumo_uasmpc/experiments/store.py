@@ -36,7 +36,8 @@ RESULTS = "results.parquet"
 MANIFEST = "sweep.json"
 #: First columns of the results table, in order; then the swept parameters, density, metrics.
 LEAD_COLUMNS = ("run_id", "status", "error")
-TIMING_COLUMNS = ("started_at", "finished_at", "run_time_s", "process_time_s", "worker")
+TIMING_COLUMNS = ("started_at", "finished_at", "run_time_s", "process_time_s", "cpu_time_s",
+                  "peak_rss_mb", "worker")
 PROVENANCE_COLUMNS = ("package_version", "sumo_version", "git_commit", "python_version", "config_hash")
 
 
@@ -62,6 +63,12 @@ class ResultStore:
             os.close(fd)
             raise StoreLocked(f"{self.root}: another sweep is writing into this folder") from None
         self._lock_fd = fd
+
+    def remove_stale_temp_files(self) -> None:
+        """Delete temporary files a killed sweep left half-written (call with the lock held)."""
+        for name in (RESULTS, MANIFEST):
+            for tmp in self.root.glob(f".{name}.*"):
+                tmp.unlink(missing_ok=True)
 
     def unlock(self) -> None:
         if self._lock_fd is not None:
@@ -155,8 +162,9 @@ def results_frame(records: Iterable[dict[str, Any]], keys: list[str]) -> pd.Data
     """The results table: ``run_id, status, error``, the swept keys (dotted names), ``density``,
     every summary metric (union over runs; NaN/None where a run has none, e.g. a failed run),
     timings (``started_at``, ``finished_at`` ISO UTC; ``run_time_s`` episode, ``process_time_s``
-    whole worker [s]; ``worker`` host:pid) and provenance (package, SUMO, git, Python, config
-    hash). Rows are sorted by ``run_id``."""
+    whole worker, ``cpu_time_s`` worker CPU [s]; ``peak_rss_mb`` [MB] worker peak memory;
+    ``worker`` host:pid) and provenance (package, SUMO, git, Python, config hash).
+    Rows are sorted by ``run_id``."""
     rows = [record_row(r, keys) for r in records]
     if not rows:
         return pd.DataFrame(columns=[*LEAD_COLUMNS, *keys, "density", *TIMING_COLUMNS, *PROVENANCE_COLUMNS])
@@ -166,7 +174,7 @@ def results_frame(records: Iterable[dict[str, Any]], keys: list[str]) -> pd.Data
     for row in rows:
         metrics += [k for k in row if k not in front and k not in tail and k not in metrics]
     frame = pd.DataFrame(rows, columns=[*front, *metrics, *tail])
-    for col in metrics + ["density", "run_time_s", "process_time_s"]:
+    for col in metrics + ["density", "run_time_s", "process_time_s", "cpu_time_s", "peak_rss_mb"]:
         # a failed run has None where others have numbers: keep the column numeric
         if frame[col].map(_is_number_or_missing).all():
             frame[col] = pd.to_numeric(frame[col], errors="coerce")

@@ -125,6 +125,29 @@ def _fault_callback(kind: Optional[str]):
     return on_step
 
 
+def _peak_rss_mb() -> Optional[float]:
+    """Peak resident memory of this worker process [MB] (libsumo runs in-process, so SUMO is in it)."""
+    try:
+        import resource
+
+        kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
+        return kb / 1024.0 if sys.platform != "darwin" else kb / 2**20
+    except (ImportError, OSError):  # pragma: no cover - Windows
+        return None
+
+
+def _cpu_time_s() -> Optional[float]:
+    """CPU time [s] (user + system) of this worker process so far: with one thread per worker,
+    cpu/wall well below 1 means the cores are shared with other work."""
+    try:
+        import resource
+
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        return ru.ru_utime + ru.ru_stime
+    except (ImportError, OSError):  # pragma: no cover - Windows
+        return None
+
+
 def _density(out_dir: Path) -> Optional[float]:
     import yaml
 
@@ -174,7 +197,8 @@ def execute_run(task: RunTask) -> dict[str, Any]:
         "summary": summary,
         "density": _density(out),
         "timings": {"started_at": started, "finished_at": _now(),
-                    "run_time_s": time.perf_counter() - t0},
+                    "run_time_s": time.perf_counter() - t0, "peak_rss_mb": _peak_rss_mb(),
+                    "cpu_time_s": _cpu_time_s()},
         "worker": f"{socket.gethostname()}:{os.getpid()}",
         "provenance": provenance,
     }
