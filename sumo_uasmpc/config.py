@@ -226,7 +226,7 @@ def load_config(path: Optional[Path], overrides: list[str] | None = None) -> Run
         set_dotted(data, key, value)
     cfg = validate_config(data, source)
     base = path.parent if path is not None else Path.cwd()
-    return _resolve_paths(cfg, base)
+    return resolve_paths(cfg, base)
 
 
 def _resolve(p: Optional[Path], base: Path) -> Optional[Path]:
@@ -238,7 +238,9 @@ def _resolve(p: Optional[Path], base: Path) -> Optional[Path]:
     return (Path.cwd() / p).resolve()
 
 
-def _resolve_paths(cfg: RunConfig, base: Path) -> RunConfig:
+def resolve_paths(cfg: RunConfig, base: Path) -> RunConfig:
+    """Resolve relative paths in ``cfg`` (scenario files, checkpoint) as ``load_config`` does:
+    against the working directory, the project root, then ``base`` (the config's folder)."""
     sc = cfg.scenario
     sc = sc.model_copy(
         update={"net": _resolve(sc.net, base), "dir": _resolve(sc.dir, base),

@@ -139,6 +139,11 @@ def _make_predictor(cfg: RunConfig, horizon: Horizon):
     checkpoint = pc.checkpoint or default_checkpoint(pc.name, horizon)
     if not Path(checkpoint).is_file():
         raise ConfigError(str(checkpoint), "predictor.checkpoint", "checkpoint file not found")
+    import torch
+
+    # A 50k-parameter model runs fastest on one thread (5 ms for 8 agents); torch's default of
+    # one thread per core made each step ~300 ms by contending with SUMO and IPOPT.
+    torch.set_num_threads(1)
     return make_predictor(pc.name, checkpoint=Path(checkpoint))
 
 

@@ -143,7 +143,7 @@ def load_sweep(path: Path | str) -> Sweep:
     or malformed file, an unknown top-level key, an empty grid or empty value list, an unknown
     config key, a value out of range (e.g. ``planner.alpha <= 0``), duplicate grid points.
     """
-    from sumo_uasmpc.config import _resolve_paths  # the same path rules as `run`
+    from sumo_uasmpc.config import resolve_paths  # the same path rules as `run`
 
     path = Path(path)
     source = str(path)
@@ -208,7 +208,7 @@ def load_sweep(path: Path | str) -> Sweep:
         except ConfigError as exc:
             field = _field_origin(exc.field, keys, [str(k) for k in fixed])
             raise ConfigError(source, field, exc.message) from None
-        cfg = _resolve_paths(cfg, base_dir)
+        cfg = resolve_paths(cfg, base_dir)
         run_id = cfg.config_hash()
         if run_id in seen:
             raise ConfigError(source, "grid", f"duplicate grid points {dict(seen[run_id])} and {dict(point)}")
