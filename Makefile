@@ -27,6 +27,8 @@ test: setup
 bench: setup
 	$(BIN)/python benchmarks/planner.py
 	$(BIN)/python benchmarks/closed_loop.py
+	$(BIN)/python benchmarks/predictor.py
+	$(BIN)/python benchmarks/sweep.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
