@@ -162,3 +162,98 @@ def test_predict_batch_matches_predict(checkpoints):
         np.testing.assert_allclose(a.covs, b.covs)
     with pytest.raises(ValueError, match="0.8 s"):
         pred.predict_batch(dataclasses.replace(batch, future_dt=0.8))
+
+
+# ----------------------------------------------------------------------------- committed checkpoints
+
+COMMITTED = ("trajectron_short", "trajectron_long", "haicu_short", "haicu_long")
+
+
+@pytest.mark.parametrize("name", COMMITTED)
+def test_committed_checkpoint_is_small_and_documents_its_training(name):
+    from sumo_uasmpc.prediction.learned import DEFAULT_CHECKPOINT_DIR
+    from sumo_uasmpc.prediction.training import load_checkpoint
+
+    path = DEFAULT_CHECKPOINT_DIR / f"{name}.pt"
+    assert path.is_file() and path.stat().st_size < 1_000_000
+    ck = load_checkpoint(path)
+    variant, hname = name.split("_")
+    assert ck.model_config.use_class_probs == (variant == "haicu")
+    h = Horizon.named(hname)
+    assert (ck.model_config.future_steps, ck.model_config.future_dt) == (h.steps, h.dt)
+    assert math.isfinite(ck.val_metrics["nll"]) and ck.val_metrics["count"] > 1000
+    assert ck.train_config["max_seconds"] > 0
+    record = torch.load(path, weights_only=True)["training"]
+    assert record["predictor"] == variant and record["horizon"] == hname
+    assert 0 < record["train_seconds"] <= 480  # the 2-core budget
+    assert ck.val_metrics["nll"] < record["initial_val_nll"] - 1.0  # training helped a lot
+
+
+@pytest.fixture(scope="module")
+def held_out(tmp_path_factory) -> dict:
+    """A small test split simulated here: seeds and a density the dataset never used, on the
+    two suite layouts with the most classes; perception as in the closed loop (informative)."""
+    from sumo_uasmpc.prediction.dataset import DatasetConfig, Source, build_source
+    from sumo_uasmpc.prediction.evaluation import complete_futures
+    from sumo_uasmpc.prediction.features import TrajectoryBatch
+
+    out = tmp_path_factory.mktemp("held_out")
+    cfg = DatasetConfig(duration=90.0, warmup=10.0, sample_every=1.5)
+    sources = [Source("suite:four_way_signalized", 101, 220.0), Source("suite:t_junction", 102, 220.0)]
+    for src in sources:
+        build_source(src, out, cfg)
+    return {h: complete_futures(TrajectoryBatch.concat(
+        [TrajectoryBatch.load_npz(out / "shards" / f"{s.name}.{h}.npz") for s in sources]), 2500, seed=0)
+        for h in ("short", "long")}
+
+
+def _nlls(batch) -> dict[str, np.ndarray]:
+    from sumo_uasmpc.metrics.prediction import nll_batch
+    from sumo_uasmpc.prediction.evaluation import constant_velocity_predictions, world_futures
+
+    gts = list(world_futures(batch))
+    out = {"constant_velocity": nll_batch(constant_velocity_predictions(batch), gts)}
+    for name in ("trajectron", "haicu"):
+        out[name] = nll_batch(LearnedPredictor(None, name).predict_batch(batch), gts)
+    return out
+
+
+@pytest.mark.sumo
+@pytest.mark.parametrize("hname", ["short", "long"])
+def test_paper_ordering_on_held_out_traffic(held_out, hname):
+    """HAICU-style NLL < Trajectron-style NLL (class probabilities are informative), and the
+    constant-velocity NLL is far worse than both, on the committed checkpoints."""
+    batch = held_out[hname]
+    assert len(batch) > 500
+    assert set(np.unique(batch.node_class)) == set(range(len(CLASSES)))  # every class, pedestrians too
+    nll = _nlls(batch)
+    diff = nll["trajectron"] - nll["haicu"]  # paired over the same samples
+    se = diff.std(ddof=1) / math.sqrt(len(diff))
+    assert diff.mean() > 2 * se, (nll["trajectron"].mean(), nll["haicu"].mean(), se)
+    # "far worse": > 1.5 nats per step above the worse learned model (a likelihood ratio > 4.5
+    # at every step on average), and significant sample by sample
+    for name in ("trajectron", "haicu"):
+        d = nll["constant_velocity"] - nll[name]
+        assert d.mean() > 1.5 and d.mean() > 5 * d.std(ddof=1) / math.sqrt(len(d)), (name, d.mean())
+
+
+@pytest.mark.sumo
+@pytest.mark.parametrize("name", ["trajectron", "haicu"])
+def test_learned_predictor_drives_the_closed_loop(name, tmp_path, tmp_path_factory, monkeypatch):
+    """run_episode with the committed checkpoint on a default scenario: no error, valid plans."""
+    import pandas as pd
+
+    from sumo_uasmpc.config import load_config
+    from sumo_uasmpc.simulation import run_episode
+
+    monkeypatch.setenv("SUMO_UASMPC_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
+    cfg = load_config(None, [f"predictor.name={name}", "scenario.time_limit=8", "logging.progress=false"])
+    result = run_episode(cfg, tmp_path / "run")
+    assert result.termination == "time_limit", result.termination
+    steps = result.steps.iloc[:-1]  # the last row is the final state
+    assert len(steps) >= 70 and steps["n_agents"].max() >= 1
+    assert np.isfinite(steps[["ux", "uy", "predict_ms", "plan_ms"]].to_numpy()).all()
+    assert (steps["fallback"] == "none").mean() > 0.9
+    assert result.summary["at_fault_collisions"] == 0
+    preds = pd.read_parquet(tmp_path / "run" / "predictions.parquet")
+    assert len(preds) > 0 and (preds["modes"] == 6).all()  # the CVAE's K modes reached the planner

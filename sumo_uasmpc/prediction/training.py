@@ -46,7 +46,9 @@ class TrainConfig:
     data); epochs; batch_size; lr (Adam) with ``lr_decay`` per iteration; grad_clip (norm);
     KL weight schedule ``kl_start + (kl_max - kl_start) * sigmoid((it - kl_crossover) /
     kl_divisor)`` over iterations ``it``; mi_weight: weight of the mutual-information bonus
-    (0 = off); seed; feature: the feature config the data was built with (stored for inference).
+    (0 = off); seed; feature: the feature config the data was built with (stored for inference);
+    max_seconds [s]: wall-time budget of the optimisation (0 = none): when it is spent the
+    current epoch stops early, is validated like any other, and training ends.
     """
 
     model: ModelConfig
@@ -62,10 +64,13 @@ class TrainConfig:
     mi_weight: float = 0.0
     seed: int = 0
     feature: FeatureConfig = field(default_factory=FeatureConfig)
+    max_seconds: float = 0.0
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0 or not self.kl_divisor > 0:
             raise ValueError("TrainConfig: epochs, batch_size, lr and kl_divisor must be positive")
+        if not self.max_seconds >= 0:
+            raise ValueError(f"TrainConfig.max_seconds must be >= 0, got {self.max_seconds}")
 
 
 def kl_weight(cfg: TrainConfig, iteration: int) -> float:
@@ -189,7 +194,8 @@ def train(
 
     Returns ``{'checkpoint', 'best_epoch', 'best_val', 'history', 'initial_val', 'train_seconds',
     'parameters'}``: ``history`` is one dict per epoch (``epoch``, ``train_loss``, ``kl_weight``,
-    ``val_nll``, ``val_loss``), ``initial_val`` the validation metrics before training.
+    ``val_nll``, ``val_loss``), ``initial_val`` the validation metrics before training;
+    ``stopped_early`` is True when ``config.max_seconds`` ended training before ``epochs``.
     """
     from tqdm.auto import tqdm
 
@@ -207,7 +213,7 @@ def train(
     log.info("training %s-style CVAE (%d parameters) on %d samples, validating on %d; initial val NLL %.3f",
              "haicu" if config.model.use_class_probs else "trajectron", n_params, len(train_data),
              len(val_data), initial["nll"])
-    history, best, best_epoch, it = [], math.inf, -1, 0
+    history, best, best_epoch, it, out_of_time = [], math.inf, -1, 0, False
     t0 = time.perf_counter()
     n_batches = math.ceil(len(train_data) / config.batch_size)
     bar = tqdm(total=config.epochs * n_batches, disable=not progress, desc="train", unit="it")
@@ -230,6 +236,9 @@ def train(
                 count += len(idx)
                 it += 1
                 bar.update(1)
+                if config.max_seconds > 0 and time.perf_counter() - t0 > config.max_seconds:
+                    out_of_time = True
+                    break
             val = evaluate(model, val_data, config.kl_max)
             row = {"epoch": epoch, "train_loss": total / count, "kl_weight": beta,
                    "val_nll": val["nll"], "val_loss": val["loss"]}
@@ -239,6 +248,9 @@ def train(
             if val["nll"] < best:
                 best, best_epoch = val["nll"], epoch
                 save_checkpoint(out_path, model, config, {**val, "epoch": epoch})
+            if out_of_time:
+                log.info("time budget of %.0f s spent after epoch %d", config.max_seconds, epoch)
+                break
     finally:
         bar.close()
     if best_epoch < 0:  # every epoch gave NaN: still leave a checkpoint to inspect
@@ -246,5 +258,6 @@ def train(
     return {
         "checkpoint": str(out_path), "best_epoch": best_epoch, "best_val": best, "history": history,
         "initial_val": initial, "train_seconds": time.perf_counter() - t0, "parameters": n_params,
+        "stopped_early": out_of_time,
     }
 

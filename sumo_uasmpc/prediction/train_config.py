@@ -1,0 +1,110 @@
+"""Validated YAML training configs for ``sumo-uasmpc train CONFIG`` (``configs/train/*.yaml``).
+
+A training config is YAML data with exactly these top-level keys (unknown keys anywhere are
+rejected, like ``sumo_uasmpc.config``: every problem is one ``ConfigError`` naming the file
+and the dotted field)::
+
+    predictor: haicu          # trajectron | haicu (the ModelConfig.use_class_probs flag)
+    horizon: short            # short (10 x 0.3 s) | long (10 x 0.8 s): which shards to read
+    data: data/predict        # dataset folder (manifest.json + shards/), `sumo-uasmpc dataset`
+    out: sumo_uasmpc/prediction/checkpoints/haicu_short.pt
+    max_train_samples: 80000  # random subset (seeded) of the train split; null = all
+    max_val_samples: 6000     # random subset of the val split; null = all
+    threads: 1                # torch.set_num_threads
+    model: {...}              # ModelConfig overrides (widths, latent_k, covariance floor, ...)
+    train: {...}              # TrainConfig fields (epochs, batch_size, lr, KL schedule, seed,
+                              #  max_seconds wall-time budget)
+
+Relative ``data`` and ``out`` paths resolve against the current working directory.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal, Optional
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from sumo_uasmpc.config import ConfigError
+
+__all__ = ["ModelSection", "TrainFileConfig", "TrainSection", "load_train_config"]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ModelSection(_Strict):
+    """Architecture overrides (``cvae.ModelConfig``; the shapes and dt come from the data)."""
+
+    latent_k: int = Field(default=6, ge=1, le=32)
+    node_hidden: int = Field(default=32, ge=4, le=512)
+    edge_hidden: int = Field(default=32, ge=4, le=512)
+    future_hidden: int = Field(default=16, ge=4, le=512)
+    dec_hidden: int = Field(default=64, ge=4, le=512)
+    cov_floor: float = Field(default=5e-4, gt=0, description="[m^2]")
+    log_sigma_min: float = -6.0
+    log_sigma_max: float = 2.0
+
+
+class TrainSection(_Strict):
+    """Optimisation settings (``training.TrainConfig``)."""
+
+    epochs: int = Field(default=20, ge=1)
+    batch_size: int = Field(default=128, ge=1)
+    lr: float = Field(default=3e-3, gt=0)
+    lr_decay: float = Field(default=0.9999, gt=0, le=1)
+    grad_clip: float = Field(default=1.0, ge=0)
+    kl_start: float = Field(default=0.0, ge=0)
+    kl_max: float = Field(default=1.0, ge=0)
+    kl_crossover: float = 400.0
+    kl_divisor: float = Field(default=40.0, gt=0)
+    mi_weight: float = Field(default=0.0, ge=0)
+    seed: int = Field(default=0, ge=0)
+    max_seconds: float = Field(default=0.0, ge=0, description="[s] wall-time budget, 0 = none")
+
+
+class TrainFileConfig(_Strict):
+    """A whole training config file (see the module docstring)."""
+
+    predictor: Literal["trajectron", "haicu"]
+    horizon: Literal["short", "long"]
+    data: Path
+    out: Path
+    max_train_samples: Optional[int] = Field(default=None, ge=1)
+    max_val_samples: Optional[int] = Field(default=None, ge=1)
+    threads: int = Field(default=1, ge=1, le=64)
+    model: ModelSection = ModelSection()
+    train: TrainSection = TrainSection()
+
+
+def _loc(loc: tuple) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+def load_train_config(path: Path, overrides: Optional[dict[str, Any]] = None) -> TrainFileConfig:
+    """Read and validate a training config; ``overrides`` replace top-level keys (e.g. the
+    CLI's ``--data``/``--out``). Raises ``ConfigError(file, field, message)``."""
+    source = str(path)
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(source, "", "training config file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(source, "", f"not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(source, "", "top level must be a mapping")
+    data.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    try:
+        return TrainFileConfig.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
+        if err["type"] != "extra_forbidden" and "input" in err and not isinstance(err["input"], dict):
+            msg = f"{msg} (got {err['input']!r})"
+        raise ConfigError(source, _loc(err["loc"]), msg) from None

@@ -1,0 +1,109 @@
+"""The dataset / train / evaluate commands end to end on a tiny SUMO dataset, and bad input."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from sumo_uasmpc.cli import EXIT_BAD_INPUT, main
+from sumo_uasmpc.prediction.training import load_checkpoint
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY_MODEL = {"latent_k": 3, "node_hidden": 8, "edge_hidden": 8, "future_hidden": 4, "dec_hidden": 16}
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("cli") / "data"
+    code = main(["dataset", "--scenarios", "four_way_priority", "--seeds", "0-2", "--densities", "400",
+                 "--duration", "30", "--warmup", "3", "--sample-every", "0.5", "--out", str(out), "--quiet"])
+    assert code == 0
+    return out
+
+
+def _config(tmp_path: Path, data: Path, **changes) -> Path:
+    cfg = {"predictor": "haicu", "horizon": "short", "data": str(data), "out": str(tmp_path / "m.pt"),
+           "max_val_samples": 300, "model": dict(TINY_MODEL),
+           "train": {"epochs": 3, "batch_size": 64, "lr": 0.005, "kl_crossover": 5, "kl_divisor": 2}}
+    for key, value in changes.items():
+        node = cfg
+        *parents, last = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[last] = value
+    path = tmp_path / "train.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+@pytest.mark.sumo
+def test_train_then_evaluate_on_a_tiny_dataset(tiny_data, tmp_path, capsys):
+    torch.set_num_threads(1)
+    cfg = _config(tmp_path, tiny_data)
+    assert main(["train", str(cfg), "--quiet"]) == 0
+    ck = load_checkpoint(tmp_path / "m.pt")
+    assert ck.model_config.use_class_probs and ck.model_config.latent_k == 3
+    assert ck.val_metrics["count"] > 0 and "nll" in ck.val_metrics
+    assert ck.train_config["epochs"] == 3
+    record = torch.load(tmp_path / "m.pt", weights_only=True)["training"]
+    assert record["predictor"] == "haicu" and record["train_seconds"] >= 0 and len(record["history"]) == 3
+    assert record["history"][-1]["val_nll"] < record["initial_val_nll"]  # it learned something
+
+    out = tmp_path / "eval"
+    code = main(["evaluate", "--predictors", "constant_velocity,haicu", "--horizon", "3", "--data", str(tiny_data),
+                 "--out", str(out), "--checkpoint", f"haicu={tmp_path / 'm.pt'}", "--ece-samples", "200", "--quiet"])
+    assert code == 0
+    table = (out / "table.md").read_text()
+    assert "| constant_velocity |" in table and "| haicu |" in table and "minADE_5" in table and "±" in table
+    rows = list(csv.DictReader((out / "table.csv").open()))
+    assert [r["predictor"] for r in rows] == ["constant_velocity", "haicu"]
+    for r in rows:
+        assert float(r["ECE"]) >= 0 and float(r["minADE_5"]) <= float(r["minFDE_5"]) + 1e-9
+        assert int(r["count"]) > 20
+    assert float(rows[0]["Entropy"]) == pytest.approx(-1.0742, abs=1e-3)  # ln(2 pi e 0.02)
+    assert (out / "calibration.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "wrote" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "change, field",
+    [({"model.latnt_k": 3}, "model.latnt_k"), ({"train.lr": -1.0}, "train.lr"),
+     ({"predictor": "lstm"}, "predictor"), ({"extra": 1}, "extra"), ({"horizon": "medium"}, "horizon")],
+)
+def test_bad_training_config_exits_2_naming_file_and_field(tmp_path, capsys, change, field):
+    cfg = _config(tmp_path, tmp_path / "nodata", **change)
+    assert main(["train", str(cfg)]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: {cfg}: {field}:"), err
+    assert not (tmp_path / "m.pt").exists()
+
+
+def test_training_config_with_missing_data_and_bad_cli_input_exit_2(tmp_path, capsys):
+    cfg = _config(tmp_path, tmp_path / "nodata")
+    assert main(["train", str(cfg)]) == EXIT_BAD_INPUT
+    assert "data" in capsys.readouterr().err
+    assert main(["evaluate", "--horizon", "5", "--data", str(tmp_path), "--out", str(tmp_path / "e")]) == EXIT_BAD_INPUT
+    assert "--horizon" in capsys.readouterr().err
+    assert main(["evaluate", "--predictors", "kalman", "--horizon", "3", "--data", str(tmp_path),
+                 "--out", str(tmp_path / "e")]) == EXIT_BAD_INPUT
+    assert "kalman" in capsys.readouterr().err
+    assert main(["dataset", "--scenarios", "nowhere", "--out", str(tmp_path / "d")]) == EXIT_BAD_INPUT
+    assert "nowhere" in capsys.readouterr().err
+    assert main(["dataset", "--scenarios", "four_way_priority", "--seeds", "3-1",
+                 "--out", str(tmp_path / "d")]) == EXIT_BAD_INPUT
+    assert "--seeds" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
+
+
+@pytest.mark.parametrize("name", ["trajectron_short", "trajectron_long", "haicu_short", "haicu_long"])
+def test_committed_training_configs_are_valid(name):
+    from sumo_uasmpc.prediction.train_config import load_train_config
+
+    cfg = load_train_config(ROOT / "configs" / "train" / f"{name}.yaml")
+    assert f"{cfg.predictor}_{cfg.horizon}" == name
+    assert cfg.out == Path(f"sumo_uasmpc/prediction/checkpoints/{name}.pt")
+    assert 0 < cfg.train.max_seconds <= 480  # fits the 2-core budget
