@@ -10,7 +10,6 @@ whose message names the file and the dotted field, e.g.::
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import json
 from pathlib import Path
@@ -18,6 +17,8 @@ from typing import Any, Literal, Optional
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from sumo_uasmpc.yamlfile import read_mapping
 
 #: The repository root: default scenarios, networks and configs are found relative to it.
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
@@ -213,15 +214,7 @@ def load_config(path: Optional[Path], overrides: list[str] | None = None) -> Run
         path = Path(path)
         if not path.is_file():
             raise ConfigError(source, "", "config file not found")
-        try:
-            loaded = yaml.safe_load(path.read_text())
-        except yaml.YAMLError as exc:
-            raise ConfigError(source, "", f"not valid YAML: {exc}") from None
-        if loaded is None:
-            loaded = {}
-        if not isinstance(loaded, dict):
-            raise ConfigError(source, "", "top level must be a mapping")
-        data = copy.deepcopy(loaded)
+        data = read_mapping(path, lambda msg: ConfigError(source, "", msg))
     for key, value in parse_overrides(overrides or []):
         set_dotted(data, key, value)
     cfg = validate_config(data, source)

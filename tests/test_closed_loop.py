@@ -1,7 +1,6 @@
 """The closed loop on real SUMO (libsumo), real IPOPT: episodes, files, faults."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pandas as pd

@@ -12,7 +12,7 @@ import pytest
 
 from sumo_uasmpc.cli import EXIT_BAD_INPUT, main
 from sumo_uasmpc.experiments.grid import load_sweep
-from sumo_uasmpc.experiments.report import METRICS, write_report
+from sumo_uasmpc.experiments.report import METRICS
 
 ROOT = Path(__file__).resolve().parent.parent
 SMOKE = ROOT / "configs" / "sweeps" / "smoke.yaml"

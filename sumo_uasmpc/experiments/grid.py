@@ -26,9 +26,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
 
-import yaml
 
 from sumo_uasmpc.config import PROJECT_ROOT, ConfigError, RunConfig, set_dotted, validate_config
+from sumo_uasmpc.yamlfile import read_mapping
 
 #: Top-level keys a sweep file may have.
 SWEEP_KEYS = ("name", "base", "set", "grid", "scenarios")
@@ -91,15 +91,7 @@ def _find(path: str, roots: tuple[Path, ...]) -> Optional[Path]:
 
 
 def _read_yaml(path: Path, source: str, field: str) -> dict[str, Any]:
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigError(source, field, f"not valid YAML: {' '.join(str(exc).split())}") from None
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise ConfigError(source, field, "top level must be a mapping")
-    return data
+    return read_mapping(path, lambda msg: ConfigError(source, field, msg))
 
 
 def _scenario_dirs(entries: Any, source: str, roots: tuple[Path, ...]) -> list[str]:

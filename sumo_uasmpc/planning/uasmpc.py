@@ -327,7 +327,7 @@ class UASMPC:
 
     def _problem(self, inp: PlannerInput) -> _Problem:
         cfg = self.config
-        A, M, N, dt = cfg.a_max, cfg.modes, cfg.horizon.steps, cfg.horizon.dt
+        A, M, N = cfg.a_max, cfg.modes, cfg.horizon.steps
         ego = inp.ego
         c, s = np.cos(ego.heading), np.sin(ego.heading)
         rot = np.array([[c, -s], [s, c]])  # planner -> world

@@ -23,10 +23,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal, Optional
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from sumo_uasmpc.config import ConfigError
+from sumo_uasmpc.yamlfile import read_mapping
 
 __all__ = ["ModelSection", "TrainFileConfig", "TrainSection", "load_train_config"]
 
@@ -93,12 +93,7 @@ def load_train_config(path: Path, overrides: Optional[dict[str, Any]] = None) ->
     path = Path(path)
     if not path.is_file():
         raise ConfigError(source, "", "training config file not found")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigError(source, "", f"not valid YAML: {exc}") from None
-    if not isinstance(data, dict):
-        raise ConfigError(source, "", "top level must be a mapping")
+    data = read_mapping(path, lambda msg: ConfigError(source, "", msg))
     data.update({k: v for k, v in (overrides or {}).items() if v is not None})
     try:
         return TrainFileConfig.model_validate(data)

@@ -42,6 +42,7 @@ from typing import Any, Iterable, Mapping, Optional, Union
 import yaml
 
 from sumo_uasmpc.sumo import layouts as lay
+from sumo_uasmpc.yamlfile import read_mapping
 from sumo_uasmpc.sumo.scenario import (
     VEHICLE_TYPES,
     Scenario,
@@ -445,12 +446,7 @@ def load_scenario_dir(path: Path | str) -> Scenario:
         raise _error(folder, "scenario.dir", "is not a folder")
     if not desc_file.is_file():
         raise _error(desc_file, "scenario.dir", "no scenario.yaml: not a generated scenario folder")
-    try:
-        desc = yaml.safe_load(desc_file.read_text())
-    except yaml.YAMLError as exc:
-        raise _error(desc_file, "scenario.yaml", f"not valid YAML: {exc}") from None
-    if not isinstance(desc, dict):
-        raise _error(desc_file, "scenario.yaml", "top level must be a mapping")
+    desc = read_mapping(desc_file, lambda msg: _error(desc_file, "scenario.yaml", msg))
     net = folder / _get(desc, "files.net", str, desc_file)
     routes = tuple(folder / r for r in _get(desc, "files.routes", list, desc_file))
     for p, fld in ((net, "files.net"), *((r, "files.routes") for r in routes)):
@@ -490,11 +486,8 @@ def load_suite(path: Path | str) -> tuple[SuiteEntry, ...]:
     file = Path(path)
     if not file.is_file():
         raise _error(file, "suite", "file not found")
-    try:
-        data = yaml.safe_load(file.read_text())
-    except yaml.YAMLError as exc:
-        raise _error(file, "suite", f"not valid YAML: {exc}") from None
-    if not isinstance(data, dict) or not isinstance(data.get("scenarios"), list) or not data["scenarios"]:
+    data = read_mapping(file, lambda msg: _error(file, "suite", msg))
+    if not isinstance(data.get("scenarios"), list) or not data["scenarios"]:
         raise _error(file, "scenarios", "must be a non-empty list")
     extra = set(data) - {"name", "description", "scenarios"}
     if extra:
