@@ -165,7 +165,7 @@ def run_episode(
     """
     from sumo_uasmpc.episode_setup import drivable_geometry, resolve_scenario
     from sumo_uasmpc.expert import expert_trajectory
-    from sumo_uasmpc.metrics.closed_loop import EpisodeLog
+    from sumo_uasmpc.metrics.closed_loop import EpisodeLog, ttc_series
     from sumo_uasmpc.planning.reference import RoutePath
     from sumo_uasmpc.sumo.bridge import EgoSpec, SumoBridge, SumoError
 
@@ -223,6 +223,10 @@ def run_episode(
                 drivable=drivable_geometry(lanes, path.points),
                 dt=cfg.scenario.step_length, sumo_collisions=sumo_collisions,
             )
+            # per-step TTC [s] as the metric sees it (inf: no collision projected within 3 s)
+            steps["ttc"] = ttc_series(episode_log)
+        elif "ttc" not in steps:
+            steps["ttc"] = pd.Series(dtype=float)
         summary = _summary(cfg, steps, episode_log, termination, wall, scenario)
         if out_dir is not None:
             _write_outputs(Path(out_dir), cfg, steps, agents_df, recorder, summary, scenario)

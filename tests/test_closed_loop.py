@@ -20,7 +20,7 @@ REQUIRED_SUMMARY_KEYS = {
 }
 STEP_COLUMNS = {
     "t", "x", "y", "heading", "speed", "accel", "jerk", "ux", "uy", "plan_ms", "predict_ms",
-    "solver_status", "solver_iterations", "fallback", "min_dist", "collision",
+    "solver_status", "solver_iterations", "fallback", "min_dist", "ttc", "collision",
 }
 
 
@@ -48,6 +48,8 @@ def test_default_scenario_arrives_safely_and_writes_files(scenario, tmp_path):
     assert json.loads((out / "summary.json").read_text())["steps"] == s["steps"]
     # the ego met traffic on the way (the scenario is not empty) and planned around it
     assert steps["n_agents"].max() >= 2
+    # the logged per-step TTC is the series the summary's minimum comes from
+    assert min(steps["ttc"].min(), 10.0) == pytest.approx(s["min_ttc_s"])
 
 
 def test_sumo_error_mid_episode_is_recorded_and_the_next_episode_starts(tmp_path):
