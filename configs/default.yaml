@@ -16,6 +16,6 @@ planner:
   modes: 3                     # Xi, shared mode index across agents
   a_max: 8                     # neighbours planned around (nearest first, padded + masked)
 ego:
-  desired_speed: 12.0          # [m/s], capped by each lane's speed limit
+  desired_speed_ratio: 0.9     # desired speed = 0.9 x the lane's limit (or set desired_speed [m/s])
 logging:
   predictions: true            # keep forecasts and plans per step (for render)

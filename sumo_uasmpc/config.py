@@ -106,12 +106,17 @@ class PlannerConfig(_Strict):
 
 
 class EgoConfig(_Strict):
-    """The ego vehicle: footprint [m], desired speed [m/s] (capped by each lane's limit) and the
-    actuator limits [m/s^2] that turn the planned velocity into the applied one each step."""
+    """The ego vehicle: footprint [m]; the reference's desired speed: ``desired_speed`` [m/s]
+    when given, else ``desired_speed_ratio`` x the current lane's limit (so that urban roads and
+    motorways both get a speed just below their limit), capped by the limit either way; the
+    actuator limits [m/s^2] that turn the planned velocity into the applied one each step;
+    ``max_speed`` [m/s] of the ego's SUMO vType (what the SUMO-driven expert may reach)."""
 
     length: float = Field(default=4.8, gt=0)
     width: float = Field(default=1.8, gt=0)
-    desired_speed: float = Field(default=12.0, gt=0)
+    desired_speed: Optional[float] = Field(default=None, gt=0)
+    desired_speed_ratio: float = Field(default=0.9, gt=0, le=1)
+    max_speed: float = Field(default=40.0, gt=0)
     max_accel: float = Field(default=2.0, gt=0)
     max_decel: float = Field(default=8.0, gt=0)
 

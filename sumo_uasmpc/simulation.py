@@ -181,6 +181,7 @@ def run_episode(
             depart=scenario.ego_depart,
             length=cfg.ego.length,
             width=cfg.ego.width,
+            max_speed=cfg.ego.max_speed,
         )
         run = scenario.sumo_run(seed=cfg.seed, step_length=cfg.scenario.step_length)
         expert = expert_trajectory(run, ego_spec, scenario.time_limit, radius=cfg.scenario.radius)
@@ -307,7 +308,8 @@ class _Loop:
                              leader_stop_point(self.path, s_now, obs.ego, agents, self.horizon))
                  if p is not None]
         reference = reference_trajectory(
-            self.path, obs.ego, self.horizon, desired_speed=cfg.ego.desired_speed,
+            self.path, obs.ego, self.horizon,
+            desired_speed=cfg.ego.desired_speed or cfg.ego.desired_speed_ratio * limit,
             speed_limit=limit, s_hint=s_now, stop_at=min(stops) if stops else None,
         )
         plan: Plan = self.planner.plan(PlannerInput(
