@@ -30,6 +30,7 @@ import pandas as pd
 from sumo_uasmpc import __version__
 from sumo_uasmpc.config import RunConfig
 from sumo_uasmpc.perception import PerceptionModel
+from sumo_uasmpc.planning.reference import is_follower, leader_stop_point, reference_trajectory
 from sumo_uasmpc.recorder import EpisodeRecorder, StepRecord, write_json, write_table, write_yaml
 from sumo_uasmpc.types import EgoState, Horizon, Observation, Plan, PlannerInput
 
@@ -294,8 +295,6 @@ class _Loop:
     def _step(self, obs: Observation, s_now: float, t_obs: float, contact: bool) -> None:
         """Predict, plan, inject, step SUMO, record."""
         cfg, bridge = self.cfg, self.bridge
-        from sumo_uasmpc.planning.reference import is_follower, leader_stop_point, reference_trajectory
-
         t0 = time.perf_counter()
         predictions = self.predictor.predict(obs, self.horizon)
         t1 = time.perf_counter()
