@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from sumo_uasmpc.config import load_config  # noqa: E402
-from sumo_uasmpc.simulation import run_episode  # noqa: E402
+from sumo_uasmpc.sim.loop import run_episode  # noqa: E402
 
 
 def main() -> None:

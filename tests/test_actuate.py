@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 
-from sumo_uasmpc.simulation import MAX_YAW_ACCEL, MAX_YAW_RATE, MIN_TURN_RADIUS, actuate
+from sumo_uasmpc.sim.loop import MAX_YAW_ACCEL, MAX_YAW_RATE, MIN_TURN_RADIUS, actuate
 from sumo_uasmpc.types import EgoState
 
 

@@ -69,7 +69,8 @@ def test_vclass_mapping() -> None:
 # ---------------------------------------------------------------- real libsumo
 
 libsumo = pytest.importorskip("libsumo")
-from sumo_uasmpc.sumo.bridge import EgoSpec, SumoBridge, SumoError, SumoRun, sumo_version  # noqa: E402
+from sumo_uasmpc.sumo.bridge import EgoSpec, SumoBridge, SumoError, SumoRun  # noqa: E402
+from sumo_uasmpc.sumo.runtime import sumo_version  # noqa: E402
 
 pytestmark = pytest.mark.sumo
 

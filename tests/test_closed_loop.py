@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 from sumo_uasmpc.config import load_config
-from sumo_uasmpc.simulation import run_episode
+from sumo_uasmpc.sim.loop import run_episode
 
 pytestmark = pytest.mark.sumo
 

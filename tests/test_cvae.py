@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import torch
 
-from sumo_uasmpc.perception import PerceptionModel
+from sumo_uasmpc.sim.perception import PerceptionModel
 from sumo_uasmpc.prediction.cvae import CVAE, ModelConfig, batch_to_tensors
 from sumo_uasmpc.prediction.dynamics import (
     control_covariance,

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sumo_uasmpc.prediction.dataset import (
+from sumo_uasmpc.datasets.recording import (
     DATASET_VTYPES,
     HORIZONS,
     MANIFEST_NAME,

@@ -193,7 +193,7 @@ def test_committed_checkpoint_is_small_and_documents_its_training(name):
 def held_out(tmp_path_factory) -> dict:
     """A small test split simulated here: seeds and a density the dataset never used, on the
     two suite layouts with the most classes; perception as in the closed loop (informative)."""
-    from sumo_uasmpc.prediction.dataset import DatasetConfig, Source, build_source
+    from sumo_uasmpc.datasets.recording import DatasetConfig, Source, build_source
     from sumo_uasmpc.prediction.evaluation import complete_futures
     from sumo_uasmpc.prediction.features import TrajectoryBatch
 
@@ -244,7 +244,7 @@ def test_learned_predictor_drives_the_closed_loop(name, tmp_path, tmp_path_facto
     import pandas as pd
 
     from sumo_uasmpc.config import load_config
-    from sumo_uasmpc.simulation import run_episode
+    from sumo_uasmpc.sim.loop import run_episode
 
     monkeypatch.setenv("SUMO_UASMPC_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
     cfg = load_config(None, [f"predictor.name={name}", "scenario.time_limit=8", "logging.progress=false"])

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from sumo_uasmpc.perception import CONFUSABILITY, CONFUSION_GROUPS, PerceptionModel
+from sumo_uasmpc.sim.perception import CONFUSABILITY, CONFUSION_GROUPS, PerceptionModel
 from sumo_uasmpc.types import CLASSES, AgentState, EgoState, Observation
 
 IDX = {c: i for i, c in enumerate(CLASSES)}
@@ -64,7 +64,7 @@ def test_independent_of_other_agents_and_of_skipped_steps():
 def test_same_output_in_another_process_with_another_hash_seed():
     # Python's hash() of a str changes with PYTHONHASHSEED; the per-agent stream must not
     code = (
-        "import json; from sumo_uasmpc.perception import PerceptionModel;"
+        "import json; from sumo_uasmpc.sim.perception import PerceptionModel;"
         "p = PerceptionModel(0.5, 0.9, seed=0).probs('veh.1', 'car', 3);"
         "print(json.dumps(p.tolist()))"
     )

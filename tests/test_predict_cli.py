@@ -101,7 +101,7 @@ def test_training_config_with_missing_data_and_bad_cli_input_exit_2(tmp_path, ca
 
 @pytest.mark.parametrize("name", ["trajectron_short", "trajectron_long", "haicu_short", "haicu_long"])
 def test_committed_training_configs_are_valid(name):
-    from sumo_uasmpc.prediction.train_config import load_train_config
+    from sumo_uasmpc.config.training import load_train_config
 
     cfg = load_train_config(ROOT / "configs" / "train" / f"{name}.yaml")
     assert f"{cfg.predictor}_{cfg.horizon}" == name

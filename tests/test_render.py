@@ -11,7 +11,7 @@ import pytest
 
 from sumo_uasmpc.cli import EXIT_BAD_INPUT, main
 from sumo_uasmpc.planning.collision import chi2_radius, keepout_margin
-from sumo_uasmpc.viz import keepout_polygon
+from sumo_uasmpc.experiments.render import keepout_polygon
 
 ROOT = Path(__file__).resolve().parent.parent
 

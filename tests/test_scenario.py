@@ -19,8 +19,8 @@ import pytest
 sumo = pytest.importorskip("sumo")
 sumolib = pytest.importorskip("sumolib")
 
-from sumo_uasmpc.sumo import scenario as sc  # noqa: E402
-from sumo_uasmpc.sumo.scenario import (  # noqa: E402
+from sumo_uasmpc.scenarios import defaults as sc  # noqa: E402
+from sumo_uasmpc.scenarios.defaults import (  # noqa: E402
     DEFAULT_SCENARIOS,
     ScenarioError,
     build_default_scenarios,
@@ -92,7 +92,7 @@ def _listing(path: Path) -> list[str]:
 def built(tmp_path_factory) -> Path:
     """The defaults built once through the module entry point, as a user would."""
     root = tmp_path_factory.mktemp("defaults")
-    proc = subprocess.run([sys.executable, "-m", "sumo_uasmpc.sumo.scenario", str(root)],
+    proc = subprocess.run([sys.executable, "-m", "sumo_uasmpc.scenarios.defaults", str(root)],
                           capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     return root
@@ -112,7 +112,7 @@ def test_defaults_regenerate_byte_identically_and_match_the_shipped_files(built,
     expected |= {f"routes/{n}.rou.xml" for n in NAMES}
     assert set(first_files) == expected
     for rel, data in first_files.items():  # the repository copies are up to date
-        assert (REPO / rel).read_bytes() == data, f"{rel} is stale: run python -m sumo_uasmpc.sumo.scenario"
+        assert (REPO / rel).read_bytes() == data, f"{rel} is stale: run python -m sumo_uasmpc.scenarios.defaults"
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -368,7 +368,7 @@ def test_unknown_or_unbuilt_default_scenario(tmp_path):
 
 
 def test_module_does_not_import_libsumo():
-    code = "import sys, sumo_uasmpc.sumo.scenario as s; s.default_scenario('four_way_priority'); print('libsumo' in sys.modules)"
+    code = "import sys, sumo_uasmpc.scenarios.defaults as s; s.default_scenario('four_way_priority'); print('libsumo' in sys.modules)"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0 and proc.stdout.strip() == "False", proc.stderr
 

@@ -20,9 +20,10 @@ sumo = pytest.importorskip("sumo")
 sumolib = pytest.importorskip("sumolib")
 
 from sumo_uasmpc.cli import EXIT_BAD_INPUT, main  # noqa: E402
-from sumo_uasmpc.sumo import layouts as lay  # noqa: E402
-from sumo_uasmpc.sumo import suite as su  # noqa: E402
-from sumo_uasmpc.sumo.scenario import ScenarioError, check_route, sumo_binary  # noqa: E402
+from sumo_uasmpc.scenarios import layouts as lay  # noqa: E402
+from sumo_uasmpc.scenarios import suite as su  # noqa: E402
+from sumo_uasmpc.scenarios.defaults import ScenarioError, check_route  # noqa: E402
+from sumo_uasmpc.sumo.runtime import sumo_binary  # noqa: E402
 
 pytestmark = pytest.mark.sumo
 
@@ -387,7 +388,7 @@ CLOSED_LOOP = [("four_way_priority", "left"), ("four_way_signalized", "straight"
 @pytest.mark.parametrize("layout,maneuver", CLOSED_LOOP)
 def test_each_layout_runs_in_the_closed_loop_to_arrival(layout, maneuver, standard, tmp_path):
     from sumo_uasmpc.config import load_config
-    from sumo_uasmpc.simulation import run_episode
+    from sumo_uasmpc.sim.loop import run_episode
 
     folder = standard / f"{layout}-{maneuver}-low"
     cfg = load_config(None, ["scenario.name=null", f"scenario.dir={folder}", "predictor.name=constant_velocity",
@@ -399,7 +400,7 @@ def test_each_layout_runs_in_the_closed_loop_to_arrival(layout, maneuver, standa
 
 def test_default_scenario_density_regenerates_its_traffic(tmp_path):
     from sumo_uasmpc.config import load_config
-    from sumo_uasmpc.episode_setup import resolve_scenario
+    from sumo_uasmpc.sim.setup import resolve_scenario
 
     cfg = load_config(None, ["scenario.density=400", "seed=4"])
     res = resolve_scenario(cfg, tmp_path)
@@ -416,7 +417,7 @@ def test_default_scenario_density_regenerates_its_traffic(tmp_path):
 
 def test_scenario_dir_in_config(tmp_path, medium):
     from sumo_uasmpc.config import ConfigError, load_config
-    from sumo_uasmpc.episode_setup import resolve_scenario
+    from sumo_uasmpc.sim.setup import resolve_scenario
 
     folder = medium[("roundabout", "left")]
     cfg = load_config(None, ["scenario.name=null", f"scenario.dir={folder}"])

@@ -28,7 +28,7 @@ from typing import Any, Optional
 
 
 from sumo_uasmpc.config import PROJECT_ROOT, ConfigError, RunConfig, set_dotted, validate_config
-from sumo_uasmpc.yamlfile import read_mapping
+from sumo_uasmpc.config.yamlfile import read_mapping
 
 #: Top-level keys a sweep file may have.
 SWEEP_KEYS = ("name", "base", "set", "grid", "scenarios")

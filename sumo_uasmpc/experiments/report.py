@@ -38,7 +38,7 @@ from typing import Optional, Sequence
 import numpy as np
 import pandas as pd
 
-from sumo_uasmpc.recorder import _atomic_write
+from sumo_uasmpc.files import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -324,11 +324,11 @@ def _plots(ok: pd.DataFrame, out: Path) -> list[Path]:
 
 
 def _save(fig, path: Path) -> None:
-    _atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
 
 
 def _write_text(path: Path, text: str) -> None:
-    _atomic_write(path, lambda tmp: tmp.write_text(text))
+    atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
 _CSS = ("body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}"
@@ -374,7 +374,7 @@ def write_report(sweep_dir: Path | str, out: Optional[Path | str] = None) -> Rep
     csvs = []
     for t in tables:
         csv = out / "tables" / f"{re.sub(r'[^A-Za-z0-9_.-]', '_', t.slug)}.csv"
-        _atomic_write(csv, lambda tmp, t=t: t.data.to_csv(tmp, index=False))
+        atomic_write(csv, lambda tmp, t=t: t.data.to_csv(tmp, index=False))
         csvs.append(csv)
 
     failed = df[df["status"] != "ok"]

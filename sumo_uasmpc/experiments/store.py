@@ -27,7 +27,7 @@ from typing import Any, Iterable, Optional
 
 import pandas as pd
 
-from sumo_uasmpc.recorder import write_json, write_table
+from sumo_uasmpc.files import write_json, write_table
 
 log = logging.getLogger(__name__)
 
@@ -110,11 +110,11 @@ class ResultStore:
 
     def write_files(self, run_id: str, files: dict[str, bytes]) -> None:
         """Write a run's episode files (as returned by a remote worker) atomically."""
-        from sumo_uasmpc.recorder import _atomic_write
+        from sumo_uasmpc.files import write_bytes
 
         folder = self.run_dir(run_id)
         for name, data in files.items():
-            _atomic_write(folder / name, lambda tmp, data=data: tmp.write_bytes(data))
+            write_bytes(folder / name, data)
 
     # -- manifest and table --------------------------------------------------------------------
     def write_manifest(self, manifest: dict[str, Any]) -> None:

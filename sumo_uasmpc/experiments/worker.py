@@ -168,8 +168,8 @@ def execute_run(task: RunTask) -> dict[str, Any]:
         import torch  # the learned predictors use torch: one intra-op thread per worker
 
         torch.set_num_threads(1)
-    from sumo_uasmpc.simulation import run_episode
-    from sumo_uasmpc.sumo.bridge import sumo_version
+    from sumo_uasmpc.sim.loop import run_episode
+    from sumo_uasmpc.sumo.runtime import sumo_version
 
     out = Path(task.out_dir)
     started, t0 = _now(), time.perf_counter()

@@ -41,7 +41,6 @@ import contextlib
 import io
 import logging
 import math
-import os
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,6 +56,7 @@ from sumo_uasmpc.sumo.angles import (
     unit_vector,
 )
 from sumo_uasmpc.sumo.classes import class_of, one_hot
+from sumo_uasmpc.sumo.runtime import safety_arguments, sumo_binary
 from sumo_uasmpc.types import AgentState, EgoState, Observation
 
 log = logging.getLogger(__name__)
@@ -90,21 +90,6 @@ def _libsumo() -> Any:
     if buf.getvalue().strip():
         log.debug("libsumo import: %s", buf.getvalue().strip())
     return libsumo
-
-
-def sumo_version() -> str:
-    """Version of the SUMO library in use, e.g. ``'1.28.0'``."""
-    return str(_libsumo().getVersion()[1]).removeprefix("SUMO ").strip()
-
-
-def sumo_binary() -> str:
-    """Path of the ``sumo`` binary of the eclipse-sumo wheel (only used as argv[0] by libsumo)."""
-    try:
-        import sumo  # noqa: PLC0415
-
-        return os.path.join(sumo.SUMO_HOME, "bin", "sumo")
-    except (ImportError, AttributeError):
-        return "sumo"
 
 
 @dataclass(frozen=True)
@@ -158,8 +143,8 @@ class SumoRun:
             raise ValueError(f"SumoRun.step_length must be > 0, got {self.step_length}")
 
     def command(self) -> list[str]:
-        """The SUMO command line: headless, with the safety options of DESIGN.md section 3."""
-        cmd = [sumo_binary(), "--net-file", str(self.net_file)]
+        """The SUMO command line: headless, with ``runtime.SAFETY_OPTIONS``."""
+        cmd = [str(sumo_binary("sumo")), "--net-file", str(self.net_file)]
         if self.route_files:
             cmd += ["--route-files", ",".join(str(p) for p in self.route_files)]
         if self.additional_files:
@@ -167,11 +152,7 @@ class SumoRun:
         cmd += [
             "--step-length", repr(float(self.step_length)),
             "--seed", str(int(self.seed)),
-            # honest safety figures: report collisions, never teleport them away
-            "--collision.action", "warn",
-            "--collision.mingap-factor", "0",
-            "--collision.check-junctions", "true",
-            "--time-to-teleport", "-1",
+            *safety_arguments(),  # honest safety figures: report collisions, never teleport
             "--no-step-log", "true",
             "--duration-log.disable", "true",
         ]

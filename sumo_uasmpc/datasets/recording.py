@@ -11,7 +11,7 @@ perception model's seed) and a density [veh/h/lane]. For each source :func:`buil
 2. runs SUMO with the bridge (the ego is SUMO-driven, ``controlled=False``, departing at 0 s)
    and records *every* agent of the network at every 0.1 s step (``SumoBridge.all_agents`` and
    the ego's state), with perceived class probabilities from a seeded
-   :class:`~sumo_uasmpc.perception.PerceptionModel` (the closed loop's defaults);
+   :class:`~sumo_uasmpc.sim.perception.PerceptionModel` (the closed loop's defaults);
 3. turns the tracks into samples (``features.samples_from_tracks``: 2 s history, up to 8
    neighbours, future 10 x 0.3 s "short" and 10 x 0.8 s "long"), one sample per agent every
    ``sample_every`` seconds, and writes ``<out>/shards/<source>.<short|long>.npz``
@@ -47,6 +47,7 @@ from typing import Optional
 
 import numpy as np
 
+from sumo_uasmpc.files import write_bytes
 from sumo_uasmpc.prediction.features import FeatureConfig, SceneTracks, TrajectoryBatch, samples_from_tracks
 from sumo_uasmpc.types import CLASSES, AgentState, EgoState
 
@@ -218,33 +219,20 @@ def write_dataset_traffic(in_routes: Path, out: Path, seed: int, has_crossings: 
         root.insert(i, t)
     for _t, _k, _id, el in sorted(items, key=lambda x: (x[0], x[1], x[2])):
         root.append(el)  # SUMO wants departures sorted
-    root.insert(0, ET.Comment(f" dataset traffic (sumo_uasmpc.prediction.dataset) from {Path(in_routes).name}, "
+    root.insert(0, ET.Comment(f" dataset traffic (sumo_uasmpc.datasets.recording) from {Path(in_routes).name}, "
                               f"seed {seed}: {counts} "))
     ET.indent(root, space="    ")
-    _atomic_write(Path(out), ET.tostring(root, encoding="UTF-8", xml_declaration=True) + b"\n")
+    write_bytes(Path(out), ET.tostring(root, encoding="UTF-8", xml_declaration=True) + b"\n")
     return counts
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _scenario_for(source: Source, work: Path):
     """(Scenario with the dataset traffic, per-class vehicle counts) of ``source``, files in ``work``."""
-    from sumo_uasmpc.sumo import scenario as scn
+    from sumo_uasmpc.scenarios import defaults as scn
 
     work.mkdir(parents=True, exist_ok=True)
     if source.scenario.startswith("suite:"):
-        from sumo_uasmpc.sumo import layouts, suite
+        from sumo_uasmpc.scenarios import layouts, suite
 
         parts = source.scenario.split(":")
         layout = parts[1]
@@ -273,7 +261,7 @@ def record_tracks(scenario, seed: int, duration: float, cfg: DatasetConfig) -> S
     """Run ``scenario`` in SUMO for ``duration`` [s] (SUMO drives every vehicle, the ego
     included, departing at 0 s) and return the 0.1 s tracks of every agent with perceived
     class probabilities (``PerceptionModel`` seeded with ``seed``, step = simulation step)."""
-    from sumo_uasmpc.perception import PerceptionModel
+    from sumo_uasmpc.sim.perception import PerceptionModel
     from sumo_uasmpc.sumo.bridge import EgoSpec, SumoBridge, SumoRun
 
     dt = cfg.feature.obs_dt
@@ -436,7 +424,7 @@ def _write_manifest(out: Path, entries: list[dict], cfg: DatasetConfig, sources:
         "sources": entries,
         "complete": len(entries) == len(sources),
     }
-    _atomic_write(out / MANIFEST_NAME, json.dumps(manifest, indent=2).encode() + b"\n")
+    write_bytes(out / MANIFEST_NAME, json.dumps(manifest, indent=2).encode() + b"\n")
     return manifest
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from sumo_uasmpc.recorder import write_table
+from sumo_uasmpc.files import write_table
 
 EXPERT_COLUMNS = ["t", "x", "y", "heading", "speed"]
 

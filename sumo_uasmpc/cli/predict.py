@@ -57,13 +57,13 @@ def _float_list(text: str, what: str) -> list[float]:
 
 def _cmd_dataset(args: argparse.Namespace) -> int:
     from sumo_uasmpc.cli import BadInput
-    from sumo_uasmpc.prediction.dataset import DatasetConfig, Source, build_dataset
-    from sumo_uasmpc.sumo.scenario import DEFAULT_SCENARIOS
+    from sumo_uasmpc.datasets.recording import DatasetConfig, Source, build_dataset
+    from sumo_uasmpc.scenarios.defaults import DEFAULT_SCENARIOS
 
     if bool(args.suite) == bool(args.scenarios):
         raise BadInput("dataset: give exactly one of --suite FILE or --scenarios NAME[,NAME...]")
     if args.suite:
-        from sumo_uasmpc.sumo.suite import load_suite
+        from sumo_uasmpc.scenarios.suite import load_suite
 
         names = sorted({f"suite:{e.spec.layout}:{e.spec.maneuver}" for e in load_suite(args.suite)})
     else:
@@ -93,7 +93,7 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from sumo_uasmpc.prediction.train_config import load_train_config
+    from sumo_uasmpc.config.training import load_train_config
 
     cfg = load_train_config(args.config, {"data": args.data, "out": args.out})
     import numpy as np
@@ -101,7 +101,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     from sumo_uasmpc.cli import BadInput
     from sumo_uasmpc.prediction.cvae import ModelConfig
-    from sumo_uasmpc.prediction.dataset import load_manifest, load_split
+    from sumo_uasmpc.datasets.recording import load_manifest, load_split
     from sumo_uasmpc.prediction.features import FeatureConfig
     from sumo_uasmpc.prediction.training import TrainConfig, train
 
@@ -176,7 +176,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             raise BadInput(f"--checkpoint: expected trajectron=PATH or haicu=PATH, got {item!r}")
         checkpoints[name] = Path(path)
 
-    from sumo_uasmpc.prediction.dataset import load_split
+    from sumo_uasmpc.datasets.recording import load_split
     from sumo_uasmpc.prediction.evaluation import complete_futures, evaluate_predictors, write_report
 
     try:

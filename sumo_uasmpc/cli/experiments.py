@@ -101,7 +101,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 def _cmd_render(args: argparse.Namespace) -> int:
     from sumo_uasmpc.cli import BadInput
-    from sumo_uasmpc.viz import RenderError, animate_run, render_run
+    from sumo_uasmpc.experiments.render import RenderError, animate_run, render_run
 
     try:
         if args.animate:

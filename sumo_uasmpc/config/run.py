@@ -18,10 +18,10 @@ from typing import Any, Literal, Optional
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from sumo_uasmpc.yamlfile import read_mapping
+from sumo_uasmpc.config.yamlfile import read_mapping
 
 #: The repository root: default scenarios, networks and configs are found relative to it.
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
 
 
 class ConfigError(ValueError):
@@ -123,7 +123,7 @@ class EgoConfig(_Strict):
 
 class PerceptionConfig(_Strict):
     """The simulated detector that turns each agent's true class into class probabilities
-    (``sumo_uasmpc.perception.PerceptionModel``): noise 0 gives one-hot vectors; correlation is
+    (``sumo_uasmpc.sim.perception.PerceptionModel``): noise 0 gives one-hot vectors; correlation is
     the per-step AR(1) coefficient of its errors; bias_scale the per-agent bias. Seeded with
     the run's seed."""
 

@@ -8,7 +8,7 @@ A scenario folder (``generate_scenario``) is self-contained::
     scenario.sumocfg                                     for ``sumo-gui -c`` (safety options)
     scenario.yaml                                        what it is (see ``_describe``)
 
-``load_scenario_dir`` turns it into a runnable :class:`~sumo_uasmpc.sumo.scenario.Scenario`.
+``load_scenario_dir`` turns it into a runnable :class:`~sumo_uasmpc.scenarios.defaults.Scenario`.
 A suite file (``configs/suites/standard.yaml``) lists scenarios with fixed seeds;
 ``generate_suite`` writes one folder each. The same arguments and seed give byte-identical
 folders. Bad input raises ScenarioError (naming the file and field) before anything appears:
@@ -29,10 +29,8 @@ from __future__ import annotations
 
 import math
 import numbers
-import os
 import random
 import re
-import shutil
 import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -41,21 +39,20 @@ from typing import Any, Iterable, Mapping, Optional, Union
 
 import yaml
 
-from sumo_uasmpc.sumo import layouts as lay
-from sumo_uasmpc.yamlfile import read_mapping
-from sumo_uasmpc.sumo.scenario import (
+from sumo_uasmpc.files import write_folder
+from sumo_uasmpc.scenarios import layouts as lay
+from sumo_uasmpc.config.yamlfile import read_mapping
+from sumo_uasmpc.scenarios.defaults import (
     VEHICLE_TYPES,
     Scenario,
     ScenarioError,
     _fmt,
-    _last_error_line,
-    _run,
     _weighted_cycle,
     _xml_bytes,
     check_route,
     netconvert_plain,
-    sumo_binary,
 )
+from sumo_uasmpc.sumo.runtime import add_safety_options, last_error_line, run_tool, safety_arguments, sumo_binary, sumo_version
 
 __all__ = [
     "DENSITY_LEVELS",
@@ -310,14 +307,6 @@ def _traffic_xml(r: _Resolved, edge_lengths: Mapping[str, float]) -> tuple[ET.El
 # ------------------------------------------------------------------------------- folders
 
 
-def _sumo_version() -> str:
-    """SUMO version of the binaries in use, e.g. '1.28.0' (from ``sumo --version``)."""
-    proc = _run([sumo_binary("sumo"), "--version"])
-    first = (proc.stdout.splitlines() or [""])[0]
-    match = re.search(r"(\d+\.\d+\.\d+\S*)", first)
-    return match.group(1) if match else first.strip()
-
-
 def _sumocfg() -> ET.Element:
     """``scenario.sumocfg`` (paths relative to the folder) with the project's safety options."""
     root = ET.Element("configuration")
@@ -325,9 +314,7 @@ def _sumocfg() -> ET.Element:
     ET.SubElement(inp, "net-file", {"value": f"{NET_NAME}.net.xml"})
     ET.SubElement(inp, "route-files", {"value": ROUTES_NAME})
     proc = ET.SubElement(root, "processing")
-    for key, value in (("collision.action", "warn"), ("collision.mingap-factor", "0"),
-                       ("collision.check-junctions", "true"), ("time-to-teleport", "-1")):  # fmt: skip
-        ET.SubElement(proc, key, {"value": value})
+    add_safety_options(proc)
     ET.SubElement(ET.SubElement(root, "time"), "step-length", {"value": "0.1"})
     return root
 
@@ -375,37 +362,20 @@ def _build_files(r: _Resolved, name: str, net_cache: Optional[dict] = None) -> t
         "traffic": summary,
         "files": {"net": f"{NET_NAME}.net.xml", "routes": [ROUTES_NAME],
                   "sources": sorted(f"{NET_NAME}.{k}.xml" for k in sources)},
-        "sumo_version": _sumo_version(),
+        "sumo_version": sumo_version(),
     }
     files[YAML_NAME] = yaml.safe_dump(desc, sort_keys=False, default_flow_style=None, width=100).encode()
     return files, desc
 
 
 def _write_dir_atomically(out: Path, files: Mapping[str, bytes], overwrite: bool) -> None:
-    """Write ``files`` into a temporary sibling of ``out`` and rename it into place."""
-    out = Path(out)
-    if out.exists() and not overwrite:
-        raise _error(out, "out", "already exists; remove it or pass overwrite (--force)")
-    if out.exists() and not out.is_dir():
-        raise _error(out, "out", "exists and is not a folder")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    """``files.write_folder`` with the generator's errors (naming the folder and ``out``)."""
     try:
-        for rel, data in files.items():
-            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
-            (tmp / rel).write_bytes(data)
-            os.chmod(tmp / rel, 0o644)
-        os.chmod(tmp, 0o755)
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
-            os.replace(out, old / "x")
-            os.replace(tmp, out)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        write_folder(out, files, replace=overwrite)
+    except FileExistsError:
+        raise _error(out, "out", "already exists; remove it or pass overwrite (--force)") from None
+    except NotADirectoryError:
+        raise _error(out, "out", "exists and is not a folder") from None
 
 
 def generate_scenario(spec: ScenarioSpec, out: Path | str, *, name: Optional[str] = None,
@@ -539,11 +509,8 @@ def generate_suite(suite_file: Path | str, out: Path | str, *, overwrite: bool =
 
 # ------------------------------------------------------------------------------ expert check
 
-#: The honest-safety options of DESIGN.md section 3.
-SAFETY_OPTIONS = (
-    "--step-length", "0.1", "--collision.action", "warn", "--collision.mingap-factor", "0",
-    "--collision.check-junctions", "true", "--time-to-teleport", "-1", "--no-step-log", "true",
-)  # fmt: skip
+#: The expert check runs the ``sumo`` binary with the project's safety options.
+SAFETY_OPTIONS = ("--step-length", "0.1", *safety_arguments(), "--no-step-log", "true")
 
 
 MEET_RADIUS = 30.0  # [m] an agent this close to the ego (centre distance of front points) "met" it
@@ -596,9 +563,9 @@ def expert_check(folder: Path | str, seed: int = 1, ego_length: float = 4.8, ego
         cmd = [sumo_binary("sumo"), "-n", sc.net_file, "-r", ",".join(str(p) for p in (*sc.route_files, d / "ego.rou.xml")),
                "--end", _fmt(sc.end_time), "--seed", str(seed), "--statistic-output", d / "stats.xml",
                "--tripinfo-output", d / "trips.xml", "--collision-output", d / "coll.xml", "--fcd-output", d / "fcd.xml", "--no-warnings", "true", *SAFETY_OPTIONS]
-        proc = _run(cmd)
+        proc = run_tool(cmd)
         if proc.returncode != 0:
-            raise RuntimeError(f"sumo failed on {folder}: {_last_error_line(proc)}")
+            raise RuntimeError(f"sumo failed on {folder}: {last_error_line(proc)}")
         st = ET.parse(d / "stats.xml").getroot()
         ego = ET.parse(d / "trips.xml").getroot().find("tripinfo[@id='ego']")
         met = _met(d / "fcd.xml")

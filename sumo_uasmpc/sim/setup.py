@@ -66,12 +66,12 @@ def resolve_scenario(cfg: RunConfig, work: Path) -> ResolvedScenario:
 
     Raises ``ScenarioError``/``ConfigError`` naming the file and field on bad input.
     """
-    from sumo_uasmpc.sumo import scenario as sc
+    from sumo_uasmpc.scenarios import defaults as sc
 
     s = cfg.scenario
     if s.dir is not None or s.net is None:
         if s.dir is not None:
-            from sumo_uasmpc.sumo.suite import load_scenario_dir
+            from sumo_uasmpc.scenarios.suite import load_scenario_dir
 
             base = load_scenario_dir(s.dir)
         else:

@@ -1,27 +1,11 @@
-"""Command line: ``sumo-uasmpc COMMAND ...`` (also ``python -m sumo_uasmpc``).
-
-``run`` lives here; other commands live in their own modules, listed in ``COMMAND_MODULES``,
-each with a ``register(subparsers)`` that adds its parser and sets ``handler=fn(args) -> int``.
-Command modules must import nothing heavy at module level (no libsumo, torch or CasADi).
-
-Bad input (config, network, edges, values out of range) prints one line naming the file and
-field and exits with status 2 before anything is written: handlers raise ``ConfigError``,
-``ScenarioError`` or ``BadInput`` and ``main`` turns them into that line.
-"""
+"""``sumo-uasmpc run``: one closed-loop episode from a config, a scenario folder or a user network."""
 
 from __future__ import annotations
 
 import argparse
-import importlib
-import logging
-import sys
 from pathlib import Path
-from typing import Optional, Sequence
 
-EXIT_BAD_INPUT = 2
-
-#: Modules that add further commands (``register(subparsers)``), imported when the CLI starts.
-COMMAND_MODULES: tuple[str, ...] = ("sumo_uasmpc.cli_experiments", "sumo_uasmpc.cli_generate", "sumo_uasmpc.cli_predict")
+from sumo_uasmpc.cli import BadInput
 
 #: Summary metrics printed after a run, in this order, with their display names.
 TABLE_ROWS = [
@@ -65,11 +49,7 @@ def format_summary(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def _build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sumo-uasmpc", description=__doc__.split("\n")[0])
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def register(sub: argparse._SubParsersAction) -> None:
     run = sub.add_parser("run", help="run one closed-loop episode")
     run.add_argument("config", nargs="?", type=Path, help="YAML config (default: built-in defaults)")
     run.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -86,9 +66,6 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, help="random seed (SUMO, numpy, torch)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(handler=_cmd_run)
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(sub)
-    return parser
 
 
 def _run_overrides(args: argparse.Namespace) -> list[str]:
@@ -116,13 +93,9 @@ def _run_overrides(args: argparse.Namespace) -> list[str]:
     return out
 
 
-class BadInput(Exception):
-    """Bad command-line input that is not a config or scenario error; ``str()`` is the line."""
-
-
 def _cmd_run(args: argparse.Namespace) -> int:
     from sumo_uasmpc.config import load_config
-    from sumo_uasmpc.simulation import run_episode
+    from sumo_uasmpc.sim.loop import run_episode
 
     cfg = load_config(args.config, _run_overrides(args))
     if args.quiet:
@@ -134,25 +107,3 @@ def _cmd_run(args: argparse.Namespace) -> int:
     print(format_summary(result.summary))
     print(f"\nwrote {out}/ (steps.parquet, agents.parquet, summary.json, config.yaml)")
     return 0
-
-
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Entry point; returns the exit status."""
-    from sumo_uasmpc.config import ConfigError
-
-    args = _build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
-    try:
-        from sumo_uasmpc.sumo.scenario import ScenarioError
-    except ImportError:  # pragma: no cover - the scenario module is part of the package
-        ScenarioError = ConfigError  # type: ignore[misc,assignment]
-    try:
-        return int(args.handler(args))
-    except (ConfigError, ScenarioError, BadInput) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

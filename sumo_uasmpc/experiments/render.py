@@ -40,7 +40,7 @@ class RenderError(ValueError):
 
 @dataclass(frozen=True)
 class RunLog:
-    """A recorded run read back: the tables (see ``sumo_uasmpc.recorder``), the resolved config
+    """A recorded run read back: the tables (see ``sumo_uasmpc.sim.recorder``), the resolved config
     (dict), and the lanes as ``(id, shape (P, 2) [m], width [m], pedestrian_only)``."""
 
     folder: Path
@@ -68,7 +68,7 @@ def _lanes(net_file: Optional[str]) -> tuple:
     if not net_file or not Path(net_file).is_file():
         log.warning("network %s not found: drawing without lanes", net_file)
         return ()
-    from sumo_uasmpc.sumo.scenario import load_network
+    from sumo_uasmpc.scenarios.defaults import load_network
 
     net = load_network(net_file)
     out = []
@@ -269,7 +269,7 @@ def _check_step(run: RunLog, step: Optional[int]) -> int:
 def render_run(folder: Path | str, step: Optional[int] = None, out: Optional[Path | str] = None) -> Path:
     """Write a PNG of step ``step`` (default: the middle; negative counts from the end) to
     ``out`` (default ``FOLDER/render/step_<step>.png``) and return its path."""
-    from sumo_uasmpc.recorder import _atomic_write
+    from sumo_uasmpc.files import atomic_write
 
     run = load_run(folder)
     step = _check_step(run, step)
@@ -277,7 +277,7 @@ def render_run(folder: Path | str, step: Optional[int] = None, out: Optional[Pat
     fig, ax = _figure(run)
     draw_scene(ax, run, step)
     fig.tight_layout()
-    _atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
     import matplotlib.pyplot as plt
 
     plt.close(fig)

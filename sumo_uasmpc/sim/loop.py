@@ -29,9 +29,10 @@ import pandas as pd
 
 from sumo_uasmpc import __version__
 from sumo_uasmpc.config import RunConfig
-from sumo_uasmpc.perception import PerceptionModel
+from sumo_uasmpc.sim.perception import PerceptionModel
 from sumo_uasmpc.planning.reference import is_follower, leader_stop_point, reference_trajectory
-from sumo_uasmpc.recorder import EpisodeRecorder, StepRecord, write_json, write_table, write_yaml
+from sumo_uasmpc.files import write_json, write_table, write_yaml
+from sumo_uasmpc.sim.recorder import EpisodeRecorder, StepRecord
 from sumo_uasmpc.types import EgoState, Horizon, Observation, Plan, PlannerInput
 
 log = logging.getLogger(__name__)
@@ -164,8 +165,8 @@ def run_episode(
     before anything is written. A SUMO failure mid-episode ends the episode with
     ``termination = 'error: ...'``; SUMO is always closed.
     """
-    from sumo_uasmpc.episode_setup import drivable_geometry, resolve_scenario
-    from sumo_uasmpc.expert import expert_trajectory
+    from sumo_uasmpc.sim.setup import drivable_geometry, resolve_scenario
+    from sumo_uasmpc.sim.expert import expert_trajectory
     from sumo_uasmpc.metrics.closed_loop import EpisodeLog, ttc_series
     from sumo_uasmpc.planning.reference import RoutePath
     from sumo_uasmpc.sumo.bridge import EgoSpec, SumoBridge, SumoError
@@ -405,7 +406,7 @@ def _add_derived_columns(steps: pd.DataFrame, agents: pd.DataFrame, dt: float) -
 def _summary(cfg: RunConfig, steps: pd.DataFrame, episode_log, termination: str, wall: float,
              scenario) -> dict:
     from sumo_uasmpc.metrics.closed_loop import compute_closed_loop_metrics
-    from sumo_uasmpc.sumo.bridge import sumo_version
+    from sumo_uasmpc.sumo.runtime import sumo_version
 
     n = len(steps)
     metrics = compute_closed_loop_metrics(episode_log) if episode_log is not None else {}

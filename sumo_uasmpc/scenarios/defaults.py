@@ -1,6 +1,6 @@
 """Scenario generation: the two default intersections, their traffic, and user networks.
 
-Default scenarios (regenerate with ``python -m sumo_uasmpc.sumo.scenario [ROOT]``):
+Default scenarios (regenerate with ``python -m sumo_uasmpc.scenarios.defaults [ROOT]``):
 
 * ``four_way_priority``: an unsignalized 4-way priority junction. The major road runs east-west,
   the minor road north-south yields. One lane per direction, 200 m approaches, 13.89 m/s limit.
@@ -22,8 +22,8 @@ edges with sumolib, :func:`generate_traffic` writes random traffic with SUMO's
 ``randomTrips.py``. Bad input raises :class:`ScenarioError`, and no output file is written.
 
 Generated scenarios (six layouts, manoeuvres, density levels, the standard suite) are built
-on this module by ``sumo_uasmpc.sumo.layouts`` (network builders) and
-``sumo_uasmpc.sumo.suite`` (traffic, scenario folders, suites); see docs/scenarios.md.
+on this module by ``sumo_uasmpc.scenarios.layouts`` (network builders) and
+``sumo_uasmpc.scenarios.suite`` (traffic, scenario folders, suites); see docs/scenarios.md.
 
 This module never imports libsumo (only ``bridge`` does): it uses sumolib and the SUMO
 binaries through subprocesses.
@@ -34,16 +34,17 @@ from __future__ import annotations
 import argparse
 import math
 import numbers
-import os
 import random
 import re
-import subprocess
 import sys
 import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Optional, Sequence
+
+from sumo_uasmpc.files import write_bytes
+from sumo_uasmpc.sumo.runtime import add_safety_options, last_error_line, run_tool, sumo_binary, sumo_tool
 
 __all__ = [
     "DEFAULT_SCENARIOS",
@@ -57,8 +58,6 @@ __all__ = [
     "load_network",
     "netconvert_plain",
     "main",
-    "sumo_binary",
-    "sumo_tool",
     "user_scenario",
     "write_default_traffic",
 ]
@@ -79,79 +78,8 @@ class ScenarioError(ValueError):
 
 
 # --------------------------------------------------------------------------------------------
-# SUMO binaries and tools (from the eclipse-sumo wheel; SUMO_HOME in the environment is optional)
-# --------------------------------------------------------------------------------------------
-
-
-def _sumo_home() -> Path:
-    """SUMO_HOME of the eclipse-sumo wheel, else of the environment (imported lazily so that
-    importing this module never fails without SUMO)."""
-    try:
-        import sumo  # the eclipse-sumo wheel
-
-        return Path(sumo.SUMO_HOME)
-    except ImportError:
-        env = os.environ.get("SUMO_HOME")
-        if env:
-            return Path(env)
-        raise RuntimeError("SUMO not found: install the 'eclipse-sumo' wheel or set SUMO_HOME") from None
-
-
-def sumo_binary(name: str) -> Path:
-    """Path of a SUMO executable, e.g. ``sumo_binary('netconvert')``."""
-    path = _sumo_home() / "bin" / name
-    if not path.exists():
-        raise RuntimeError(f"SUMO binary {name!r} not found at {path}")
-    return path
-
-
-def sumo_tool(relpath: str) -> Path:
-    """Path of a SUMO python tool, e.g. ``sumo_tool('randomTrips.py')``."""
-    path = _sumo_home() / "tools" / relpath
-    if not path.exists():
-        raise RuntimeError(f"SUMO tool {relpath!r} not found at {path}")
-    return path
-
-
-def _run(cmd: Sequence[object], cwd: Optional[Path] = None) -> subprocess.CompletedProcess:
-    """Run a SUMO binary or tool, capturing output; the caller turns a failure into a ScenarioError.
-
-    SUMO_HOME is set to the wheel's so that the binaries validate XML against the bundled
-    schemas and the tools find sumolib, whatever the user's environment says.
-    """
-    env = dict(os.environ, SUMO_HOME=str(_sumo_home()))
-    return subprocess.run(
-        [str(c) for c in cmd], cwd=None if cwd is None else str(cwd), capture_output=True, text=True, env=env
-    )
-
-
-def _last_error_line(proc: subprocess.CompletedProcess) -> str:
-    lines = [ln.strip() for ln in (proc.stderr + "\n" + proc.stdout).splitlines() if ln.strip()]
-    errors = [ln for ln in lines if "error" in ln.lower()]
-    return (errors or lines or [f"exit status {proc.returncode}"])[-1]
-
-
-# --------------------------------------------------------------------------------------------
 # Atomic, deterministic file output
 # --------------------------------------------------------------------------------------------
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same directory and ``os.replace``,
-    so that readers never see a partial file; unchanged files are left untouched."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.exists() and path.read_bytes() == data:
-        return
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; these are shared project files
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _xml_bytes(root: ET.Element) -> bytes:
@@ -212,7 +140,7 @@ def _out_edge(arm: str) -> str:
 
 def _nodes_xml(center_type: str) -> ET.Element:
     root = ET.Element("nodes")
-    root.append(ET.Comment(" built by sumo_uasmpc.sumo.scenario; coordinates in metres, x east, y north "))
+    root.append(ET.Comment(" built by sumo_uasmpc.scenarios.defaults; coordinates in metres, x east, y north "))
     attrs = {"id": "C", "x": "0", "y": "0", "type": center_type, "radius": _fmt(JUNCTION_RADIUS)}
     if center_type == "traffic_light":
         attrs["tlType"] = "static"
@@ -297,12 +225,12 @@ def netconvert_plain(name: str, sources: dict[str, bytes], options: Sequence[obj
             "--no-warnings", "true",
             *options,
         ]  # fmt: skip
-        proc = _run(cmd, cwd=directory)
+        proc = run_tool(cmd, cwd=directory)
         if proc.returncode != 0 or not out.exists():
-            raise RuntimeError(f"netconvert failed for {name}: {_last_error_line(proc)}")
+            raise RuntimeError(f"netconvert failed for {name}: {last_error_line(proc)}")
         data = out.read_bytes()
     files = " and ".join(f"{name}.{s}.xml" for s in _PLAIN_OPTIONS if s in sources)
-    comment = f"<!-- built by sumo_uasmpc.sumo.scenario from {files} with netconvert -->\n"
+    comment = f"<!-- built by sumo_uasmpc.scenarios.defaults from {files} with netconvert -->\n"
     data, count = _HEADER_RE.subn(comment.encode(), data, count=1)
     if count != 1:  # a future SUMO changed the header: better fail than write non-reproducible files
         raise RuntimeError("netconvert output header not recognised; cannot make it reproducible")
@@ -497,7 +425,7 @@ def default_scenario(name: str, root: Optional[Path] = None) -> Scenario:
     rou = root / "routes" / f"{name}.rou.xml"
     for path, field in ((net, "net_file"), (rou, "route_files")):
         if not path.is_file():
-            raise ScenarioError(path, field, "missing; run `python -m sumo_uasmpc.sumo.scenario` to build it")
+            raise ScenarioError(path, field, "missing; run `python -m sumo_uasmpc.scenarios.defaults` to build it")
     return Scenario(
         name=name,
         net_file=net,
@@ -516,9 +444,7 @@ def _sumocfg_xml(name: str) -> ET.Element:
     ET.SubElement(inp, "net-file", {"value": f"{name}.net.xml"})
     ET.SubElement(inp, "route-files", {"value": f"../../routes/{name}.rou.xml"})
     proc = ET.SubElement(root, "processing")
-    for key, value in (("collision.action", "warn"), ("collision.mingap-factor", "0"),
-                       ("collision.check-junctions", "true"), ("time-to-teleport", "-1")):  # fmt: skip
-        ET.SubElement(proc, key, {"value": value})
+    add_safety_options(proc)
     time = ET.SubElement(root, "time")
     ET.SubElement(time, "step-length", {"value": "0.1"})
     return root
@@ -542,7 +468,7 @@ def write_default_traffic(
         raise ScenarioError(out_file, "scenario", f"unknown scenario {name!r}; choose one of {sorted(DEFAULT_SCENARIOS)}")
     _check_density(out_file, density_veh_h_lane)
     out = Path(out_file)
-    _atomic_write_bytes(out, _xml_bytes(_routes_xml(name, float(density_veh_h_lane), int(seed))))
+    write_bytes(out, _xml_bytes(_routes_xml(name, float(density_veh_h_lane), int(seed))))
     return out
 
 
@@ -566,7 +492,7 @@ def build_default_scenarios(root: Path, density: float = DEFAULT_DENSITY, seed: 
         files[netdir / f"{name}.sumocfg"] = _xml_bytes(_sumocfg_xml(name))
         files[root / "routes" / f"{name}.rou.xml"] = _xml_bytes(_routes_xml(name, float(density), int(seed)))
     for path, data in files.items():
-        _atomic_write_bytes(path, data)
+        write_bytes(path, data, skip_unchanged=True)
 
 
 # --------------------------------------------------------------------------------------------
@@ -708,9 +634,9 @@ def generate_traffic(
             "--validate",
             "--prefix", "bg",
         ]  # fmt: skip
-        proc = _run(cmd, cwd=tmpdir)
+        proc = run_tool(cmd, cwd=tmpdir)
         if proc.returncode != 0 or not routes.exists():
-            raise ScenarioError(net_path, "net_file", f"randomTrips.py failed: {_last_error_line(proc)}")
+            raise ScenarioError(net_path, "net_file", f"randomTrips.py failed: {last_error_line(proc)}")
         try:
             tree = ET.parse(routes)
         except ET.ParseError as exc:
@@ -729,7 +655,7 @@ def generate_traffic(
                 f"type mix {TRAFFIC_MIX}, {n_vehicles} vehicles "
             ),
         )
-        _atomic_write_bytes(out, _xml_bytes(tree_root))
+        write_bytes(out, _xml_bytes(tree_root))
     return out
 
 
@@ -785,7 +711,7 @@ def user_scenario(
 
 
 def main(argv: Optional[Iterable[str]] = None) -> int:
-    """``python -m sumo_uasmpc.sumo.scenario [ROOT]``: rebuild the default scenarios under ROOT
+    """``python -m sumo_uasmpc.scenarios.defaults [ROOT]``: rebuild the default scenarios under ROOT
     (default: the repository root). Exit status 2 on a ScenarioError."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("root", nargs="?", type=Path, default=default_root(), help="folder holding networks/ and routes/")

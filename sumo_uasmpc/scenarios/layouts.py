@@ -201,7 +201,7 @@ def _four_way_sources(shares: Mapping[str, float], arms: tuple[str, ...], lanes:
 
 def _four_way(p: LayoutParams, signalized: bool) -> Layout:
     name = "four_way_signalized" if signalized else "four_way_priority"
-    nodes = _root("nodes", f"{name}: built by sumo_uasmpc.sumo.layouts; metres, x east, y north")
+    nodes = _root("nodes", f"{name}: built by sumo_uasmpc.scenarios.layouts; metres, x east, y north")
     centre = {"radius": _fmt(JUNCTION_RADIUS)}
     if signalized:
         centre["tlType"] = "static"
@@ -278,7 +278,7 @@ def exclusive_pedestrian_programme(net_xml: bytes, walk: float, clearance: float
 
 
 def _t_junction(p: LayoutParams) -> Layout:
-    nodes = _root("nodes", "t_junction: built by sumo_uasmpc.sumo.layouts; metres, x east, y north")
+    nodes = _root("nodes", "t_junction: built by sumo_uasmpc.scenarios.layouts; metres, x east, y north")
     _node(nodes, "C", 0, 0, "priority", radius=_fmt(JUNCTION_RADIUS))
     arms = ("W", "E", "S")
     for arm in arms:
@@ -325,7 +325,7 @@ def _arc(a: str, b: str, radius: float, points: int = 6) -> str:
 
 
 def _roundabout(p: LayoutParams) -> Layout:
-    nodes = _root("nodes", "roundabout: built by sumo_uasmpc.sumo.layouts; metres, x east, y north")
+    nodes = _root("nodes", "roundabout: built by sumo_uasmpc.scenarios.layouts; metres, x east, y north")
     for arm in _RING:
         dx, dy = ARMS[arm]
         _node(nodes, f"R{arm}", dx * RING_RADIUS, dy * RING_RADIUS, "priority")
@@ -364,7 +364,7 @@ TURN_LANE_LENGTH = 60.0  # [m] exclusive left-turn lane before the arterial stop
 
 def _arterial(p: LayoutParams) -> Layout:
     n = p.lanes
-    nodes = _root("nodes", "arterial: built by sumo_uasmpc.sumo.layouts; metres, x east, y north")
+    nodes = _root("nodes", "arterial: built by sumo_uasmpc.scenarios.layouts; metres, x east, y north")
     _node(nodes, "C", 0, 0, "traffic_light", tlType="static", radius=_fmt(JUNCTION_RADIUS))
     for arm, (dx, dy) in ARMS.items():
         _node(nodes, arm, dx * p.approach_length, dy * p.approach_length, "priority")
@@ -403,7 +403,7 @@ MOTORWAY_CLASSES = "passenger truck bus motorcycle coach trailer delivery evehic
 
 def _highway_merge(p: LayoutParams) -> Layout:
     n = p.lanes
-    nodes = _root("nodes", "highway_merge: built by sumo_uasmpc.sumo.layouts; metres, x east, y north")
+    nodes = _root("nodes", "highway_merge: built by sumo_uasmpc.scenarios.layouts; metres, x east, y north")
     _node(nodes, "W", -p.approach_length, 0, "priority")
     _node(nodes, "R", -RAMP_LENGTH, -40.0, "priority")  # the ramp joins at a 7.6 degree angle
     _node(nodes, "M", 0, 0, "priority")

@@ -10,23 +10,15 @@ inside the loop, as in nuPlan's simulation history):
   per step, the planned trajectory, for ``render``;
 * ``summary.json`` and ``config.yaml``.
 
-Every file is written to a temporary name in the target folder and moved into place with
-``os.replace``, so a crash never leaves a half-written file.
+Files are written with ``sumo_uasmpc.files`` (atomically).
 """
 
 from __future__ import annotations
 
-import json
-import math
-import os
-import tempfile
 from dataclasses import asdict, dataclass
-from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import Optional
 
-import numpy as np
 import pandas as pd
-import yaml
 
 from sumo_uasmpc.types import GMMPrediction, Observation, Plan
 
@@ -126,44 +118,3 @@ class EpisodeRecorder:
         cols = ["t", "positions", "modes", "points", "fallback"]
         return pd.DataFrame(self._plans, columns=cols)
 
-
-def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Write through a temporary file in the same folder, then ``os.replace`` it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _json_safe(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, (np.floating, float)):
-        v = float(value)
-        return v if math.isfinite(v) else None
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, np.bool_):
-        return bool(value)
-    return value
-
-
-def write_table(path: Path, frame: pd.DataFrame) -> None:
-    _atomic_write(path, lambda tmp: frame.to_parquet(tmp, index=False))
-
-
-def write_json(path: Path, data: dict[str, Any]) -> None:
-    text = json.dumps(_json_safe(data), indent=2, sort_keys=True)
-    _atomic_write(path, lambda tmp: tmp.write_text(text + "\n"))
-
-
-def write_yaml(path: Path, data: dict[str, Any]) -> None:
-    text = yaml.safe_dump(_json_safe(data), sort_keys=False)
-    _atomic_write(path, lambda tmp: tmp.write_text(text))

@@ -26,7 +26,7 @@ from typing import Any, Literal, Optional
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from sumo_uasmpc.config import ConfigError
-from sumo_uasmpc.yamlfile import read_mapping
+from sumo_uasmpc.config.yamlfile import read_mapping
 
 __all__ = ["ModelSection", "TrainFileConfig", "TrainSection", "load_train_config"]
 

@@ -38,7 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _cmd_generate(args: argparse.Namespace) -> int:
     from sumo_uasmpc.cli import BadInput
-    from sumo_uasmpc.sumo import suite
+    from sumo_uasmpc.scenarios import suite
 
     if args.suite is not None:
         single = [f for f, v in (("LAYOUT", args.layout), ("--maneuver", args.maneuver), ("--density", args.density),

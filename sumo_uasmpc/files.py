@@ -1,0 +1,125 @@
+"""The one way the package writes a file: atomically, and a folder: built aside, renamed in.
+
+Every writer goes through a temporary file in the target's own folder and ``os.replace``, so a
+reader (or a crash, a kill, Ctrl-C) never sees a half-written file. Files are created with mode
+0644 (folders 0755) whatever the temporary file's 0600: outputs are shared project files.
+``write_folder`` builds a whole folder in a temporary sibling and renames it into place, so a
+folder is either the old one or the complete new one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+__all__ = ["atomic_write", "json_safe", "write_bytes", "write_folder", "write_json", "write_table",
+           "write_text", "write_yaml"]
+
+FILE_MODE = 0o644
+FOLDER_MODE = 0o755
+
+
+def atomic_write(path: Path | str, write: Callable[[Path], None]) -> None:
+    """Call ``write(tmp)`` on a temporary path beside ``path``, then move it into place.
+
+    The temporary file is removed if ``write`` raises (also on KeyboardInterrupt)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.chmod(tmp, FILE_MODE)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_bytes(path: Path | str, data: bytes, *, skip_unchanged: bool = False) -> None:
+    """Write ``data`` atomically; ``skip_unchanged`` leaves an identical file untouched (its
+    modification time stays, which keeps regenerated project files quiet in ``git status``)."""
+    path = Path(path)
+    if skip_unchanged and path.is_file() and path.read_bytes() == data:
+        return
+    atomic_write(path, lambda tmp: tmp.write_bytes(data))
+
+
+def write_text(path: Path | str, text: str) -> None:
+    """Write UTF-8 text atomically."""
+    write_bytes(path, text.encode("utf-8"))
+
+
+def json_safe(value: Any) -> Any:
+    """Plain JSON/YAML data: numpy scalars to Python numbers, tuples to lists, NaN/inf to None."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        v = float(value)
+        return v if math.isfinite(v) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    return value
+
+
+def write_json(path: Path | str, data: Any) -> None:
+    """Pretty JSON (sorted keys, NaN as null), atomically."""
+    write_text(path, json.dumps(json_safe(data), indent=2, sort_keys=True) + "\n")
+
+
+def write_yaml(path: Path | str, data: Any) -> None:
+    """YAML in insertion order, atomically."""
+    import yaml
+
+    write_text(path, yaml.safe_dump(json_safe(data), sort_keys=False))
+
+
+def write_table(path: Path | str, frame) -> None:
+    """A pandas DataFrame as Parquet (no index), atomically."""
+    atomic_write(path, lambda tmp: frame.to_parquet(tmp, index=False))
+
+
+def write_folder(out: Path | str, files: Mapping[str, bytes], *, replace: bool = False) -> None:
+    """Write ``files`` (relative path -> bytes) as the folder ``out``: built in a temporary
+    sibling and renamed into place; an existing ``out`` is replaced whole only if ``replace``
+    (``FileExistsError`` otherwise; ``NotADirectoryError`` if it is a file)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"{out} exists and is not a folder")
+    if out.exists() and not replace:
+        raise FileExistsError(f"{out} already exists")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        for rel, data in files.items():
+            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+            (tmp / rel).write_bytes(data)
+            os.chmod(tmp / rel, FILE_MODE)
+        os.chmod(tmp, FOLDER_MODE)
+        move_into_place(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def move_into_place(built: Path, out: Path) -> None:
+    """Rename the finished folder ``built`` to ``out``, replacing an existing ``out`` whole
+    (the old one is moved aside first and deleted after the rename)."""
+    if out.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
+        os.replace(out, old / "x")
+        os.replace(built, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(built, out)
