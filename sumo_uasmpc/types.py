@@ -152,17 +152,53 @@ class AgentState:
         return self.vclass in VRU_CLASSES
 
 
+#: SUMO link states at which a driver gives way: permissive green, minor road, equal rank, stop
+#: sign, all-way stop, zipper, blinking signal.
+YIELD_LINK_STATES: frozenset[str] = frozenset("gm=swZo")
+
+
+@dataclass(frozen=True)
+class LinkAhead:
+    """The next junction link on the ego's route, as SUMO's right-of-way sees it now.
+
+    via: the internal (junction) lane the ego will enter, ``''`` if the link has none; state:
+    SUMO's link state character (``G`` green, ``g`` permissive green, ``M`` major road,
+    ``m`` minor road, ``=`` equal rank, ``s`` stop sign, ``w`` all-way stop, ``Z`` zipper,
+    ``r``/``u`` red, ``y``/``Y`` yellow, ``o`` blinking, ``O`` off). Where the junction lies
+    on the route is geometry: ``planning.rules`` finds it from ``via``.
+    """
+
+    via: str
+    state: str
+
+    @property
+    def must_yield(self) -> bool:
+        """True where the ego's link is not a priority link (it must give way there)."""
+        return self.state in YIELD_LINK_STATES
+
+
 @dataclass(frozen=True)
 class Observation:
-    """What the ego controller sees at one simulation step.
+    """What the ego controller sees at one simulation step, all read at the same state.
 
     time [s] (simulation time); ego; agents: the nearest neighbours, nearest first, at most
     the bridge's ``a_max`` of them (the planner pads to its own A_max with a mask).
+    lane_id: the ego's SUMO lane (``''`` off every lane; ``':'``-prefixed ids are junction
+    lanes); speed_limit [m/s] of that lane (the last known limit while off-lane);
+    signal: (distance [m] from the front bumper to the stop line, SUMO signal state character)
+    of the next traffic light on the route, or None; link: the next junction link
+    (``LinkAhead``) or None; sumo_collisions: ids of the vehicles SUMO reported in collision
+    with the ego during the step that led to this state (a cross-check of the ground truth).
     """
 
     time: float
     ego: EgoState
     agents: tuple[AgentState, ...] = ()
+    lane_id: str = ""
+    speed_limit: float = float("inf")
+    signal: Optional[tuple[float, str]] = None
+    link: Optional[LinkAhead] = None
+    sumo_collisions: tuple[str, ...] = ()
 
 
 def _check_spd(name: str, covs: np.ndarray) -> None:

@@ -179,7 +179,8 @@ def test_inject_moves_ego_exactly(tmp_path: Path) -> None:
     net = straight_net(tmp_path, lanes=2, speed=11.0)
     with SumoBridge(SumoRun(net), EgoSpec(("AB",), depart_pos="50", depart_lane="0")) as bridge:
         bridge.start()
-        assert bridge.ego_lane() == "AB_0" and bridge.speed_limit() == pytest.approx(11.0)
+        first = bridge.observe()
+        assert first.lane_id == "AB_0" and first.speed_limit == pytest.approx(11.0)
         lane_y = libsumo.lane.getShape("AB_0")[0][1]
         pose = np.array([60.0, lane_y + 0.6])  # off the lane centre on purpose
         for k in range(5):
@@ -198,7 +199,7 @@ def test_inject_moves_ego_exactly(tmp_path: Path) -> None:
         # moving across to the other lane keeps the ego on its route
         bridge.inject(pose + np.array([1.0, 3.2]), 0.0, 5.0)
         bridge.step()
-        assert bridge.ego_lane() == "AB_1"
+        assert bridge.observe().lane_id == "AB_1"
         assert libsumo.vehicle.getRoute("ego") == ("AB",)
         # a negative speed is clipped: SUMO's setSpeed(-1) would hand control back to SUMO
         bridge.inject(pose + np.array([1.0, 3.2]), 0.0, -0.3)
@@ -219,13 +220,14 @@ def test_swerve_over_the_centre_line_keeps_the_route(tmp_path: Path) -> None:
         bridge.step()
         np.testing.assert_allclose(bridge.observe().ego.position, opposite, atol=1e-6)
         assert libsumo.vehicle.getRoute("ego") == ("WC", "CE")
-        assert bridge.ego_lane() == ""
-        assert bridge.speed_limit() == pytest.approx(13.89)  # the last known limit
+        off = bridge.observe()
+        assert off.lane_id == ""
+        assert off.speed_limit == pytest.approx(13.89)  # the last known limit
         back = ego.position + np.array([3.0, 0.0])
         bridge.inject(back, 0.0, 5.0)
         bridge.step()
         np.testing.assert_allclose(bridge.observe().ego.position, back, atol=1e-6)
-        assert bridge.ego_lane() == "WC_0"
+        assert bridge.observe().lane_id == "WC_0"
 
 
 def test_follower_brakes_when_ego_brakes(tmp_path: Path) -> None:
@@ -247,7 +249,7 @@ def test_follower_brakes_when_ego_brakes(tmp_path: Path) -> None:
             pos = pos + v * DT * np.array([1.0, 0.0])
             bridge.inject(pos, 0.0, v)
             bridge.step()
-            assert bridge.ego_collisions() == []
+            assert bridge.observe().sumo_collisions == ()
             obs = bridge.observe()
             f = next(a for a in obs.agents if a.agent_id == "follower")
             follower_speed.append(f.speed)
@@ -284,7 +286,7 @@ def test_crossing_vehicle_waits_for_injected_ego(tmp_path: Path) -> None:
             pos = pos + v * DT * np.array([1.0, 0.0])
             bridge.inject(pos, 0.0, v)  # constant speed through the junction on the major road
             bridge.step()
-            assert bridge.ego_collisions() == []
+            assert bridge.observe().sumo_collisions == ()
             times.append(bridge.time)
             ego_rear_x.append(pos[0] - 2.4)
             minor_front_y.append(libsumo.vehicle.getPosition("minor")[1])
@@ -316,7 +318,7 @@ def test_expert_drives_route_to_arrival(tmp_path: Path) -> None:
         lanes = bridge.route_lanes()
         assert [l for l in lanes if not l.startswith(":")] == [f"{e}_0" for e in route]
         assert sum(l.startswith(":") for l in lanes) >= 3  # the junction lanes between them
-        poly = bridge.route_polyline()
+        poly = _route_polyline(bridge)
         assert np.all(np.linalg.norm(np.diff(poly, axis=0), axis=1) > 1e-3)  # no duplicates
         for a, b in zip(lanes[:-1], lanes[1:]):  # consecutive lanes join up
             gap = np.linalg.norm(np.subtract(libsumo.lane.getShape(a)[-1], libsumo.lane.getShape(b)[0]))
@@ -328,8 +330,8 @@ def test_expert_drives_route_to_arrival(tmp_path: Path) -> None:
             centres.append(bridge.observe().ego.position)
             edges_seen.append(libsumo.vehicle.getRoadID("ego"))
             bridge.step()
-            assert bridge.ego_collisions() == []
-        assert bridge.ego_arrived() and not bridge.ego_present()
+            assert bridge.observe().sumo_collisions == ()
+        assert not bridge.ego_present() and "ego" in libsumo.simulation.getArrivedIDList()
         with pytest.raises(SumoError, match="arrived"):
             bridge.observe()
     assert [e for e in dict.fromkeys(edges_seen) if not e.startswith(":")] == list(route)
@@ -337,6 +339,13 @@ def test_expert_drives_route_to_arrival(tmp_path: Path) -> None:
     # corners by a few decimetres: SUMO's position is the front bumper on the lane)
     d = np.array([_dist_to_polyline(c, poly) for c in centres])
     assert d.max() < 0.75 and np.median(d) < 0.05
+
+
+def _route_polyline(bridge: SumoBridge) -> np.ndarray:
+    """The route centreline as the loop builds it: the route's lane shapes joined, duplicates dropped."""
+    pts = np.concatenate([shape for _lane, shape, _limit in bridge.route_lane_shapes()])
+    keep = np.r_[True, np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-3]
+    return pts[keep]
 
 
 def _dist_to_polyline(p: np.ndarray, poly: np.ndarray) -> float:
@@ -353,7 +362,7 @@ def test_route_polyline_left_turn_with_sidewalks(tmp_path: Path) -> None:
         lanes = bridge.route_lanes()
         assert lanes[0] == "WC_1" and lanes[-1] == "CN_1"  # the road lanes, not the sidewalks
         assert len(lanes) >= 3 and all(l.startswith(":C_") for l in lanes[1:-1])
-        poly = bridge.route_polyline()
+        poly = _route_polyline(bridge)
         np.testing.assert_allclose(poly[0], libsumo.lane.getShape("WC_1")[0])
         np.testing.assert_allclose(poly[-1], libsumo.lane.getShape("CN_1")[-1])
         shapes = {lane: (shape, width) for lane, shape, width in bridge.lane_shapes()}
@@ -389,13 +398,11 @@ def test_collision_reported_when_ego_injected_onto_stopped_car(tmp_path: Path) -
     with SumoBridge(SumoRun(net, (rou,)), EgoSpec(("AB",), depart_pos="100")) as bridge:
         bridge.start()
         hold(bridge, 20)  # the other car reaches its stop
-        assert libsumo.vehicle.getSpeed("parked") == 0.0 and bridge.ego_collisions() == []
+        assert libsumo.vehicle.getSpeed("parked") == 0.0 and bridge.observe().sumo_collisions == ()
         parked = sumo_centre(libsumo.vehicle, "parked", 4.5)
         bridge.inject(parked - np.array([3.0, 0.0]), 0.0, 2.0)  # 1.6 m of overlap
         bridge.step()
-        (c,) = bridge.ego_collisions()
-        assert {c["collider"], c["victim"]} == {"ego", "parked"}
-        assert c["lane"] == "AB_0" and isinstance(c["type"], str) and c["pos"] > 0
+        assert bridge.observe().sumo_collisions == ("parked",)
 
 
 def test_removed_ego_raises_and_next_episode_starts(tmp_path: Path) -> None:
@@ -442,3 +449,43 @@ def test_start_errors_are_clear_and_leave_nothing_running(tmp_path: Path) -> Non
         assert bridge.ego_present()
     finally:
         bridge.close()
+
+
+@pytest.mark.parametrize("offset", [1.0, -1.0])
+def test_follower_waits_behind_an_ego_stopped_off_centre_inside_a_junction(tmp_path: Path, offset: float) -> None:
+    """The ego turns left at a junction and stops inside it, 1 m off its lane's centre (either
+    side); a SUMO car on the same route behind it stops behind it without touching it: SUMO
+    keeps the moved ego on its route lane (keepRoute=3) and followers see it as their leader."""
+    net = cross_net(tmp_path)
+    rou = write_routes(tmp_path / "t.rou.xml", [
+        {"id": "follower", "type": "car", "depart": 3, "departPos": 20, "departSpeed": 10,
+         "route": ["WC", "CN"]}], VTYPES)
+    with SumoBridge(SumoRun(net, (rou,)), EgoSpec(("WC", "CN"), depart_pos="150")) as bridge:
+        bridge.start()
+        internal = next(l for l in bridge.route_lanes() if l.startswith(":"))
+        shape = np.array(libsumo.lane.getShape(internal))
+        # a point 40 % along the junction lane, heading along it, shifted sideways by `offset`
+        seg = np.diff(shape, axis=0)
+        cum = np.r_[0.0, np.cumsum(np.hypot(*seg.T))]
+        k = int(np.searchsorted(cum, 0.4 * cum[-1])) - 1
+        t = (0.4 * cum[-1] - cum[k]) / np.hypot(*seg[k])
+        front = shape[k] + t * seg[k]
+        heading = math.atan2(seg[k][1], seg[k][0])
+        normal = np.array([-math.sin(heading), math.cos(heading)])
+        centre = front - 2.4 * np.array([math.cos(heading), math.sin(heading)]) + offset * normal
+        gaps = []
+        for _ in range(300):
+            bridge.inject(centre, heading, 0.0)
+            bridge.step()
+            obs = bridge.observe()
+            assert obs.lane_id.startswith(":C_"), obs.lane_id  # mapped onto its junction lane
+            assert obs.sumo_collisions == ()
+            f = next((a for a in obs.agents if a.agent_id == "follower"), None)
+            if f is not None:
+                from sumo_uasmpc.metrics.geometry import footprint
+
+                ego_fp = footprint(centre[0], centre[1], heading, 4.8, 1.8)
+                gaps.append(ego_fp.distance(footprint(f.position[0], f.position[1], f.heading, f.length, f.width)))
+        assert libsumo.vehicle.getSpeed("follower") < 0.1  # it came up and stopped
+        assert len(gaps) > 100 and min(gaps) > 0.5  # never touched the ego
+        assert gaps[-1] < 15.0  # and waits close behind it

@@ -112,3 +112,43 @@ def test_ego_stops_before_a_stalled_car_and_a_follower_waits_behind(tmp_path):
     # the follower came up behind the ego and waits there, without touching it
     assert last.loc["follower", "speed"] < 0.1
     assert last.loc["follower", "x"] < final["x"] - (4.8 + 4.5) / 2
+
+
+def test_an_episode_goes_on_after_a_rear_end_contact_and_counts_it(tmp_path):
+    """As in nuPlan, a collision does not end the episode: the ego waits behind a stalled car, a
+    SUMO car behind it is made to ignore every safety rule and runs into it; the contact is
+    recorded and classified (rear-ended while stopped: not at fault), the episode goes on to
+    its time limit, and SUMO neither removes nor teleports either vehicle."""
+    import libsumo
+    from sumo_fixtures import straight_net, write_routes
+
+    net = straight_net(tmp_path, length=400.0)
+    routes = write_routes(
+        tmp_path / "ram.rou.xml",
+        vtypes=[{"id": "car", "vClass": "passenger", "length": 4.5, "width": 1.8}],
+        vehicles=[
+            {"id": "stalled", "type": "car", "depart": 0, "departPos": 150, "route": ["AB"],
+             "stop": {"lane": "AB_0", "endPos": 150, "duration": 1000}},
+            {"id": "rammer", "type": "car", "depart": 4, "departSpeed": "max", "route": ["AB"]},
+        ],
+    )
+    cfg = load_config(None, [
+        "scenario.name=null", f"scenario.net={net}", f"scenario.routes=[{routes}]",
+        "scenario.ego_route=[AB]", "scenario.ego_depart=1", "scenario.time_limit=40",
+        "logging.progress=false", "logging.predictions=false",
+    ])
+
+    def ram(index: int, _t: float) -> None:
+        if index == 250:  # the ego has been standing behind the stalled car for a while
+            libsumo.vehicle.setSpeedMode("rammer", 0)
+            libsumo.vehicle.setSpeed("rammer", 8.0)
+
+    result = run_episode(cfg, on_step=ram)
+    s, steps, agents = result.summary, result.steps, result.agents
+    assert result.termination == "time_limit"
+    contact = np.flatnonzero(steps["collision"].to_numpy())
+    assert len(contact) > 0 and contact[0] < len(steps) - 20  # the episode went on after it
+    assert s["collisions"] >= 1 and s["at_fault_collisions"] == 0 and s["no_at_fault_collisions"] == 1.0
+    assert s["sumo_teleports"] == 0
+    after = agents[agents["t"] > steps["t"].iloc[contact[0]] + 1.0]
+    assert "rammer" in set(after["agent_id"])  # still in the simulation, not removed

@@ -426,3 +426,62 @@ def test_bad_logs_are_rejected_with_the_field_named():
         make_log(ego, route=np.zeros(4))
     with pytest.raises(ValueError, match="strictly increasing"):
         make_log(ego.iloc[::-1].reset_index(drop=True))
+
+
+# --- nuPlan devkit v1.0-v1.2 constants: one known answer each -------------------------------
+
+
+def test_an_agent_25_deg_off_the_heading_is_ahead_as_in_nuplan_v1():
+    """is_agent_ahead uses 30 deg in nuPlan v1.0-v1.2 (v0.3: 20 deg): an agent at a 25 deg
+    bearing from the rear axle, closing in, gives a finite TTC while the ego is in its lane."""
+    ego = constant_speed_ego(1, 10.0)
+    rear_x = 0.0 - cl.REAR_AXLE_TO_CENTER_FRACTION * 5.0
+    d = 15.0
+    ax, ay = rear_x + d * math.cos(math.radians(25.0)), d * math.sin(math.radians(25.0))
+    agents = agent_df("a", [ax], ay, heading=-math.pi / 2, speed=3.0)  # drifting into the ego's path
+    ttc = ttc_series(make_log(ego, agents, drivable=box(-50, -50, 550, 50)))[0]
+    assert cl.AHEAD_ANGLE_DEG == 30.0 and np.isfinite(ttc)
+
+
+@pytest.mark.parametrize("agent_speed, expected", [(0.04, "stopped_track"), (0.06, "active_front")])
+def test_a_track_below_0_05_m_s_is_stopped_as_in_nuplan_v1(agent_speed, expected):
+    n = 40
+    log = make_log(constant_speed_ego(n, 10.0),
+                   agent_df("slow", 30.0 + agent_speed * DT * np.arange(n), 0.0, speed=agent_speed))
+    (ev,) = collision_events(log)
+    assert cl.TRACK_STOPPED_SPEED == 0.05 and ev["type"] == expected and ev["at_fault"]
+
+
+def test_driving_direction_window_is_ten_steps_summing_eleven_values():
+    """nuPlan: int(1e6 / mean step in integer microseconds) = 10 at 0.1 s, and the window sums
+    11 per-step values. SUMO's rounded times make the float computation int(1 / 0.1000...02) = 9."""
+    t = np.round(45.3 + 0.1 * np.arange(50), 1)  # times as SUMO reports them
+    assert int(1.0 / np.mean(np.diff(t))) == 9  # the trap: mean step 0.10000000000000012
+    assert cl.direction_window_steps(t) == 10
+    # backwards at 0.5 m per step: a window of 11 per-step values holds 5.5 m (10 values: 5 m)
+    x = 100.0 - 0.5 * np.arange(50)
+    ego = ego_df(x, speed=-5.0)
+    ego["t"] = t
+    back = -cl.direction_progress_over_window(make_log(ego))
+    assert back.max() == pytest.approx(5.5)
+    assert driving_direction_compliance(make_log(ego)) == 0.5  # 5.5 m: >= 2 m, < 6 m
+
+
+def test_comfort_from_the_vehicle_state_uses_nuplans_rear_axle_shift():
+    """With the vehicle's columns, comfort is computed as in nuPlan's closed loop: the
+    longitudinal acceleration is a + d (omega^2 + omega_dot) (nuPlan's get_acceleration_shifted
+    with displacement (d, 0)), the lateral one 0, the jerk that of |a|."""
+    n = 60
+    ego = constant_speed_ego(n, 8.0)
+    ego["accel"], ego["yaw_rate"], ego["yaw_accel"] = 1.0, 0.5, 0.2
+    d = 1.4
+    log = EpisodeLog(ego=ego, agents=agent_df("far", [1e4], 1e4).iloc[:0], expert=ego[["t", "x", "y", "heading", "speed"]],
+                     route=ROUTE, drivable=DRIVABLE, rear_axle_to_center=d)
+    assert log.comfort == "nuplan"
+    s = comfort_series(log)
+    np.testing.assert_allclose(s["lon_acceleration"], 1.0 + d * (0.25 + 0.2), atol=1e-9)
+    np.testing.assert_allclose(s["lat_acceleration"], 0.0)
+    np.testing.assert_allclose(s["jerk"], 0.0, atol=1e-9)
+    derived = EpisodeLog(ego=ego, agents=log.agents, expert=log.expert, route=ROUTE, drivable=DRIVABLE,
+                         comfort="derived")
+    np.testing.assert_allclose(comfort_series(derived)["lon_acceleration"], 0.0, atol=1e-9)  # constant speed

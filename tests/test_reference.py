@@ -153,7 +153,7 @@ def test_reference_accelerates_at_the_bounded_rate_to_the_desired_speed():
     assert ref.positions.shape == (11, 2) and ref.velocities.shape == (10, 2)
     np.testing.assert_allclose(ref.positions[0], [10.0, 0.0])  # projection of the ego
     speeds = np.linalg.norm(ref.velocities, axis=1)
-    expected = np.minimum(5.0 + 2.0 * 0.8 * np.arange(1, 11), 12.0)  # 6.6, 8.2, ..., 12
+    expected = np.minimum(5.0 + 2.0 * 0.8 * (np.arange(1, 11) - 0.5), 12.0)  # 5.8, 7.4, ..., 12 (interval means)
     np.testing.assert_allclose(speeds, expected, atol=1e-9)
     assert np.all(np.diff(speeds) <= 2.0 * 0.8 + 1e-9)
     assert ref.desired_speed == 12.0 and ref.speed_limit == 13.89 and ref.dt == 0.8
@@ -179,7 +179,7 @@ def test_reference_slows_down_at_the_bounded_rate_when_desired_is_lower():
     ref = reference_trajectory(straight(), ego_at(0.0, 0.0, 15.0), SHORT, desired_speed=10.0,
                                speed_limit=20.0, max_decel=3.0)
     speeds = np.linalg.norm(ref.velocities, axis=1)
-    np.testing.assert_allclose(speeds, np.maximum(15.0 - 0.9 * np.arange(1, 11), 10.0), atol=1e-9)
+    np.testing.assert_allclose(speeds, np.maximum(15.0 - 0.9 * (np.arange(1, 11) - 0.5), 10.0), atol=1e-9)
 
 
 def test_reference_is_on_the_path_around_a_corner():
@@ -233,7 +233,7 @@ def test_reference_uses_the_speed_along_the_path_and_never_reverses():
     # Driving backwards: the reference starts from rest and accelerates forward.
     ref = reference_trajectory(path, ego_at(10.0, 0.0, 3.0, heading=math.pi), SHORT,
                                desired_speed=5.0, speed_limit=13.0, max_accel=1.0)
-    assert ref.velocities[0, 0] == pytest.approx(0.3) and np.all(ref.velocities[:, 0] > 0)
+    assert ref.velocities[0, 0] == pytest.approx(0.15) and np.all(ref.velocities[:, 0] > 0)
 
 
 def test_reference_with_hint_follows_the_right_pass():
@@ -261,10 +261,11 @@ def test_speed_profile_respects_every_bound(remaining, v0):
     assert v.sum() * h.dt <= remaining + 1e-9
     prev = np.r_[v0, v[:-1]]
     assert np.all(v - prev <= 2.0 * 0.3 + 1e-9)
+    assert v[0] - v0 <= 2.0 * 0.3 / 2 + 1e-9  # the first interval's mean speed: half a step
     # Braking is bounded except, unavoidably, on the first step when the end is too close.
     assert np.all(np.diff(v) >= -3.0 * 0.3 - 1e-9)
     if remaining >= 400.0:  # far from the end (> 12 s * 13 m/s + braking) the profile is free
-        np.testing.assert_allclose(v, np.clip(v0 + np.sign(12.0 - v0) * np.arange(1, 41) *
+        np.testing.assert_allclose(v, np.clip(v0 + np.sign(12.0 - v0) * (np.arange(1, 41) - 0.5) *
                                               np.where(v0 < 12.0, 0.6, 0.9), min(v0, 12.0), max(v0, 12.0)))
     if remaining <= 55.0:  # the horizon (12 s) is long enough to arrive and stop
         assert v[-1] == 0.0 and v.sum() * h.dt == pytest.approx(remaining)
@@ -485,7 +486,7 @@ def _agent(aid, x, y, heading=0.0, speed=0.0, length=4.5, width=1.8):
 
 
 def test_leader_stop_point_follows_in_lane_agents_only():
-    from sumo_uasmpc.planning.reference import LEADER_BRAKE, LEADER_GAP, is_follower, leader_stop_point
+    from sumo_uasmpc.planning.rules import LEADER_BRAKE, LEADER_GAP, is_follower, leader_stop_point
 
     path = RoutePath(np.array([[0.0, 0.0], [300.0, 0.0]]), smoothing=0.0)
     ego = EgoState(position=np.array([50.0, 0.0]), velocity=np.array([10.0, 0.0]), heading=0.0, speed=10.0)

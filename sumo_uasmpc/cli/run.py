@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from sumo_uasmpc.cli import BadInput
@@ -77,10 +78,11 @@ def _run_overrides(args: argparse.Namespace) -> list[str]:
         out += ["scenario.name=null", f"scenario.dir={args.scenario}"]
     if args.net is not None:
         out += ["scenario.name=null", f"scenario.net={args.net}"]
+        # edge ids are strings even where they look like numbers (OSM): quote them for YAML
         if args.ego_from:
-            out.append(f"scenario.ego_from={args.ego_from}")
+            out.append(f"scenario.ego_from={json.dumps(args.ego_from)}")
         if args.ego_to:
-            out.append(f"scenario.ego_to={args.ego_to}")
+            out.append(f"scenario.ego_to={json.dumps(args.ego_to)}")
         if args.routes:
             out.append("scenario.routes=[" + ",".join(str(r) for r in args.routes) + "]")
         if args.density is not None:

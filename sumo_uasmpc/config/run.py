@@ -13,10 +13,10 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
-from typing import Any, Literal, Optional
+from typing import Annotated, Any, Literal, Optional
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
 
 from sumo_uasmpc.config.yamlfile import read_mapping
 
@@ -30,6 +30,15 @@ class ConfigError(ValueError):
     def __init__(self, source: str, field: str, message: str) -> None:
         self.source, self.field, self.message = source, field, message
         super().__init__(f"{source}: {field}: {message}" if field else f"{source}: {message}")
+
+
+def _edge_id(value: Any) -> Any:
+    """SUMO edge ids are strings, but OSM-derived ones look like numbers (``-164719876``):
+    ``--set`` parses values as YAML, so integers are taken back as the id they spell."""
+    return str(value) if isinstance(value, int) and not isinstance(value, bool) else value
+
+
+EdgeId = Annotated[str, BeforeValidator(_edge_id)]
 
 
 class _Strict(BaseModel):
@@ -52,13 +61,15 @@ class ScenarioConfig(_Strict):
     routes: tuple[Path, ...] = ()
     density: Optional[float] = Field(default=None, gt=0,
                                      description="[veh/h/lane] with name, [veh/h] with net: generated traffic")
-    ego_from: Optional[str] = None
-    ego_to: Optional[str] = None
-    ego_route: tuple[str, ...] = ()
+    ego_from: Optional[EdgeId] = None
+    ego_to: Optional[EdgeId] = None
+    ego_route: tuple[EdgeId, ...] = ()
     ego_depart: Optional[float] = Field(default=None, ge=0, description="[s] ego insertion time")
     time_limit: Optional[float] = Field(default=None, gt=0, description="[s] episode length cap")
     step_length: float = Field(default=0.1, gt=0, le=1.0, description="[s] SUMO step")
-    radius: float = Field(default=50.0, gt=0, description="[m] neighbour query radius")
+    radius: float = Field(default=80.0, gt=0, le=500, description="[m] neighbour query radius (a driver yielding to 50 km/h traffic looks ~60-70 m down the road)")
+    end_on_at_fault_collision: bool = Field(
+        default=False, description="end the episode at the first at-fault collision (nuPlan goes on)")
 
     @model_validator(mode="after")
     def _one_source(self) -> "ScenarioConfig":
@@ -94,6 +105,13 @@ class PlannerConfig(_Strict):
     horizon: 'short' (3 s at 0.3 s) or 'long' (8 s at 0.8 s); p: per-step chance level;
     alpha: covariance scale (Sigma -> alpha Sigma); policy: 'mode_controls' (fast default, same
     optimum) or 'feedback' (the paper's h + K gains); modes: Xi; a_max: padded neighbour count.
+    q, r1, r2: the cost weights Q, R1, R2 (diagonal, equal on both axes). The paper gives no
+    values. R2 penalises the change of velocity per step, so with one number for both horizons
+    the long horizon's 0.8 s steps would penalise the turning itself (v omega dt per step)
+    (0.8 / 0.3)^2 = 7x more than the short one's, and the plan cuts curves (measured: 0.8 m
+    inside a 20 m roundabout with no other vehicle). ``r2`` is therefore the weight at
+    dt = 0.3 s and is scaled by (0.3 s / dt)^2 (``planner_weights``), which keeps the
+    trade-off between tracking and acceleration the same on both horizons.
     """
 
     horizon: Literal["short", "long"] = "short"
@@ -102,23 +120,56 @@ class PlannerConfig(_Strict):
     policy: Literal["mode_controls", "feedback"] = "mode_controls"
     modes: int = Field(default=3, ge=1, le=10)
     a_max: int = Field(default=8, ge=0, le=64)
-    max_cpu_time: float = Field(default=0.2, gt=0, description="[s] IPOPT time limit per solve")
+    max_cpu_time: float = Field(default=0.2, gt=0, le=10, description="[s] IPOPT time limit per solve")
+    q: float = Field(default=1.0, gt=0, le=1e4, description="tracking weight Q (both axes) [1/m^2]")
+    r1: float = Field(default=0.5, gt=0, le=1e4, description="control-tracking weight R1 [s^2/m^2]")
+    r2: float = Field(default=2.0, gt=0, le=1e4,
+                      description="smoothness weight R2 at dt = 0.3 s [s^2/m^2]; scaled by (0.3 s / dt)^2")
+
+
+#: [s] the planner step at which ``PlannerConfig.r2`` is given (the short horizon's dt).
+R2_REFERENCE_DT = 0.3
+
+
+def planner_weights(planner: "PlannerConfig", dt: float) -> tuple[float, float, float]:
+    """(Q, R1, R2) of the NLP for a horizon step of ``dt`` [s] (see ``PlannerConfig``)."""
+    return planner.q, planner.r1, planner.r2 * (R2_REFERENCE_DT / dt) ** 2
 
 
 class EgoConfig(_Strict):
-    """The ego vehicle: footprint [m]; the reference's desired speed: ``desired_speed`` [m/s]
-    when given, else ``desired_speed_ratio`` x the current lane's limit (so that urban roads and
-    motorways both get a speed just below their limit), capped by the limit either way; the
-    actuator limits [m/s^2] that turn the planned velocity into the applied one each step;
-    ``max_speed`` [m/s] of the ego's SUMO vType (what the SUMO-driven expert may reach)."""
+    """The ego vehicle (``sim.vehicle``: a tracking controller driving a kinematic bicycle).
 
-    length: float = Field(default=4.8, gt=0)
-    width: float = Field(default=1.8, gt=0)
-    desired_speed: Optional[float] = Field(default=None, gt=0)
+    Footprint [m]; wheelbase and rear_axle_to_center [m]; max_steering_angle [rad] (road
+    wheels; 0.61 = 35 deg) and max_steering_rate [rad/s]; max_accel / max_decel [m/s^2] of the
+    vehicle (the reference accelerates at max_accel too: 1.5 m/s^2 keeps nuPlan's 2.4 m/s^2
+    comfort bound also while steering, where nuPlan adds d (omega^2 + omega_dot) to it);
+    comfort_decel [m/s^2]: the reference's stopping deceleration (red lights, gates, route
+    end, leaders), with max_decel left for emergencies; the reference's desired speed: ``desired_speed`` [m/s] when given, else
+    ``desired_speed_ratio`` x the current lane's limit (so that urban roads and motorways both
+    get a speed just below their limit), capped by the limit either way; ``max_speed`` [m/s] of
+    the ego's SUMO vType (what the SUMO-driven expert may reach)."""
+
+    length: float = Field(default=4.8, gt=0, le=20)
+    width: float = Field(default=1.8, gt=0, le=5)
+    wheelbase: float = Field(default=2.8, gt=0, le=10)
+    rear_axle_to_center: float = Field(default=1.4, ge=0, le=5)
+    max_steering_angle: float = Field(default=0.61, gt=0, lt=1.5)
+    max_steering_rate: float = Field(default=0.7, gt=0, le=10)
+    desired_speed: Optional[float] = Field(default=None, gt=0, le=70)
     desired_speed_ratio: float = Field(default=0.9, gt=0, le=1)
-    max_speed: float = Field(default=40.0, gt=0)
-    max_accel: float = Field(default=2.0, gt=0)
-    max_decel: float = Field(default=8.0, gt=0)
+    max_speed: float = Field(default=40.0, gt=0, le=70)
+    max_accel: float = Field(default=1.5, gt=0, le=10)
+    max_decel: float = Field(default=8.0, gt=0, le=15)
+    comfort_decel: float = Field(default=3.0, gt=0, le=10)
+
+    @model_validator(mode="after")
+    def _geometry(self) -> "EgoConfig":
+        if self.rear_axle_to_center > self.length / 2:
+            raise ValueError("rear_axle_to_center must lie within the footprint (<= length / 2)")
+        if self.comfort_decel > self.max_decel:
+            raise ValueError("comfort_decel must not exceed max_decel")
+
+        return self
 
 
 class PerceptionConfig(_Strict):

@@ -26,6 +26,7 @@ from scipy.signal import savgol_filter
 from shapely.geometry.base import BaseGeometry
 
 from sumo_uasmpc.metrics.geometry import (
+    REAR_AXLE_TO_CENTER_FRACTION,
     bearing_from,
     footprint,
     footprint_corners,
@@ -42,6 +43,8 @@ __all__ = [
     "ego_progress",
     "making_progress",
     "ttc_series",
+    "contact_is_at_fault",
+    "direction_window_steps",
     "min_ttc",
     "ttc_within_bound",
     "collision_events",
@@ -73,8 +76,8 @@ TTC_LEAST_MIN_S = 0.95  # [s] TTC must stay strictly above this at every step
 TTC_NO_COLLISION_S = 10.0
 EGO_STOPPED_SPEED = 5e-3  # [m/s] TTC: ego at or below this is stopped (no TTC)
 EGO_STOPPED_SPEED_COLLISION = 5e-2  # [m/s] collision classification: stopped ego
-TRACK_STOPPED_SPEED = 5e-3  # [m/s] is_track_stopped
-AHEAD_ANGLE_DEG = 20.0  # agent "ahead" if its bearing from the ego rear axle is below this
+TRACK_STOPPED_SPEED = 5e-2  # [m/s] is_track_stopped (nuPlan v1.0-v1.2)
+AHEAD_ANGLE_DEG = 30.0  # agent "ahead" if its bearing from the ego rear axle is below this (v1.0-v1.2)
 BEHIND_ANGLE_DEG = 150.0  # agent "behind" if its bearing is above this
 DRIVABLE_TOLERANCE_M = 0.3  # [m] a corner at least this far outside the drivable area fails
 DIRECTION_WINDOW_S = 1.0  # [s]
@@ -94,6 +97,13 @@ COMFORT_BOUNDS: dict[str, tuple[float, float]] = {
 _ALLOWED_COLLISIONS = {"vru": 0, "vehicle": 0, "object": 1}
 
 EGO_COLUMNS = ("t", "x", "y", "heading", "speed", "length", "width", "speed_limit", "lane_id")
+#: Columns of the ego vehicle's own state (``sim.vehicle``): with them, comfort is computed from
+#: the same quantities as in nuPlan's closed loop (the kinematic bicycle's rear-axle state).
+VEHICLE_COLUMNS = ("accel", "yaw_rate", "yaw_accel")
+#: Comfort inputs: 'nuplan' (the vehicle's rear-axle state, as nuPlan's closed loop; needs
+#: VEHICLE_COLUMNS) or 'derived' (derivatives of the logged centre speed and heading, with a
+#: centripetal lateral acceleration: stricter, and usable for any trajectory).
+COMFORT_SOURCES = ("nuplan", "derived")
 AGENT_COLUMNS = ("t", "agent_id", "x", "y", "heading", "speed", "vx", "vy", "length", "width", "vclass")
 EXPERT_COLUMNS = ("t", "x", "y", "heading", "speed")
 
@@ -124,6 +134,9 @@ class EpisodeLog:
     lanes: optional {lane_id: polygon}. With it the at-fault and TTC rules can tell when
       the ego straddles two lanes of one edge (nuPlan's "in multiple lanes"); without it
       only ``lane_id == ''`` (off-lane) counts as "not in its lane".
+    comfort: 'nuplan' (default when the ego log has the vehicle columns ``accel`` [m/s^2],
+      ``yaw_rate`` [rad/s], ``yaw_accel`` [rad/s^2]) or 'derived' (see ``COMFORT_SOURCES``).
+    rear_axle_to_center: [m] of the ego; None places it at nuPlan's fraction of the length.
     """
 
     ego: pd.DataFrame
@@ -134,8 +147,17 @@ class EpisodeLog:
     dt: float = 0.1
     sumo_collisions: int = 0
     lanes: Optional[Mapping[str, BaseGeometry]] = None
+    comfort: Optional[str] = None
+    rear_axle_to_center: Optional[float] = None
 
     def __post_init__(self) -> None:
+        has_vehicle = all(c in self.ego.columns for c in VEHICLE_COLUMNS)
+        if self.comfort is None:
+            object.__setattr__(self, "comfort", "nuplan" if has_vehicle else "derived")
+        if self.comfort not in COMFORT_SOURCES:
+            raise ValueError(f"EpisodeLog.comfort must be one of {COMFORT_SOURCES}, got {self.comfort!r}")
+        if self.comfort == "nuplan" and not has_vehicle:
+            raise ValueError(f"EpisodeLog.comfort='nuplan' needs the ego columns {VEHICLE_COLUMNS}")
         _require_columns("ego", self.ego, EGO_COLUMNS)
         _require_columns("expert", self.expert, EXPERT_COLUMNS)
         if len(self.agents):
@@ -166,7 +188,7 @@ class EpisodeLog:
     # frozen dataclass); each is computed at most once per log.
     @cached_property
     def _ego(self) -> "_EgoArrays":
-        return _EgoArrays.build(self.ego)
+        return _EgoArrays.build(self.ego, self.rear_axle_to_center)
 
     @cached_property
     def _agents(self) -> "_AgentArrays":
@@ -191,6 +213,9 @@ class EpisodeLog:
 
     @cached_property
     def _comfort(self) -> dict[str, np.ndarray]:
+        if self.comfort == "nuplan":
+            vehicle = {c: self.ego[c].to_numpy(dtype=float) for c in VEHICLE_COLUMNS}
+            return _comfort_series_nuplan(self._ego, vehicle)
         return _comfort_series(self._ego)
 
 
@@ -214,8 +239,10 @@ class _EgoArrays:
     polys: np.ndarray
     rear: np.ndarray  # (N, 2) rear-axle positions
 
+    rear_offset: np.ndarray  # (N,) [m] rear axle behind the centre
+
     @staticmethod
-    def build(df: pd.DataFrame) -> "_EgoArrays":
+    def build(df: pd.DataFrame, rear_axle_to_center: Optional[float] = None) -> "_EgoArrays":
         col = {c: df[c].to_numpy(dtype=float) for c in EGO_COLUMNS if c != "lane_id"}
         lane = df["lane_id"].fillna("").astype(str).to_numpy()
         corners = footprint_corners(col["x"], col["y"], col["heading"], col["length"], col["width"])
@@ -223,7 +250,9 @@ class _EgoArrays:
             t=col["t"], x=col["x"], y=col["y"], heading=col["heading"], speed=col["speed"],
             length=col["length"], width=col["width"], speed_limit=col["speed_limit"], lane_id=lane,
             corners=corners, polys=shapely.polygons(corners),
-            rear=rear_axle(col["x"], col["y"], col["heading"], col["length"]),
+            rear=rear_axle(col["x"], col["y"], col["heading"], col["length"], rear_axle_to_center),
+            rear_offset=(np.full(len(col["x"]), float(rear_axle_to_center)) if rear_axle_to_center is not None
+                         else REAR_AXLE_TO_CENTER_FRACTION * col["length"]),
         )
 
 
@@ -395,6 +424,24 @@ def _find_collisions(ego: _EgoArrays, ag: _AgentArrays, in_lane: np.ndarray) -> 
     return events
 
 
+def contact_is_at_fault(ego, lane_id: str, agent) -> bool:
+    """Whether a contact seen now (``sumo_uasmpc.types`` EgoState and AgentState, the ego's
+    lane id) is at fault by the same rules as :func:`at_fault_collisions` (without lane
+    polygons: only an off-lane ego counts as "not in its lane"). Used by the loop's optional
+    end-on-collision mode."""
+    e = pd.DataFrame([{"t": 0.0, "x": ego.position[0], "y": ego.position[1], "heading": ego.heading,
+                       "speed": ego.speed, "length": ego.length, "width": ego.width,
+                       "speed_limit": np.inf, "lane_id": lane_id}])
+    a = pd.DataFrame([{"t": 0.0, "agent_id": agent.agent_id, "x": agent.position[0], "y": agent.position[1],
+                       "heading": agent.heading, "speed": agent.speed, "vx": agent.velocity[0],
+                       "vy": agent.velocity[1], "length": agent.length, "width": agent.width,
+                       "vclass": agent.vclass}])
+    ego_arr = _EgoArrays.build(e)
+    ag = _AgentArrays.build(a, ego_arr.t, 0.1)
+    events = _find_collisions(ego_arr, ag, np.array([lane_id != ""]))
+    return any(ev["at_fault"] for ev in events)
+
+
 def collision_events(log: EpisodeLog) -> list[dict[str, Any]]:
     """All ego collisions, one per agent (its first overlap), as dicts.
 
@@ -491,7 +538,7 @@ def ttc_series(log: EpisodeLog) -> np.ndarray:
     Ego and agent footprints are moved at constant speed along their current headings on
     the grid 0.1, 0.2, ..., 2.9 s; the TTC is the first grid time at which the ego overlaps
     any relevant agent, inf when none does. Relevant: not yet collided with, and ahead of
-    the ego (bearing from its rear axle < 20 deg) or, when the ego is not in its lane or is
+    the ego (bearing from its rear axle < 30 deg) or, when the ego is not in its lane or is
     in a junction (``lane_id`` starting with ':'), anywhere but behind (bearing <= 150 deg).
     inf while the ego is stopped (|speed| <= 5e-3 m/s); 0 at the step of an at-fault
     collision.
@@ -530,7 +577,7 @@ def direction_progress_over_window(log: EpisodeLog) -> np.ndarray:
     Per-step progress is the change of the route arc length, counted only while the ego
     stays on the same (non-empty) lane as at the previous step: off-lane there is no
     driving direction, and nuPlan resets the measurement on entering a new lane. The
-    window holds int(1 s / mean dt) + 1 per-step values, as in nuPlan.
+    window holds ``direction_window_steps`` + 1 per-step values, as in nuPlan.
     """
     ego = log._ego
     n = len(ego.t)
@@ -539,10 +586,18 @@ def direction_progress_over_window(log: EpisodeLog) -> np.ndarray:
     s = log._route_s
     same_lane = (ego.lane_id[1:] == ego.lane_id[:-1]) & (ego.lane_id[1:] != "")
     ds = np.concatenate([[0.0], np.where(same_lane, np.diff(s), 0.0)])
-    h = int(DIRECTION_WINDOW_S / np.mean(np.diff(ego.t)))
+    h = direction_window_steps(ego.t)
     c = np.concatenate([[0.0], np.cumsum(ds)])
     i = np.arange(n)
     return c[i + 1] - c[np.maximum(0, i - h)]
+
+
+def direction_window_steps(t: np.ndarray) -> int:
+    """nuPlan's window length in steps: ``int(1e6 / mean step in integer microseconds)``
+    (10 at 0.1 s; the window then sums 11 per-step values). Computing it in float seconds
+    instead gives ``int(1.0 / 0.10000000000000002) = 9`` for SUMO's rounded times."""
+    us = np.round(np.asarray(t, dtype=float) * 1e6).astype(np.int64)
+    return int(1e6 / float(np.mean(np.diff(us)))) if len(us) > 1 else 0
 
 
 def driving_direction_compliance(log: EpisodeLog) -> float:
@@ -604,6 +659,29 @@ def _comfort_series(ego: _EgoArrays) -> dict[str, np.ndarray]:
         "lon_jerk": _savgol(a_lon, 15, 2, 1, dt),
         "yaw_rate": yaw_rate,
         # ego_yaw_acceleration: second derivative of the heading, window 5, order 3.
+        "yaw_acceleration": _savgol(yaw, 5, 3, 2, dt),
+    }
+
+
+def _comfort_series_nuplan(ego: _EgoArrays, vehicle: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Comfort from the vehicle's rear-axle state, as nuPlan's closed loop computes it: the
+    kinematic bicycle's state gives the rear-axle acceleration (a, 0) and the angular velocity
+    and acceleration; nuPlan shifts it to the centre with ``get_acceleration_shifted``
+    (displacement (d, 0): a_x = a + d (omega^2 + omega_dot), a_y = 0), smooths it (window 8,
+    order 2), and takes the jerk of the acceleration magnitude |a| and of a_x (window 15).
+    Yaw rate and yaw acceleration come from the logged headings, as for ``derived``."""
+    dt = float(np.mean(np.diff(ego.t))) if len(ego.t) > 1 else 1.0
+    yaw = np.unwrap(ego.heading)
+    a = vehicle["accel"]
+    a_x = a + ego.rear_offset * (vehicle["yaw_rate"] ** 2 + vehicle["yaw_accel"])
+    a_lon = _savgol(a_x, 8, 2, 0, dt)
+    a_mag = _savgol(np.abs(a), 8, 2, 0, dt)
+    return {
+        "lon_acceleration": a_lon,
+        "lat_acceleration": np.zeros_like(a_lon),
+        "jerk": _savgol(a_mag, 15, 2, 1, dt),
+        "lon_jerk": _savgol(a_lon, 15, 2, 1, dt),
+        "yaw_rate": _savgol(yaw, 5, 2, 1, dt),
         "yaw_acceleration": _savgol(yaw, 5, 3, 2, dt),
     }
 

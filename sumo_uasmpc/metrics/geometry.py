@@ -53,9 +53,11 @@ def footprints(x, y, heading, length, width) -> np.ndarray:
     return shapely.polygons(footprint_corners(x, y, heading, length, width))
 
 
-def rear_axle(x, y, heading, length) -> np.ndarray:
-    """Rear-axle positions (*S, 2) [m] of vehicles with centre (x, y), heading and length."""
-    d = REAR_AXLE_TO_CENTER_FRACTION * np.asarray(length, dtype=float)
+def rear_axle(x, y, heading, length, rear_axle_to_center=None) -> np.ndarray:
+    """Rear-axle positions (*S, 2) [m] of vehicles with centre (x, y), heading and length:
+    ``rear_axle_to_center`` [m] behind the centre, or nuPlan's fraction of the length if None."""
+    d = (REAR_AXLE_TO_CENTER_FRACTION * np.asarray(length, dtype=float) if rear_axle_to_center is None
+         else np.asarray(rear_axle_to_center, dtype=float))
     return np.stack([x - d * np.cos(heading), y - d * np.sin(heading)], axis=-1)
 
 

@@ -27,7 +27,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from sumo_uasmpc.types import AgentState, EgoState, Horizon, ReferenceTrajectory
+from sumo_uasmpc.types import EgoState, Horizon, ReferenceTrajectory
 
 #: Consecutive route points closer than this [m] are merged (SUMO repeats the junction point
 #: where one lane shape ends and the next begins, and produces millimetre segments there).
@@ -49,6 +49,11 @@ CAP_CELL = 0.5
 #: Default comfortable lateral acceleration [m/s^2] of the curvature speed cap (nuPlan's
 #: comfort bound is 4.89).
 DEFAULT_MAX_LATERAL_ACCEL = 2.5
+#: Default yaw acceleration [rad/s^2] the path's own shape may ask for: where the curvature
+#: changes along the path (S-bends, curve entries), a car at speed v needs a yaw acceleration of
+#: v^2 dkappa/ds, so the speed is capped at sqrt(a_yaw / |dkappa/ds|). (nuPlan's comfort bound
+#: is 1.93 rad/s^2, and nuPlan's closed-loop longitudinal acceleration includes d * a_yaw.)
+DEFAULT_MAX_YAW_ACCEL = 0.8
 _KAPPA_EPS = 1e-9  # [1/m] curvature floor in sqrt(a_lat / kappa)
 
 
@@ -159,6 +164,7 @@ class RoutePath:
     _cell_lo: np.ndarray = field(init=False, repr=False)  # (C,) cap cell starts [m]
     _cell_hi: np.ndarray = field(init=False, repr=False)  # (C,) cap cell ends [m]
     _cell_kappa: np.ndarray = field(init=False, repr=False)  # (C,) max curvature in the cell [1/m]
+    _cell_kappa_rate: np.ndarray = field(init=False, repr=False)  # (C,) max |dkappa/ds| in the cell [1/m^2]
     _cell_limit: np.ndarray = field(init=False, repr=False)  # (C,) min lane limit in the cell [m/s]
 
     def __post_init__(self) -> None:
@@ -226,7 +232,9 @@ class RoutePath:
         n_cells = max(int(math.ceil(length / CAP_CELL)), 1)
         nodes = np.linspace(0.0, length, 2 * n_cells + 1)  # cell j: nodes 2j, 2j + 1, 2j + 2
         lo, hi = np.maximum(nodes - w / 2, 0.0), np.minimum(nodes + w / 2, length)
-        kappa = np.abs(phi(hi) - phi(lo)) / np.maximum(hi - lo, 1e-9)
+        signed = (phi(hi) - phi(lo)) / np.maximum(hi - lo, 1e-9)
+        kappa = np.abs(signed)
+        rate = np.abs(np.gradient(signed, nodes)) if len(nodes) > 1 else np.zeros_like(signed)
         # Conservative cap curvature: the largest estimate within w / 2 (so that a curve's cap
         # starts where the curve starts, not where the window is fully inside it).
         step = nodes[1] - nodes[0] if len(nodes) > 1 else w
@@ -236,6 +244,11 @@ class RoutePath:
         for k in range(2 * r + 1):
             np.maximum(dil, pad[k:k + len(kappa)], out=dil)
         cell_kappa = np.maximum(np.maximum(dil[0:-1:2], dil[1::2]), dil[2::2])
+        pad_r = np.concatenate((np.full(r, rate[0]), rate, np.full(r, rate[-1])))
+        dil_r = rate.copy()
+        for k in range(2 * r + 1):
+            np.maximum(dil_r, pad_r[k:k + len(rate)], out=dil_r)
+        cell_rate = np.maximum(np.maximum(dil_r[0:-1:2], dil_r[1::2]), dil_r[2::2])
         if limits is None:
             cell_limit = np.full(n_cells, np.inf)
         else:
@@ -248,7 +261,8 @@ class RoutePath:
             lim = seg_lim[j]
             cell_limit = np.minimum(np.minimum(lim[0:-1:2], lim[1::2]), lim[2::2])
         return {"_kappa_s": nodes, "_kappa": kappa, "_cell_lo": nodes[0:-1:2].copy(),
-                "_cell_hi": nodes[2::2].copy(), "_cell_kappa": cell_kappa, "_cell_limit": cell_limit}
+                "_cell_hi": nodes[2::2].copy(), "_cell_kappa": cell_kappa, "_cell_kappa_rate": cell_rate,
+                "_cell_limit": cell_limit}
 
     def __repr__(self) -> str:
         return f"RoutePath({len(self.points)} points, length={self.length:.3f} m)"
@@ -348,19 +362,22 @@ class RoutePath:
         return float(k) if np.ndim(k) == 0 else k
 
     def speed_cap(self, s, max_lateral_accel: float = DEFAULT_MAX_LATERAL_ACCEL):
-        """Pointwise speed cap [m/s] at arc lengths ``s``: min(sqrt(a_lat / kappa), lane limit),
-        with kappa the largest curvature estimate within ``CURVATURE_WINDOW / 2`` of the
-        ``CAP_CELL`` cell containing s (conservative) and the lowest lane limit in that cell
-        (inf without ``speed_limits``). ``max_lateral_accel`` = inf disables the curvature cap."""
+        """Pointwise speed cap [m/s] at arc lengths ``s``: min(sqrt(a_lat / kappa),
+        sqrt(DEFAULT_MAX_YAW_ACCEL / |dkappa/ds|), lane limit), with kappa (and its rate) the
+        largest estimate within ``CURVATURE_WINDOW / 2`` of the ``CAP_CELL`` cell containing s
+        (conservative) and the lowest lane limit in that cell (inf without ``speed_limits``).
+        ``max_lateral_accel`` = inf disables both curvature caps."""
         s_arr = np.minimum(np.maximum(np.asarray(s, dtype=float), 0.0), self.length)
         j = np.minimum(np.searchsorted(self._cell_hi, s_arr, side="left"), len(self._cell_hi) - 1)
         v = self._cell_caps(j, max_lateral_accel)
         return float(v) if np.ndim(v) == 0 else v
 
-    def _cell_caps(self, j, a_lat: float) -> np.ndarray:
-        """Caps [m/s] of the cells ``j`` (index or slice)."""
+    def _cell_caps(self, j, a_lat: float, a_yaw: float = DEFAULT_MAX_YAW_ACCEL) -> np.ndarray:
+        """Caps [m/s] of the cells ``j`` (index or slice): curvature, curvature change, lane limit."""
         with np.errstate(divide="ignore", invalid="ignore"):
             v = np.sqrt(a_lat / np.maximum(self._cell_kappa[j], _KAPPA_EPS))
+            if math.isfinite(a_lat):  # a_lat = inf switches the path's shape caps off altogether
+                v = np.minimum(v, np.sqrt(a_yaw / np.maximum(self._cell_kappa_rate[j], _KAPPA_EPS)))
         return np.minimum(v, self._cell_limit[j])
 
     def caps_ahead(self, s0: float, reach: float, below: float,
@@ -462,7 +479,8 @@ def speed_profile(
     """Reference speeds (N,) [m/s] along the path, v_k held over [k dt, (k + 1) dt].
 
     From the current speed ``v0`` [m/s] (clipped to >= 0) the speed moves towards ``target``
-    [m/s] by at most ``max_accel * dt`` up or ``max_decel * dt`` down per step; it is then capped
+    [m/s] by at most ``max_accel * dt`` up or ``max_decel * dt`` down per step (half of that on
+    the first step: v_k is the mean speed over its interval of a car accelerating from v0 now); it is then capped
     by ``speed_limit`` at every step and by the speed envelope of the caps ahead: ``caps`` =
     (start (J,), end (J,), cap (J,)), distances [m] ahead of the current position and speeds
     [m/s] (e.g. ``RoutePath.caps_ahead``), plus the route end, ``remaining`` [m] away, as a cap
@@ -472,7 +490,10 @@ def speed_profile(
     """
     dt, n = horizon.dt, horizon.steps
     v0 = max(float(v0), 0.0)
-    k = np.arange(1, n + 1)
+    # v_k is the mean speed over [k dt, (k + 1) dt] of a car changing speed at the given rate:
+    # the first interval changes by half a step, so the positions are those of a car that
+    # accelerates from v0 now (a full first step would ask the car for twice the acceleration)
+    k = np.arange(1, n + 1) - 0.5
     if v0 <= target:
         v = np.minimum(v0 + max_accel * dt * k, target)
     else:
@@ -498,7 +519,8 @@ def speed_profile(
     prev, travelled = (v0 if k0 == 0 else float(v[k0 - 1])), float(s_before[k0])
     x = np.empty(1)
     for i in range(k0, n):
-        step = min(prev + max_accel * dt, target) if prev <= target else max(prev - dv, target)
+        frac = 0.5 if i == 0 else 1.0
+        step = min(prev + frac * max_accel * dt, target) if prev <= target else max(prev - frac * dv, target)
         x[0] = travelled
         cap = float(_envelope(x, allc, dt, dv)[0])
         prev = max(min(step, speed_limit, cap), 0.0)
@@ -518,6 +540,7 @@ def reference_trajectory(
     s_hint: Optional[float] = None,
     max_lateral_accel: float = DEFAULT_MAX_LATERAL_ACCEL,
     stop_at: Optional[float] = None,
+    speed_caps: Sequence[tuple[float, float, float]] = (),
 ) -> ReferenceTrajectory:
     """The ego reference over ``horizon``: its constant-velocity prediction projected onto the
     route, moving towards the desired speed (paper, section IV "Methodology").
@@ -547,6 +570,8 @@ def reference_trajectory(
     max_lateral_accel [m/s^2] (> 0, default 2.5; inf disables the curvature cap);
     stop_at [m]: an arc length where the reference must stand still (a red light's stop line):
     it is treated exactly like the route end, so the reference brakes to a stop there.
+    speed_caps: further (start [m], end [m], cap [m/s]) arc-length intervals with a speed cap,
+    braked for ahead like the path's own caps (e.g. a give-way junction's approach speed).
     Returns a ``ReferenceTrajectory`` with positions (N + 1, 2) and velocities (N, 2).
     """
     if not (desired_speed >= 0 and math.isfinite(desired_speed)):
@@ -567,6 +592,10 @@ def reference_trajectory(
     v_top = min(max(v_along, target), float(speed_limit))
     reach = horizon.steps * v_top * dt + v_top * v_top / (2.0 * max_decel) + 2.0 * v_top * dt + CAP_CELL
     caps = path.caps_ahead(s0, reach, v_top, max_lateral_accel) if v_top > 0 else None
+    extra = [(max(a - s0, 0.0), b - s0, c) for a, b, c in speed_caps if b >= s0 and c < v_top]
+    if extra and caps is not None:
+        lo, hi, cv = (np.asarray(x, dtype=float) for x in zip(*extra))
+        caps = (np.r_[caps[0], lo], np.r_[caps[1], hi], np.r_[caps[2], cv])
     end = path.length if stop_at is None else min(path.length, max(float(stop_at), s0))
     v = speed_profile(v_along, end - s0, horizon, target, float(speed_limit), max_accel, max_decel, caps)
     s = np.minimum(s0 + np.concatenate(([0.0], np.cumsum(v) * horizon.dt)), end)
@@ -579,76 +608,3 @@ def reference_trajectory(
         desired_speed=float(desired_speed),
         path=waypoints(path, s0),
     )
-
-
-#: [m] standstill gap the reference keeps behind a leader on the path (bumper to bumper).
-LEADER_GAP = 2.0
-#: [rad] an agent counts as a leader only if it moves along the path (heading within this).
-LEADER_MAX_HEADING_ERROR = math.pi / 4
-#: [m/s^2] the deceleration a leader is assumed able to brake at (SUMO's car: 4.5).
-LEADER_BRAKE = 4.5
-
-
-def leader_stop_point(
-    path: RoutePath,
-    s_now: float,
-    ego: EgoState,
-    agents: Sequence[AgentState],
-    horizon: Horizon,
-    lookahead: float = 80.0,
-    gap: float = LEADER_GAP,
-) -> Optional[float]:
-    """Arc length [m] where the ego's centre must be able to stand still to stay behind the
-    nearest leader on its path at the end of the horizon, or None without a leader.
-
-    A leader is an agent ahead on the path (0 < s_a - s_now <= lookahead [m]) whose centre is
-    laterally within (ego width + agent width) / 2 of the path, and whose heading is within 45
-    degrees of the path's: cars in the ego's lane, not crossing or oncoming traffic (UA-SMPC's
-    collision constraint handles those). With the leader's speed along the path v_a >= 0, the
-    point is where the leader would stand still after braking at ``LEADER_BRAKE``, less both
-    half lengths and ``gap``: ``s_a + v_a^2 / (2 LEADER_BRAKE) - (L_ego + L_a) / 2 - gap`` (Gipps'
-    safe-distance idea: since the reference itself stops there at a gentler deceleration, it
-    keeps a following distance that stays safe if the leader brakes hard, and stops ``gap``
-    behind a stopped one). Pass it to ``reference_trajectory(stop_at=...)``.
-
-    Without this, the reference runs through a queue at a red light, and the tracking cost
-    makes the planner squeeze past the queue in the oncoming lane.
-    """
-    best: Optional[float] = None
-    for a in agents:
-        found = _in_lane(path, s_now, ego, a, lookahead)
-        if found is None or found[0] <= 0.0:
-            continue
-        ahead, v_along = found
-        point = s_now + ahead + v_along * v_along / (2.0 * LEADER_BRAKE) - (ego.length + a.length) / 2 - gap
-        best = point if best is None else min(best, point)
-    return best
-
-
-def _in_lane(path: RoutePath, s_now: float, ego: EgoState, agent: AgentState,
-             reach: float) -> Optional[tuple[float, float]]:
-    """(signed distance along the path from the ego [m], speed along the path [m/s, >= 0]) of
-    an agent in the ego's lane and moving its way (centre laterally within (ego width + agent
-    width) / 2 of the path, heading within 45 degrees of the path's, within ``reach`` [m] ahead
-    or behind), else None."""
-    s_a, d_a = path.frenet(agent.position, s_hint=s_now, window=reach + 1.0)
-    along = s_a - s_now
-    if abs(along) > reach or abs(d_a) > (ego.width + agent.width) / 2:
-        return None
-    h = float(path.heading_at(s_a))
-    if abs((agent.heading - h + math.pi) % (2 * math.pi) - math.pi) > LEADER_MAX_HEADING_ERROR:
-        return None
-    return along, max(0.0, float(agent.velocity @ np.array([math.cos(h), math.sin(h)])))
-
-
-def is_follower(path: RoutePath, s_now: float, ego: EgoState, agent: AgentState,
-                reach: float = 50.0) -> bool:
-    """True for an agent behind the ego in its lane, moving its way (see ``leader_stop_point``).
-
-    The closed loop does not give followers to the planner as obstacles: a follower is
-    responsible for keeping its distance (nuPlan counts rear collisions as not at fault), and a
-    constant-velocity forecast of a follower that will brake sweeps its keep-out region over a
-    waiting ego, which would push the ego sideways out of its lane.
-    """
-    found = _in_lane(path, s_now, ego, agent, reach)
-    return found is not None and found[0] < 0.0

@@ -521,7 +521,8 @@ def load_network(net_file: Path | str):
 
 
 def ego_route_between(net_file: Path | str, from_edge: str, to_edge: str, vclass: str = "passenger") -> tuple[str, ...]:
-    """Shortest (by length) route from ``from_edge`` to ``to_edge`` usable by ``vclass``.
+    """Shortest (by length) route from ``from_edge`` to ``to_edge`` usable by ``vclass``, with
+    no U-turn (``_shortest_route``).
 
     Returns the edge ids in driving order, both ends included. Raises ScenarioError naming the
     net file and the field ('net_file', 'from_edge', 'to_edge') when the network is bad, an edge
@@ -536,10 +537,44 @@ def ego_route_between(net_file: Path | str, from_edge: str, to_edge: str, vclass
         if not edge.allows(vclass):
             raise ScenarioError(net_file, field, f"edge {edge_id!r} does not allow vClass {vclass!r}")
         edges[field] = edge
-    path, _cost = net.getShortestPath(edges["from_edge"], edges["to_edge"], vClass=vclass)
+    path = _shortest_route(edges["from_edge"], edges["to_edge"], vclass)
     if not path:
-        raise ScenarioError(net_file, "to_edge", f"edge {to_edge!r} is not reachable from {from_edge!r} for vClass {vclass!r}")
+        raise ScenarioError(net_file, "to_edge", f"edge {to_edge!r} is not reachable from {from_edge!r} "
+                                                 f"for vClass {vclass!r} without a U-turn")
     return tuple(e.getID() for e in path)
+
+
+def _shortest_route(start, goal, vclass: str) -> list:
+    """Dijkstra over sumolib edges (by length) through connections usable by ``vclass`` that
+    are not turnarounds (SUMO direction ``t``): a car cannot drive the metre-radius U-turns that
+    networks (OSM ones above all) offer at dead ends and junctions, and a shortest path that
+    takes one is not a route to plan along."""
+    import heapq
+
+    best = {start.getID(): start.getLength()}
+    prev: dict[str, object] = {}
+    queue = [(start.getLength(), start.getID(), start)]
+    while queue:
+        cost, eid, edge = heapq.heappop(queue)
+        if edge is goal:
+            out = [edge]
+            while out[-1].getID() in prev:
+                out.append(prev[out[-1].getID()])
+            return out[::-1]
+        if cost > best.get(eid, float("inf")):
+            continue
+        for nxt, conns in edge.getOutgoing().items():
+            if not nxt.allows(vclass) or nxt.getFunction() == "internal":
+                continue
+            if not any(c.getDirection() != "t" and c.getFromLane().allows(vclass) and c.getToLane().allows(vclass)
+                       for c in conns):
+                continue
+            c2 = cost + nxt.getLength()
+            if c2 < best.get(nxt.getID(), float("inf")):
+                best[nxt.getID()] = c2
+                prev[nxt.getID()] = edge
+                heapq.heappush(queue, (c2, nxt.getID(), nxt))
+    return []
 
 
 def check_route(net_file: Path | str, edges: Sequence[str], vclass: str = "passenger") -> tuple[str, ...]:

@@ -168,6 +168,11 @@ def _edge(root: ET.Element, eid: str, a: str, b: str, priority: int, lanes: int,
                                  "width": _fmt(LANE_WIDTH), **extra})  # fmt: skip
 
 
+def _shape(*points: tuple[float, float]) -> str:
+    """An edge ``shape`` attribute from (x, y) points [m]."""
+    return " ".join(f"{_fmt(x)},{_fmt(y)}" for x, y in points)
+
+
 def _connection(root: ET.Element, a: str, b: str, from_lane: int, to_lane: int) -> None:
     ET.SubElement(root, "connection", {"from": a, "to": b, "fromLane": str(from_lane), "toLane": str(to_lane)})
 
@@ -360,6 +365,7 @@ def _roundabout(p: LayoutParams) -> Layout:
 
 
 TURN_LANE_LENGTH = 60.0  # [m] exclusive left-turn lane before the arterial stop line
+TAPER_LENGTH = 30.0  # [m] over which the turn lane moves out of the left through lane
 
 
 def _arterial(p: LayoutParams) -> Layout:
@@ -373,11 +379,33 @@ def _arterial(p: LayoutParams) -> Layout:
     edges = _root("edges", f"two crossing arterials, {n} through lanes per direction at {_fmt(p.speed)} m/s; "
                            f"each approach adds an exclusive left-turn lane over its last {_fmt(TURN_LANE_LENGTH)} m")
     cons = _root("connections", "lane use: left lane -> left only; right lane -> straight and right")
-    for arm in ARMS:
+    d = TURN_LANE_LENGTH + JUNCTION_RADIUS + 2 * LANE_WIDTH
+    for arm, (dx, dy) in ARMS.items():
         prio = 3 if arm in MAJOR else 2
+        # The turn lane is added on the LEFT: the 3-lane approach's geometry (its left border,
+        # netconvert's default spread) lies one lane width left of the 2-lane one's, so the
+        # through lanes run straight on; the outbound lanes keep one lane width of median
+        # (their geometry one lane to their right), which the turn lane fills near the
+        # junction. (Widening to the right instead shifts the through lanes 3.5 m sideways
+        # within the 8 m of the taper junction: an S-bend no car drives at 50 km/h.)
+        left_in = (dy * LANE_WIDTH, -dx * LANE_WIDTH)  # the left normal of the inbound direction (-dx, -dy)
+        ax, ay = dx * p.approach_length, dy * p.approach_length
         _edge(edges, f"{arm}2{arm}t", arm, f"{arm}t", prio, n, p.speed)
-        _edge(edges, _in(arm), f"{arm}t", "C", prio, n + 1, p.speed)
-        _edge(edges, _out(arm), "C", arm, prio, n, p.speed)
+        _edge(edges, _in(arm), f"{arm}t", "C", prio, n + 1, p.speed,
+              shape=_shape((dx * d + left_in[0], dy * d + left_in[1]), (left_in[0], left_in[1])))
+        # the turn lane leaves the left through lane gradually, over TAPER_LENGTH (a lane change)
+        right = (-dy, dx)  # the right normal of the inbound direction (-dx, -dy)
+
+        def at(dist: float, lane: int) -> tuple[float, float]:
+            """Centre of lane ``lane`` of the approach, ``dist`` metres from the junction centre."""
+            offset = (n - lane - 0.5) * LANE_WIDTH  # right of the road's centre line
+            return (dx * dist + right[0] * offset, dy * dist + right[1] * offset)
+
+        stop = JUNCTION_RADIUS + 2 * LANE_WIDTH
+        ET.SubElement(edges[-1], "lane", {"index": str(n), "shape": _shape(at(d, n - 1), at(d - TAPER_LENGTH, n),
+                                                                           at(stop, n))})
+        _edge(edges, _out(arm), "C", arm, prio, n, p.speed,
+              shape=_shape((left_in[0], left_in[1]), (ax + left_in[0], ay + left_in[1])))
         for k in range(n):  # the new leftmost lane branches off the leftmost through lane
             _connection(cons, f"{arm}2{arm}t", _in(arm), k, k)
         _connection(cons, f"{arm}2{arm}t", _in(arm), n - 1, n)

@@ -1,23 +1,21 @@
-"""The closed loop: observe -> predict -> plan -> inject -> record, one SUMO step at a time.
+"""The closed loop: observe -> predict -> plan -> drive -> record, one SUMO step at a time.
 
-``run_episode`` is a plain function with a readable ``while`` loop (nuPlan's simulation core
-is the model). The simulation step (0.1 s) is separate from the planner's dt (0.3 s or 0.8 s):
-UA-SMPC re-plans every simulation step over its own horizon, and the ego applies the plan's
-first control for one simulation step (receding horizon).
+``run_episode`` sets an episode up and runs ``_drive``, a plain ``while`` loop (nuPlan's
+simulation core is the model). The simulation step (0.1 s) is separate from the planner's dt
+(0.3 s or 0.8 s): UA-SMPC re-plans every simulation step over its own horizon, and the ego
+vehicle (``sim.vehicle``: a tracking controller driving a kinematic bicycle) follows the
+plan's most likely mode for one simulation step (receding horizon). The vehicle's state is
+injected into SUMO, whose drivers react to it.
 
-Actuation. The planner's first control u_0 is a world-frame velocity [m/s]. The ego realises
-it through actuator limits (``EgoConfig.max_accel``/``max_decel`` on the speed, ``MAX_YAW_RATE``
-on the heading): the speed moves towards |u_0|, the heading towards the direction of u_0, and the
-centre advances by speed * step along the new heading. With the limits inactive this is exactly
-the single integrator x <- x + step * u_0 of the paper.
-
-Metrics are computed from the recorded history after the episode, never inside the loop.
+An episode ends on arrival, at the time limit, or on a SUMO error; a collision is recorded and
+the episode goes on, as in nuPlan (``scenario.end_on_at_fault_collision`` stops at the first
+at-fault one instead). Metrics are computed from the recorded history after the episode.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
-import math
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -29,31 +27,28 @@ import pandas as pd
 
 from sumo_uasmpc import __version__
 from sumo_uasmpc.config import RunConfig
-from sumo_uasmpc.sim.perception import PerceptionModel
-from sumo_uasmpc.planning.reference import is_follower, leader_stop_point, reference_trajectory
 from sumo_uasmpc.files import write_json, write_table, write_yaml
+from sumo_uasmpc.planning import rules
+from sumo_uasmpc.planning.reference import RoutePath, reference_trajectory
+from sumo_uasmpc.sim.perception import PerceptionModel
 from sumo_uasmpc.sim.recorder import EpisodeRecorder, StepRecord
+from sumo_uasmpc.sim.vehicle import EgoVehicle, VehicleParams, VehicleState
 from sumo_uasmpc.types import EgoState, Horizon, Observation, Plan, PlannerInput
 
 log = logging.getLogger(__name__)
 
-#: [rad/s] heading-rate limit of the ego actuator (nuPlan's comfort bound is 0.95 rad/s; a car
-#: can turn faster in an emergency).
-MAX_YAW_RATE = 1.5
-#: [m] smallest turning radius of the ego: a car's heading turns by at most distance / radius,
-#: so it cannot rotate on the spot while creeping.
-MIN_TURN_RADIUS = 5.0
-#: [rad/s^2] how fast the yaw rate may change (nuPlan's comfort bound is 1.93 rad/s^2).
-MAX_YAW_ACCEL = 1.5
-#: [m] the ego has arrived when its front bumper is this close to the end of its route (it
-#: must not drive off the end of the last lane: that would leave the drivable area).
+#: [m] the ego has arrived when its front bumper is this close to the end of its route, or would
+#: pass it within the next step (it must not drive off the end of the last lane).
 ARRIVAL_TOLERANCE = 0.5
-#: [m] the ego's front bumper stops this far before a red light's stop line.
-STOP_LINE_MARGIN = 1.0
+#: [m] straight run-out appended to the route's end (see ``_route_path``)
+RUNOUT = 60.0
 #: agents observed beyond planner.a_max (followers are observed and scored, not planned around)
 OBSERVE_EXTRA = 4
-#: [m/s^2] deceleration the reference uses to stop (``reference_trajectory``'s max_decel).
-COMFORT_DECEL = 3.0
+#: while held at a gate and standing, the "go" plan is tried every this many steps (0.3 s: a
+#: driver's decision period; it saves a second solve on the other steps)
+GATE_PROBE_EVERY = 3
+#: [m/s] below this the ego counts as standing (for the gate's probing period)
+STANDING_SPEED = 0.1
 
 
 @dataclass(frozen=True)
@@ -68,36 +63,12 @@ class EpisodeResult:
     extra: dict = field(default_factory=dict)
 
 
-def actuate(
-    ego: EgoState, control: np.ndarray, step: float, max_accel: float, max_decel: float,
-    yaw_rate: float = 0.0,
-) -> tuple[np.ndarray, float, float, float]:
-    """Apply a planned world-frame velocity ``control`` (2,) [m/s] for ``step`` seconds.
-
-    Returns the new centre position (2,) [m], heading [rad], speed [m/s] and yaw rate [rad/s]
-    after the actuator limits: speed change within [-max_decel, max_accel] * step; yaw rate
-    within MAX_YAW_RATE and distance travelled / MIN_TURN_RADIUS, and changing by at most
-    MAX_YAW_ACCEL * step from the previous step's ``yaw_rate`` (a steering wheel turns at a
-    finite rate). A command pointing backwards (more than 90 degrees off the heading) or
-    below 0.1 m/s means "brake": the target speed is 0 and the heading is kept (a car neither
-    reverses nor spins in place).
-    """
-    forward = np.array([math.cos(ego.heading), math.sin(ego.heading)])
-    cmd_speed = float(np.hypot(control[0], control[1]))
-    moving = cmd_speed > 0.1 and float(control @ forward) > 0.0
-    target_speed = cmd_speed if moving else 0.0
-    speed = float(np.clip(target_speed, ego.speed - max_decel * step, ego.speed + max_accel * step))
-    speed = max(speed, 0.0)
-    wanted = 0.0  # [rad/s] the yaw rate that would point the heading along the command
-    if moving:
-        target = math.atan2(control[1], control[0])
-        wanted = ((target - ego.heading + math.pi) % (2 * math.pi) - math.pi) / step
-    rate = float(np.clip(wanted, yaw_rate - MAX_YAW_ACCEL * step, yaw_rate + MAX_YAW_ACCEL * step))
-    max_rate = min(MAX_YAW_RATE, speed / MIN_TURN_RADIUS)
-    rate = float(np.clip(rate, -max_rate, max_rate))
-    heading = (ego.heading + rate * step + math.pi) % (2 * math.pi) - math.pi
-    position = ego.position + speed * step * np.array([math.cos(heading), math.sin(heading)])
-    return position, heading, speed, rate
+def vehicle_params(cfg: RunConfig) -> VehicleParams:
+    """The ego vehicle of a run config."""
+    e = cfg.ego
+    return VehicleParams(length=e.length, width=e.width, wheelbase=e.wheelbase,
+                         rear_axle_to_center=e.rear_axle_to_center, max_steering_angle=e.max_steering_angle,
+                         max_steering_rate=e.max_steering_rate, max_accel=e.max_accel, max_decel=e.max_decel)
 
 
 def _seed_everything(seed: int) -> None:
@@ -111,20 +82,13 @@ def _seed_everything(seed: int) -> None:
 
 
 def _make_planner(cfg: RunConfig, horizon: Horizon):
+    from sumo_uasmpc.config.run import planner_weights
     from sumo_uasmpc.planning.uasmpc import UASMPC, UASMPCConfig
 
     pc = cfg.planner
-    return UASMPC(
-        UASMPCConfig(
-            horizon=horizon,
-            a_max=pc.a_max,
-            modes=pc.modes,
-            p=pc.p,
-            alpha=pc.alpha,
-            policy=pc.policy,
-            max_cpu_time=pc.max_cpu_time,
-        )
-    )
+    q, r1, r2 = planner_weights(pc, horizon.dt)
+    return UASMPC(UASMPCConfig(horizon=horizon, a_max=pc.a_max, modes=pc.modes, p=pc.p, alpha=pc.alpha,
+                               policy=pc.policy, max_cpu_time=pc.max_cpu_time, Q=(q, q), R1=(r1, r1), R2=(r2, r2)))
 
 
 def _make_predictor(cfg: RunConfig, horizon: Horizon):
@@ -165,10 +129,9 @@ def run_episode(
     before anything is written. A SUMO failure mid-episode ends the episode with
     ``termination = 'error: ...'``; SUMO is always closed.
     """
-    from sumo_uasmpc.sim.setup import drivable_geometry, resolve_scenario
-    from sumo_uasmpc.sim.expert import expert_trajectory
     from sumo_uasmpc.metrics.closed_loop import EpisodeLog, ttc_series
-    from sumo_uasmpc.planning.reference import RoutePath
+    from sumo_uasmpc.sim.expert import expert_trajectory
+    from sumo_uasmpc.sim.setup import drivable_geometry, lane_polygons, resolve_scenario
     from sumo_uasmpc.sumo.bridge import EgoSpec, SumoBridge, SumoError
 
     show = cfg.logging.progress if progress is None else progress
@@ -178,37 +141,29 @@ def run_episode(
         predictor = _make_predictor(cfg, horizon)
         planner = _make_planner(cfg, horizon)
         _seed_everything(cfg.seed)  # after the predictor, which may import torch
-        ego_spec = EgoSpec(
-            route_edges=tuple(scenario.ego_route),
-            depart=scenario.ego_depart,
-            length=cfg.ego.length,
-            width=cfg.ego.width,
-            max_speed=cfg.ego.max_speed,
-        )
+        ego_spec = EgoSpec(route_edges=tuple(scenario.ego_route), depart=scenario.ego_depart,
+                           length=cfg.ego.length, width=cfg.ego.width, max_speed=cfg.ego.max_speed)
         run = scenario.sumo_run(seed=cfg.seed, step_length=cfg.scenario.step_length)
         expert = expert_trajectory(run, ego_spec, scenario.time_limit, radius=cfg.scenario.radius)
 
         recorder = EpisodeRecorder(keep_predictions=cfg.logging.predictions)
         termination = "error: SUMO did not start"
-        sumo_collisions = 0
         path = lanes = None
+        teleports = 0
         wall0 = time.perf_counter()
         # observe a few more agents than the planner takes: followers are left out of the plan
         bridge = SumoBridge(run, ego_spec, controlled=True, radius=cfg.scenario.radius,
                             a_max=cfg.planner.a_max + OBSERVE_EXTRA)
-        planner.reset()
         try:
             bridge.start()
             route = bridge.route_lane_shapes()
-            path = RoutePath.from_lane_shapes([r[1] for r in route],
-                                              speed_limits=[r[2] for r in route])
+            path, route_end = _route_path(route)
             lanes = bridge.lane_shapes()
-            perception = PerceptionModel(cfg.perception.noise, cfg.perception.correlation,
-                                         cfg.perception.bias_scale, seed=cfg.seed)
-            loop = _Loop(cfg, horizon, bridge, path, predictor, planner, perception, recorder,
+            loop = _Loop(cfg, horizon, bridge, path, route_end,
+                         rules.junction_zones(path, [(r[0], r[1]) for r in route]), predictor, planner, recorder,
                          on_step)
             termination = loop.drive(scenario.time_limit, show)
-            sumo_collisions = loop.sumo_collisions
+            teleports = bridge.teleports()
         except SumoError as exc:
             termination = f"error: {exc}"
             log.warning("episode ended by a SUMO error: %s", exc)
@@ -223,157 +178,234 @@ def run_episode(
         if len(steps) and path is not None:
             episode_log = EpisodeLog(
                 ego=steps, agents=agents_df, expert=expert, route=path.points,
-                drivable=drivable_geometry(lanes, path.points),
-                dt=cfg.scenario.step_length, sumo_collisions=sumo_collisions,
+                drivable=drivable_geometry(lanes, path.points), dt=cfg.scenario.step_length,
+                sumo_collisions=int(steps["sumo_collision"].sum()),
+                lanes=lane_polygons(lanes, path.points),
             )
             # per-step TTC [s] as the metric sees it (inf: no collision projected within 3 s)
             steps["ttc"] = ttc_series(episode_log)
         elif "ttc" not in steps:
             steps["ttc"] = pd.Series(dtype=float)
         summary = _summary(cfg, steps, episode_log, termination, wall, scenario)
+        summary["sumo_teleports"] = int(teleports)
         if out_dir is not None:
             _write_outputs(Path(out_dir), cfg, steps, agents_df, recorder, summary, scenario)
     return EpisodeResult(summary, steps, agents_df, out_dir, termination)
 
 
-def footprints_touch(obs: Observation) -> bool:
-    """True when the ego's oriented footprint touches any observed agent's: the ground-truth
-    collision that ends an episode. SUMO's own reports are only a cross-check (counted in
-    ``sumo_collisions``): SUMO checks gaps along lanes and reports an ego that passes a car
-    laterally offset within the same lane, which is not a contact."""
+def _route_path(route: list[tuple[str, np.ndarray, float]]) -> tuple[RoutePath, float]:
+    """The route centreline (lane shapes in driving order) with a straight run-out of
+    ``RUNOUT`` metres past the route's end, and the arc length [m] of the real end. The
+    episode ends on arrival at the real end, so the reference has no reason to stop there
+    (the SUMO expert does not stop either); the run-out keeps its positions defined."""
+    shapes = [r[1] for r in route]
+    limits = [r[2] for r in route]
+    last = np.asarray(shapes[-1], dtype=float)
+    seg = last[-1] - last[-2] if len(last) > 1 else np.array([1.0, 0.0])
+    direction = seg / max(float(np.hypot(*seg)), 1e-9)
+    path = RoutePath.from_lane_shapes([*shapes, np.stack([last[-1], last[-1] + RUNOUT * direction])],
+                                      speed_limits=[*limits, limits[-1]])
+    return path, float(path.project(last[-1], s_hint=path.length - RUNOUT, window=5.0))
+
+
+def footprint_contacts(obs: Observation) -> list[int]:
+    """Indices of the observed agents whose oriented footprint touches the ego's: the ground
+    truth of a collision. SUMO's own reports are only a cross-check (``sumo_collision``):
+    SUMO checks gaps along lanes and reports an ego that passes a car laterally offset within
+    the same lane, which is not a contact."""
     if not obs.agents:
-        return False
+        return []
     from sumo_uasmpc.metrics.geometry import footprint, footprints
 
     e = obs.ego
     ego_fp = footprint(e.position[0], e.position[1], e.heading, e.length, e.width)
     arr = np.array([(a.position[0], a.position[1], a.heading, a.length, a.width) for a in obs.agents])
     others = footprints(arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], arr[:, 4])
-    return bool(any(ego_fp.intersects(o) for o in others))
+    return [i for i, o in enumerate(others) if ego_fp.intersects(o)]
+
+
+@dataclass
+class _Decision:
+    """What the planning part of a step produced (for the record)."""
+
+    plan: Plan
+    planned: int
+    gate: str
+    predictions: tuple
+    predict_ms: float
+    plan_ms: float
 
 
 class _Loop:
-    """The closed loop of one episode over a started bridge (kept as a class only to share
-    the episode's fixed parts between ``drive`` and ``_step``)."""
+    """The closed loop of one episode over a started bridge (a class only to share the
+    episode's fixed parts between ``drive`` and its steps)."""
 
-    def __init__(self, cfg: RunConfig, horizon: Horizon, bridge, path, predictor, planner,
-                 perception, recorder: EpisodeRecorder, on_step) -> None:
-        self.cfg, self.horizon, self.bridge, self.path = cfg, horizon, bridge, path
+    def __init__(self, cfg: RunConfig, horizon: Horizon, bridge, path: RoutePath, route_end: float, zones,
+                 predictor, planner, recorder: EpisodeRecorder, on_step) -> None:
+        self.cfg, self.horizon, self.bridge, self.path, self.zones = cfg, horizon, bridge, path, zones
+        self.route_end = route_end
         self.predictor, self.planner, self.recorder, self.on_step = predictor, planner, recorder, on_step
-        self.perception = perception
-        self.sumo_collisions = 0
-        self.yaw_rate = 0.0  # [rad/s] the actuator's state
+        self.hold_planner = None  # a second planner instance (own warm start) for gate holds
+        self.perception = PerceptionModel(cfg.perception.noise, cfg.perception.correlation,
+                                          cfg.perception.bias_scale, seed=cfg.seed)
+        self.gate = rules.JunctionGate(cfg.ego.length)
+        self.params = vehicle_params(cfg)
+        self.vehicle: Optional[EgoVehicle] = None
+        self.s_hint: Optional[float] = None
+        self.held_steps = 0
+        self.contacted: set[str] = set()
 
+    # ------------------------------------------------------------------ the loop
     def drive(self, time_limit: float, show: bool) -> str:
-        """Run until arrival, collision or ``time_limit`` [s] after the ego's departure;
-        returns the termination reason. The last recorded row is the final state (no plan)."""
-        bridge, path = self.bridge, self.path
-        t_start = bridge.time
-        s_hint: Optional[float] = None
+        """Run until arrival, the time limit [s] after departure, or (optionally) an at-fault
+        collision; returns the termination reason. The last row is the final state (no plan)."""
+        t_start = self.bridge.time
+        self.planner.reset()
         bar = _progress_bar(show, time_limit)
         try:
             while True:
                 t_obs = time.perf_counter()
-                # perceived class probabilities replace the bridge's one-hot true classes
-                obs = self.perception.apply(bridge.observe(), len(self.recorder.steps))
-                s_now = path.project(obs.ego.position, s_hint=s_hint)
-                s_hint = s_now
-                contact = footprints_touch(obs)
-                termination = (
-                    "collision" if contact
-                    else "arrived" if s_now + obs.ego.length / 2 >= path.length - ARRIVAL_TOLERANCE
-                    else "time_limit" if obs.time - t_start >= time_limit
-                    else ""
-                )
+                obs = self.observe()
+                s_now, d_now = self.path.frenet(obs.ego.position, s_hint=self.s_hint)
+                self.s_hint = s_now
+                contacts = footprint_contacts(obs)
+                termination = self.termination(obs, s_now, contacts, t_start, time_limit)
                 if termination:
-                    self._record(obs, s_now, t_obs, None, None, (), None, contact, False)
+                    self.record(obs, s_now, d_now, None, (t_obs, time.perf_counter()), contacts)
                     return termination
-                self._step(obs, s_now, t_obs, contact)
+                t_pred = time.perf_counter()
+                decision = self.decide(obs, s_now)
+                t_plan = time.perf_counter()
+                self.actuate(decision.plan)
+                t_sumo = time.perf_counter()
+                if self.on_step is not None:
+                    self.on_step(len(self.recorder.steps), self.bridge.time)
+                self.record(obs, s_now, d_now, decision, (t_obs, t_pred, t_plan, t_sumo), contacts)
                 bar.update(self.cfg.scenario.step_length)
         finally:
             bar.close()
 
-    def _step(self, obs: Observation, s_now: float, t_obs: float, contact: bool) -> None:
-        """Predict, plan, inject, step SUMO, record."""
-        cfg, bridge = self.cfg, self.bridge
+    def observe(self) -> Observation:
+        """SUMO's observation with perceived class probabilities and the vehicle's own state
+        as the ego (SUMO reports the pose it was given; accelerations are the vehicle's)."""
+        obs = self.perception.apply(self.bridge.observe(), len(self.recorder.steps))
+        if self.vehicle is None:  # the ego as SUMO inserted it: at rest on its lane
+            self.vehicle = EgoVehicle(self.params, VehicleState.from_center(
+                obs.ego.position, obs.ego.heading, obs.ego.speed, self.params), dt=self.cfg.scenario.step_length)
+        st = self.vehicle.state
+        ego = EgoState(position=st.center(self.params), velocity=st.center_velocity(self.params),
+                       heading=st.heading, speed=st.speed, length=self.params.length, width=self.params.width,
+                       acceleration=st.accel)
+        return dataclasses.replace(obs, ego=ego)
+
+    def termination(self, obs: Observation, s_now: float, contacts: list[int], t_start: float,
+                    time_limit: float) -> str:
+        # arrived once the front bumper would pass the route's end within the next step (the
+        # last lane ends there: one more step at speed would put the front off the road)
+        step = max(obs.ego.speed, 0.0) * self.cfg.scenario.step_length
+        if s_now + obs.ego.length / 2 + step >= self.route_end - ARRIVAL_TOLERANCE:
+            return "arrived"
+        if obs.time - t_start >= time_limit:
+            return "time_limit"
+        if self.cfg.scenario.end_on_at_fault_collision and contacts:
+            from sumo_uasmpc.metrics.closed_loop import contact_is_at_fault
+
+            new = [i for i in contacts if obs.agents[i].agent_id not in self.contacted]
+            self.contacted.update(obs.agents[i].agent_id for i in contacts)
+            if any(contact_is_at_fault(obs.ego, obs.lane_id, obs.agents[i]) for i in new):
+                return "collision"
+        return ""
+
+    def decide(self, obs: Observation, s_now: float) -> _Decision:
+        """Predict, apply the rules of the road, plan (twice where a junction gate holds)."""
+        cfg = self.cfg
         t0 = time.perf_counter()
         predictions = self.predictor.predict(obs, self.horizon)
         t1 = time.perf_counter()
-        # the planner gets the nearest A_max agents that are not followers in the ego's lane
         keep = [i for i, a in enumerate(obs.agents)
-                if not is_follower(self.path, s_now, obs.ego, a)][: cfg.planner.a_max]
+                if not rules.is_follower(self.path, s_now, obs.ego, a)][: cfg.planner.a_max]
         agents = tuple(obs.agents[i] for i in keep)
-        limit = bridge.speed_limit()
-        stops = [p for p in (self._stop_line(s_now, obs.ego.speed),
-                             leader_stop_point(self.path, s_now, obs.ego, agents, self.horizon))
+        kept = tuple(predictions[i] for i in keep)
+        stops = [p for p in (rules.signal_stop(obs, s_now),
+                             rules.leader_stop_point(self.path, s_now, obs.ego, agents, self.horizon))
                  if p is not None]
-        reference = reference_trajectory(
+        stop = min(stops) if stops else None
+        pending = self.gate.pending(obs, s_now, self.zones, self.horizon)
+        gate, plan = "none", None
+        if pending is not None:
+            hold = pending.hold_at if stop is None else min(stop, pending.hold_at)
+            standing = obs.ego.speed < STANDING_SPEED
+            probe = pending.decide and not (self.held_steps and standing and self.held_steps % GATE_PROBE_EVERY)
+            if not pending.decide:  # approaching: able to stop at the line, not deciding yet
+                gate, stop = "approach", hold
+            elif probe:
+                ref = self.reference(obs, s_now, stop, pending.speed_caps)
+                plan = self.planner.plan(PlannerInput(obs.ego, agents, kept, ref))
+                clear = rules.plan_is_clear(plan, ref, self.path, pending.zone, s_now, cfg.ego.length) and \
+                    not rules.conflict_beyond_horizon(ref, self.path, pending.zone, s_now, obs.ego, agents, kept,
+                                                      self.horizon)
+                gate = "go" if clear else "hold"
+            else:
+                gate = "hold"
+            if gate == "hold":  # the second planner keeps the hold plan's own warm start
+                ref = self.reference(obs, s_now, hold, pending.speed_caps)
+                plan = self._hold_planner().plan(PlannerInput(obs.ego, agents, kept, ref))
+            self.held_steps = 0 if gate == "go" else self.held_steps + 1
+        else:
+            self.held_steps = 0
+        if plan is None:
+            ref = self.reference(obs, s_now, stop, pending.speed_caps if pending is not None else ())
+            plan = self.planner.plan(PlannerInput(obs.ego, agents, kept, ref))
+        return _Decision(plan, len(agents), gate, predictions, 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1))
+
+    def reference(self, obs: Observation, s_now: float, stop: Optional[float], caps=()):
+        ego_cfg, limit = self.cfg.ego, obs.speed_limit
+        return reference_trajectory(
             self.path, obs.ego, self.horizon,
-            desired_speed=cfg.ego.desired_speed or cfg.ego.desired_speed_ratio * limit,
-            speed_limit=limit, s_hint=s_now, stop_at=min(stops) if stops else None,
+            desired_speed=ego_cfg.desired_speed or ego_cfg.desired_speed_ratio * limit,
+            speed_limit=limit, max_accel=ego_cfg.max_accel, max_decel=ego_cfg.comfort_decel,
+            s_hint=s_now, stop_at=stop, speed_caps=caps,
         )
-        plan: Plan = self.planner.plan(PlannerInput(
-            obs.ego, agents, tuple(predictions[i] for i in keep), reference
-        ))
-        t2 = time.perf_counter()
-        position, heading, speed, self.yaw_rate = actuate(
-            obs.ego, plan.control, cfg.scenario.step_length, cfg.ego.max_accel, cfg.ego.max_decel,
-            self.yaw_rate,
-        )
-        bridge.inject(position, heading, speed)
-        bridge.step()
-        t3 = time.perf_counter()
-        if self.on_step is not None:
-            self.on_step(len(self.recorder.steps), bridge.time)
-        collisions = bridge.ego_collisions()
-        self.sumo_collisions += len(collisions)
-        timing = (t0 - t_obs, t1 - t0, t2 - t1, t3 - t2)
-        self._record(obs, s_now, t_obs, plan, speed, predictions, timing, contact,
-                     bool(collisions), limit, planned=len(agents))
 
-    def _stop_line(self, s_now: float, speed: float) -> Optional[float]:
-        """Arc length [m] where the ego's centre must stop for the next traffic light, or None.
+    def _hold_planner(self):
+        if self.hold_planner is None:
+            self.hold_planner = _make_planner(self.cfg, self.horizon)
+        return self.hold_planner
 
-        Red (and red-yellow) means stop; yellow means stop if the line can be reached at the
-        reference's comfortable deceleration, else go on (as a driver would); green goes.
-        """
-        signal = self.bridge.next_signal()
-        if signal is None:
-            return None
-        dist, state = signal  # [m] from the front bumper to the stop line
-        can_stop = dist >= speed * speed / (2.0 * COMFORT_DECEL)
-        if state in "rRu" or (state in "yY" and can_stop):
-            return s_now + dist - STOP_LINE_MARGIN
-        return None
+    def actuate(self, plan: Plan) -> None:
+        """Drive the vehicle along the plan's most likely mode for one step, inject it, step SUMO."""
+        mode = int(np.argmax(plan.mode_weights))
+        st = self.vehicle.drive(plan.positions[mode], self.horizon.dt)
+        self.bridge.inject(st.center(self.params), st.heading, st.speed)
+        self.bridge.step()
 
-    def _record(self, obs: Observation, s_now: float, t_obs: float, plan: Optional[Plan],
-                applied: Optional[float], predictions, timing, contact: bool,
-                sumo_collision: bool, limit: Optional[float] = None, planned: int = 0) -> None:
-        """One row of the history. Without a plan (the final state) the plan fields are NaN."""
+    # ------------------------------------------------------------------ history
+    def record(self, obs: Observation, s_now: float, d_now: float, decision: Optional[_Decision],
+               times: tuple[float, ...], contacts: list[int]) -> None:
+        """One row of the history. Without a decision (the final state) the plan fields are NaN."""
         nan = float("nan")
-        observe_ms, predict_ms, plan_ms, sumo_ms = (
-            (1e3 * (time.perf_counter() - t_obs), nan, nan, nan) if timing is None
-            else tuple(1e3 * x for x in timing)
-        )
-        ego = obs.ego
+        ms = [1e3 * (b - a) for a, b in zip(times[:-1], times[1:])] + [nan] * (5 - len(times))
+        ego, st = obs.ego, self.vehicle.state
+        plan = decision.plan if decision is not None else None
         self.recorder.add(
             StepRecord(
-                t=obs.time, x=float(ego.position[0]), y=float(ego.position[1]),
-                heading=ego.heading, speed=ego.speed, length=ego.length, width=ego.width,
-                ux=float(plan.control[0]) if plan else nan,
-                uy=float(plan.control[1]) if plan else nan,
-                applied_speed=applied if applied is not None else nan,
-                route_s=s_now, lane_id=self.bridge.ego_lane(),
-                speed_limit=limit if limit is not None else self.bridge.speed_limit(),
-                observe_ms=observe_ms, predict_ms=predict_ms, plan_ms=plan_ms, sumo_ms=sumo_ms,
+                t=obs.time, x=float(ego.position[0]), y=float(ego.position[1]), heading=ego.heading,
+                speed=ego.speed, length=ego.length, width=ego.width, accel=st.accel, steering=st.steering,
+                yaw_rate=st.yaw_rate, yaw_accel=st.yaw_accel,
+                ux=float(plan.control[0]) if plan else nan, uy=float(plan.control[1]) if plan else nan,
+                route_s=s_now, route_d=d_now, lane_id=obs.lane_id, speed_limit=obs.speed_limit,
+                observe_ms=ms[0], predict_ms=decision.predict_ms if decision else nan,
+                plan_ms=decision.plan_ms if decision else nan, sumo_ms=ms[2] if decision else nan,
                 solver_status=plan.status if plan else "final_state",
                 solver_iterations=plan.iterations if plan else 0,
                 solver_success=plan.success if plan else True,
                 fallback=plan.fallback if plan else "none",
-                n_agents=len(obs.agents), n_planned=planned, collision=contact,
-                sumo_collision=sumo_collision,
+                violation=float(getattr(plan, "violation", 0.0)) if plan else 0.0,
+                gate=decision.gate if decision else "none",
+                n_agents=len(obs.agents), n_planned=decision.planned if decision else 0,
+                collision=bool(contacts), sumo_collision=bool(obs.sumo_collisions),
             ),
-            obs, predictions, plan,
+            obs, decision.predictions if decision else (), plan,
         )
 
 
@@ -385,20 +417,17 @@ def _progress_bar(show: bool, total: float):
 
 
 def _add_derived_columns(steps: pd.DataFrame, agents: pd.DataFrame, dt: float) -> pd.DataFrame:
-    """Acceleration [m/s^2], jerk [m/s^3] (finite differences of the logged speed), the
-    footprint distance to the nearest agent [m] and the per-step TTC [s]."""
+    """Jerk [m/s^3] (finite difference of the vehicle's acceleration) and the footprint
+    distance to the nearest agent [m]."""
     from sumo_uasmpc.metrics.geometry import min_distance_series
 
     steps = steps.copy()
     if steps.empty:
-        for c in ("accel", "jerk", "min_dist"):
+        for c in ("jerk", "min_dist"):
             steps[c] = pd.Series(dtype=float)
         return steps
-    speed = steps["speed"].to_numpy()
-    accel = np.gradient(speed, dt) if len(speed) > 1 else np.zeros_like(speed)
-    jerk = np.gradient(accel, dt) if len(speed) > 1 else np.zeros_like(speed)
-    steps["accel"] = accel
-    steps["jerk"] = jerk
+    accel = steps["accel"].to_numpy()
+    steps["jerk"] = np.gradient(accel, dt) if len(accel) > 1 else np.zeros_like(accel)
     steps["min_dist"] = min_distance_series(steps, agents)
     return steps
 
@@ -411,14 +440,18 @@ def _summary(cfg: RunConfig, steps: pd.DataFrame, episode_log, termination: str,
     n = len(steps)
     metrics = compute_closed_loop_metrics(episode_log) if episode_log is not None else {}
     sim_time = n * cfg.scenario.step_length
-    plan_ms = steps["plan_ms"].dropna().to_numpy() if n else np.array([])
+    planned = steps[steps["solver_status"] != "final_state"] if n else steps
+    plan_ms = planned["plan_ms"].dropna().to_numpy() if n else np.array([])
     plan_ms = plan_ms if len(plan_ms) else np.array([np.nan])
     summary = dict(metrics)
     summary.update(
         termination=termination,
         arrived=termination == "arrived",
-        solver_failures=int((~steps["solver_success"]).sum()) if n else 0,
-        fallback_steps=int((steps["fallback"] != "none").sum()) if n else 0,
+        solver_failures=int((~planned["solver_success"].astype(bool)).sum()) if n else 0,
+        fallback_steps=int((planned["fallback"] != "none").sum()) if n else 0,
+        violation_steps=int((planned["violation"] > 0).sum()) if n else 0,
+        gate_hold_steps=int((planned["gate"] == "hold").sum()) if n else 0,
+        gate_approach_steps=int((planned["gate"] == "approach").sum()) if n else 0,
         plan_time_ms_median=float(np.median(plan_ms)),
         plan_time_ms_p95=float(np.percentile(plan_ms, 95)),
         predict_time_ms_median=float(np.nanmedian(steps["predict_ms"])) if n > 1 else float("nan"),
@@ -427,6 +460,7 @@ def _summary(cfg: RunConfig, steps: pd.DataFrame, episode_log, termination: str,
         wall_time_s=wall,
         real_time_factor=sim_time / wall if wall > 0 else float("nan"),
         min_distance_m=float(steps["min_dist"].min()) if n else float("nan"),
+        max_route_offset_m=float(steps["route_d"].abs().max()) if n else float("nan"),
         scenario=scenario.name,
         predictor=cfg.predictor.name,
         horizon=cfg.planner.horizon,

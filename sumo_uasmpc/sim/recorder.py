@@ -25,18 +25,24 @@ from sumo_uasmpc.types import GMMPrediction, Observation, Plan
 
 @dataclass(frozen=True)
 class StepRecord:
-    """One simulation step of the closed loop (world frame, SI units).
+    """One simulation step of the closed loop (world frame, SI units), all at the observed state.
 
-    t [s] simulation time at the observation; x, y [m] ego centre; heading [rad]; speed [m/s];
-    ux, uy [m/s] the planner's first control; applied_speed [m/s] after actuator limits;
-    route_s [m] ego arc length along its route; lane_id / speed_limit [m/s] of the ego lane;
-    observe_ms (observation + route projection) / predict_ms / plan_ms (reference + solve) /
-    sumo_ms (inject + SUMO step) [ms] wall times; solver_status, solver_iterations,
-    solver_success, fallback ('none' | 'shifted' | 'brake'); n_agents observed, n_planned of
-    them given to the planner; collision: the
-    ego's footprint touches an agent's at this observation (ground truth); sumo_collision: SUMO
-    reported an ego collision in the step that follows (cross-check). Columns derived after
-    the episode (``min_dist``, ``ttc``, ``accel``, ``jerk``) are added by the runner.
+    t [s] simulation time; x, y [m] ego footprint centre; heading [rad]; speed [m/s] (rear
+    axle, along the heading); length, width [m]; the ego vehicle's state (``sim.vehicle``):
+    accel [m/s^2] (realised longitudinal acceleration), steering [rad], yaw_rate [rad/s],
+    yaw_accel [rad/s^2]; ux, uy [m/s] the planner's first control u_0; route_s [m] arc length
+    and route_d [m] signed lateral offset (left positive) of the centre from the route
+    centreline; lane_id / speed_limit [m/s] of the ego's lane; observe_ms (observation, route
+    projection) / predict_ms / plan_ms (rules, reference and solves) / sumo_ms (tracking,
+    injection, SUMO step) [ms] wall times; solver_status (``Plan.status``), solver_iterations,
+    solver_success, fallback ('none' | 'shifted' | 'brake'), violation (the plan's largest
+    keep-out violation, Mahalanobis units, 0 when feasible); gate: the junction gate at this
+    step ('none': no give-way junction pending, 'approach': approaching it, able to stop,
+    'go': its plan was clear, 'hold': held at the stop line, ``planning.rules``); n_agents observed, n_planned of them given to the planner; collision: the ego's
+    footprint touches an agent's (ground truth); sumo_collision: SUMO reported an ego collision
+    in the step that led to this state (cross-check). The last row is the final state, without
+    a plan. Columns derived after the episode (``jerk``, ``min_dist``, ``ttc``) are added by
+    the loop.
     """
 
     t: float
@@ -46,10 +52,14 @@ class StepRecord:
     speed: float
     length: float
     width: float
+    accel: float
+    steering: float
+    yaw_rate: float
+    yaw_accel: float
     ux: float
     uy: float
-    applied_speed: float
     route_s: float
+    route_d: float
     lane_id: str
     speed_limit: float
     observe_ms: float
@@ -60,6 +70,8 @@ class StepRecord:
     solver_iterations: int
     solver_success: bool
     fallback: str
+    violation: float
+    gate: str
     n_agents: int
     n_planned: int
     collision: bool

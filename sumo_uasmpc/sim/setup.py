@@ -137,3 +137,21 @@ def drivable_geometry(lanes: list[tuple[str, np.ndarray, float]], route: np.ndar
             continue
         polys.append(line.buffer(width / 2.0, cap_style="flat", join_style="round"))
     return unary_union(polys)
+
+
+def lane_polygons(lanes: list[tuple[str, np.ndarray, float]], route: np.ndarray, margin: float = 60.0) -> dict:
+    """{lane id: polygon} of the lanes within ``margin`` [m] of the route's bounding box (the
+    centreline buffered by half the lane width, flat caps): what the metrics' "ego in its lane
+    / in multiple lanes" rule (nuPlan's at-fault lateral collisions and TTC) looks at."""
+    from shapely import LineString, box
+
+    lo, hi = route.min(axis=0) - margin, route.max(axis=0) + margin
+    area = box(lo[0], lo[1], hi[0], hi[1])
+    out = {}
+    for lane, shape, width in lanes:
+        if len(shape) < 2:
+            continue
+        line = LineString(shape)
+        if line.intersects(area):
+            out[lane] = line.buffer(width / 2.0, cap_style="flat", join_style="round")
+    return out

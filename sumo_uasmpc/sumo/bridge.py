@@ -57,7 +57,7 @@ from sumo_uasmpc.sumo.angles import (
 )
 from sumo_uasmpc.sumo.classes import class_of, one_hot
 from sumo_uasmpc.sumo.runtime import safety_arguments, sumo_binary
-from sumo_uasmpc.types import AgentState, EgoState, Observation
+from sumo_uasmpc.types import AgentState, EgoState, LinkAhead, Observation
 
 log = logging.getLogger(__name__)
 
@@ -222,7 +222,6 @@ class SumoBridge:
         self._history: dict[str, deque[tuple[int, float, float]]] = {}
         self._last_seen: dict[str, int] = {}
         self._type_size: dict[str, tuple[float, float, str]] = {}
-        self._route_cache: Optional[tuple[tuple[str, ...], np.ndarray]] = None
         self._lane_cache: Optional[list[tuple[str, np.ndarray, float]]] = None
         self._last_speed_limit = float("nan")
         self._first_lane_index = 0
@@ -446,10 +445,6 @@ class SumoBridge:
         """True while the ego is in the network (inserted and not yet arrived)."""
         return self._started and self._ego_in and not self._ego_arrived
 
-    def ego_arrived(self) -> bool:
-        """True once the ego has reached the end of its route."""
-        return self._ego_arrived
-
     def _require_ego(self) -> None:
         self._require()
         if not self.ego_present():
@@ -472,8 +467,11 @@ class SumoBridge:
         )
 
     def observe(self) -> Observation:
-        """The ego and its nearest ``a_max`` agents within ``radius`` (nearest first, by
-        centre-to-centre distance), true classes, one-hot ``class_probs``.
+        """Everything the loop needs from SUMO at the current state, read once: the ego, its
+        nearest ``a_max`` agents within ``radius`` (nearest first, by centre-to-centre
+        distance; true classes, one-hot ``class_probs``), the ego's lane and its speed limit,
+        the next traffic light and junction link on the route, and SUMO's collision reports
+        of the last step.
 
         Each agent's ``history`` is (history_steps + 1, 2) centre positions [m], oldest first,
         rows ``history_stride`` steps apart, last row = current position; rows before the agent
@@ -481,8 +479,15 @@ class SumoBridge:
         the nearest later valid position so that the array stays finite.
         """
         ego = self.ego_state()
+        lane, limit, signal, link = self._road_context()
+        collided = tuple(sorted({c["victim"] if c["collider"] == self.ego_spec.vehicle_id else c["collider"]
+                                 for c in self._collisions}))
+        return Observation(time=self._time, ego=ego, agents=self._nearest_agents(ego), lane_id=lane,
+                           speed_limit=limit, signal=signal, link=link, sumo_collisions=collided)
+
+    def _nearest_agents(self, ego: EgoState) -> tuple[AgentState, ...]:
         if not self._agents or self.a_max == 0:
-            return Observation(time=self._time, ego=ego, agents=())
+            return ()
         ids = list(self._agents)
         centres = np.array([self._agents[a].centre for a in ids])
         dist = np.linalg.norm(centres - ego.position, axis=1)
@@ -498,7 +503,21 @@ class SumoBridge:
                     vclass=a.cls, class_probs=one_hot(a.cls), history=hist, history_valid=valid,
                 )
             )
-        return Observation(time=self._time, ego=ego, agents=tuple(agents))
+        return tuple(agents)
+
+    def _road_context(self) -> tuple[str, float, Optional[tuple[float, str]], Optional[LinkAhead]]:
+        """(lane id, speed limit [m/s], next traffic light, next junction link) of the ego now."""
+        ls, vid = self._ls, self.ego_spec.vehicle_id
+        with self._call("reading the ego's road context"):
+            lane = str(ls.vehicle.getLaneID(vid))
+            if lane:
+                self._last_speed_limit = float(ls.lane.getMaxSpeed(lane))
+            tls = ls.vehicle.getNextTLS(vid)
+            links = ls.vehicle.getNextLinks(vid)
+        signal = (float(tls[0][2]), str(tls[0][3])) if tls else None
+        # getNextLinks: (lane, hasPrio, isOpen, hasFoe, via, state, direction, length), route order
+        link = LinkAhead(via=str(links[0][4]), state=str(links[0][5])) if links else None
+        return lane, self._last_speed_limit, signal, link
 
     def all_agents(self) -> tuple[AgentState, ...]:
         """Every vehicle (the ego excluded) and every walking person in the network now, in
@@ -568,34 +587,6 @@ class SumoBridge:
             )
 
     # ------------------------------------------------------------------ road geometry
-
-    def ego_lane(self) -> str:
-        """The ego's current lane id ('' if it is off every lane or not in the network)."""
-        if not self.ego_present():
-            return ""
-        with self._call("reading the ego lane"):
-            return str(self._ls.vehicle.getLaneID(self.ego_spec.vehicle_id))
-
-    def speed_limit(self) -> float:
-        """Speed limit [m/s] of the ego's current lane (the last known one while off lanes)."""
-        lane = self.ego_lane()
-        if lane:
-            with self._call("reading the speed limit"):
-                self._last_speed_limit = float(self._ls.lane.getMaxSpeed(lane))
-        return self._last_speed_limit
-
-    def next_signal(self) -> Optional[tuple[float, str]]:
-        """The next traffic light on the ego's route: (distance [m] from the ego's front bumper
-        to its stop line, signal state of the ego's link: one of SUMO's 'rRyYgGuos'), or None
-        when no traffic light lies ahead on the route."""
-        if not self.ego_present():
-            return None
-        with self._call("reading the next traffic light"):
-            tls = self._ls.vehicle.getNextTLS(self.ego_spec.vehicle_id)
-        if not tls:
-            return None
-        _tls_id, _index, dist, state = tls[0]
-        return float(dist), str(state)
 
     def lane_shapes(self, vclass: Optional[str] = "passenger") -> list[tuple[str, np.ndarray, float]]:
         """(lane id, shape (P, 2) [m], width [m]) of every lane of the network, internal
@@ -685,29 +676,7 @@ class SumoBridge:
                 out.append((lane, shape, float(self._ls.lane.getMaxSpeed(lane))))
         return out
 
-    def route_polyline(self) -> np.ndarray:
-        """(M, 2) [m] world centreline of the ego route: the shapes of ``route_lanes()``
-        (internal junction lanes included) concatenated, consecutive duplicates removed."""
-        self._require()
-        route = tuple(self.route_lanes())
-        if self._route_cache is not None and self._route_cache[0] == route:
-            return self._route_cache[1].copy()
-        with self._call("reading route lane shapes"):
-            shapes = [np.array(self._ls.lane.getShape(lane), dtype=float)[:, :2] for lane in route]
-        pts = np.concatenate(shapes)
-        keep = np.ones(len(pts), dtype=bool)
-        keep[1:] = np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-3
-        poly = pts[keep]
-        self._route_cache = (route, poly)
-        return poly.copy()
-
     # ------------------------------------------------------------------ safety reports
-
-    def ego_collisions(self) -> list[dict]:
-        """SUMO's collisions of the last step involving the ego: dicts with collider, victim,
-        collider_type, victim_type, collider_speed, victim_speed [m/s], type ('collision',
-        'frontal', 'junction', ...), lane, pos [m along lane]."""
-        return list(self._collisions)
 
     def teleports(self) -> int:
         """Number of vehicles that started a teleport so far (0 with --time-to-teleport -1

@@ -1,0 +1,349 @@
+"""The rules of the road: everything the closed loop adds to the paper's planner, in one place.
+
+UA-SMPC itself only tracks a reference and avoids the predicted agents (paper, section III).
+What a driver also does lives here, as inputs to the reference or to the planner's agent list,
+never as changes to the optimisation problem (numpy only, no SUMO):
+
+* **traffic lights** (``signal_stop``): on red (and red-yellow) stop the front bumper
+  ``STOP_LINE_MARGIN`` before the stop line; on yellow stop if the line can still be reached at
+  the reference's comfortable deceleration (``COMFORT_DECEL``), else go on;
+* **leaders** (``leader_stop_point``): an agent ahead in the ego's lane moving its way sets a
+  Gipps-style safe stop point behind it;
+* **followers** (``is_follower``) are not given to the planner as obstacles;
+* **junction gate** (``JunctionGate``): where the ego must give way (a minor road, a
+  permissive green, a roundabout entry, a zipper: ``LinkAhead.must_yield``), it enters the
+  junction only when the planner's plan into it is *clear*: solved without violation or
+  fallback, reaching ``ENTER_DEPTH`` past the stop line, and not slowing below half the
+  reference speed inside the junction in any mode (``plan_is_clear``). Otherwise the
+  reference holds the ego at the stop line. Where the horizon ends before the ego has
+  crossed, the gate also continues the predictions past it (``conflict_beyond_horizon``).
+  So the ego approaches a give-way junction at a
+  speed from which it can stop until its plan through it is clear, and crosses the line at
+  no more than ``YIELD_SPEED`` (except at zipper merges). Once the
+  front bumper has passed the stop line, or the ego can no longer stop before it at
+  ``GATE_COMMIT_DECEL``, the ego is committed and the gate no longer applies: it never decides
+  to stop inside the box. This is what keeps the ego from entering against crossing traffic
+  and freezing in its path, and it is still the predictor that decides: the same
+  chance-constrained plan, with the predictor's covariances, opens the gate.
+
+Arc lengths ``s`` [m] are along the ego's ``RoutePath`` (of the footprint centre).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+
+from sumo_uasmpc.planning.reference import RoutePath
+from sumo_uasmpc.types import AgentState, EgoState, Horizon, Observation, Plan, ReferenceTrajectory
+
+__all__ = [
+    "COMFORT_DECEL",
+    "STOP_LINE_MARGIN",
+    "JunctionGate",
+    "JunctionZone",
+    "is_follower",
+    "junction_zones",
+    "leader_stop_point",
+    "plan_is_clear",
+    "conflict_beyond_horizon",
+    "signal_stop",
+]
+
+#: [m] the ego's front bumper stops this far before a stop line (red light or closed gate).
+STOP_LINE_MARGIN = 1.0
+#: [m/s^2] the deceleration the reference uses to stop (``reference_trajectory``'s max_decel)
+#: and to decide whether a yellow light's stop line can still be reached comfortably.
+COMFORT_DECEL = 3.0
+#: [m/s^2] a gate still holds the ego if it can stop before the line braking at most this hard
+#: (just inside nuPlan's comfort bound of 4.05): committing later keeps more decisions open.
+GATE_COMMIT_DECEL = 4.0
+#: a plan is not clear if, inside the junction, it is slower than this share of the reference.
+CLEAR_SPEED_RATIO = 0.5
+#: [m] a plan must take the front bumper at least this far past the stop line to be clear.
+ENTER_DEPTH = 3.0
+#: [m/s] while a gate is pending the ego crosses the stop line at most this fast (a driver
+#: approaching a give-way line slows down to look; not at a zipper merge, where it must keep up)
+YIELD_SPEED = 5.0
+#: link states whose gate does not cap the approach speed
+NO_YIELD_SPEED_STATES = frozenset("Z")
+#: [m/s^2] the gentle deceleration of a give-way approach (``approach_caps``)
+GATE_APPROACH_DECEL = 1.5
+#: [m] cell length of the approach caps
+APPROACH_CELL = 2.0
+#: [s] after the ego has left the junction, the agents' continued predictions must still be clear
+CLEARANCE_MARGIN = 1.0
+#: [m] the overlap rectangle is grown by this much for the continued predictions
+CLEARANCE_BUFFER = 1.0
+#: [s] time step of the continuation
+CLEARANCE_STEP = 0.1
+#: modes below this weight are not continued (the most likely mode always is)
+GATE_MIN_MODE_WEIGHT = 0.1
+#: [s] the gate tries the "go" plan only this close (in time at the current speed) to the last
+#: point where the ego can still stop before the line ...
+DECISION_TIME = 1.0
+#: [m] ... or this close in distance (at low speed, near the line)
+DECISION_DISTANCE = 5.0
+
+
+def signal_stop(obs: Observation, s_now: float) -> Optional[float]:
+    """Arc length [m] where the ego's centre must stop for the next traffic light, or None.
+
+    Red (and red-yellow) means stop; yellow means stop if the line can be reached at
+    ``COMFORT_DECEL``, else go on (as a driver would); green goes. ``obs.signal`` gives the
+    distance from the front bumper to the stop line, so the centre stops that distance minus
+    the margin ahead of ``s_now``.
+    """
+    if obs.signal is None:
+        return None
+    dist, state = obs.signal
+    speed = obs.ego.speed
+    can_stop = dist >= speed * speed / (2.0 * COMFORT_DECEL)
+    if state in "rRu" or (state in "yY" and can_stop):
+        return s_now + dist - STOP_LINE_MARGIN
+    return None
+
+
+#: [m] standstill gap the reference keeps behind a leader on the path (bumper to bumper).
+LEADER_GAP = 2.0
+#: [rad] an agent counts as a leader only if it moves along the path (heading within this).
+LEADER_MAX_HEADING_ERROR = math.pi / 4
+#: [m/s^2] the deceleration a leader is assumed able to brake at (SUMO's car: 4.5).
+LEADER_BRAKE = 4.5
+
+
+def leader_stop_point(
+    path: RoutePath,
+    s_now: float,
+    ego: EgoState,
+    agents: Sequence[AgentState],
+    horizon: Horizon,
+    lookahead: float = 80.0,
+    gap: float = LEADER_GAP,
+) -> Optional[float]:
+    """Arc length [m] where the ego's centre must be able to stand still to stay behind the
+    nearest leader on its path at the end of the horizon, or None without a leader.
+
+    A leader is an agent ahead on the path (0 < s_a - s_now <= lookahead [m]) whose centre is
+    laterally within (ego width + agent width) / 2 of the path, and whose heading is within 45
+    degrees of the path's: cars in the ego's lane, not crossing or oncoming traffic (UA-SMPC's
+    collision constraint handles those). With the leader's speed along the path v_a >= 0, the
+    point is where the leader would stand still after braking at ``LEADER_BRAKE``, less both
+    half lengths and ``gap``: ``s_a + v_a^2 / (2 LEADER_BRAKE) - (L_ego + L_a) / 2 - gap`` (Gipps'
+    safe-distance idea: since the reference itself stops there at a gentler deceleration, it
+    keeps a following distance that stays safe if the leader brakes hard, and stops ``gap``
+    behind a stopped one). Pass it to ``reference_trajectory(stop_at=...)``.
+
+    Without this, the reference runs through a queue at a red light, and the tracking cost
+    makes the planner squeeze past the queue in the oncoming lane.
+    """
+    best: Optional[float] = None
+    for a in agents:
+        found = _in_lane(path, s_now, ego, a, lookahead)
+        if found is None or found[0] <= 0.0:
+            continue
+        ahead, v_along = found
+        point = s_now + ahead + v_along * v_along / (2.0 * LEADER_BRAKE) - (ego.length + a.length) / 2 - gap
+        best = point if best is None else min(best, point)
+    return best
+
+
+def _in_lane(path: RoutePath, s_now: float, ego: EgoState, agent: AgentState,
+             reach: float) -> Optional[tuple[float, float]]:
+    """(signed distance along the path from the ego [m], speed along the path [m/s, >= 0]) of
+    an agent in the ego's lane and moving its way (centre laterally within (ego width + agent
+    width) / 2 of the path, heading within 45 degrees of the path's, within ``reach`` [m] ahead
+    or behind), else None."""
+    s_a, d_a = path.frenet(agent.position, s_hint=s_now, window=reach + 1.0)
+    along = s_a - s_now
+    if abs(along) > reach or abs(d_a) > (ego.width + agent.width) / 2:
+        return None
+    h = float(path.heading_at(s_a))
+    if abs((agent.heading - h + math.pi) % (2 * math.pi) - math.pi) > LEADER_MAX_HEADING_ERROR:
+        return None
+    return along, max(0.0, float(agent.velocity @ np.array([math.cos(h), math.sin(h)])))
+
+
+def is_follower(path: RoutePath, s_now: float, ego: EgoState, agent: AgentState,
+                reach: float = 50.0) -> bool:
+    """True for an agent behind the ego in its lane, moving its way (see ``leader_stop_point``).
+
+    The closed loop does not give followers to the planner as obstacles: a follower is
+    responsible for keeping its distance (nuPlan counts rear collisions as not at fault), and a
+    constant-velocity forecast of a follower that will brake sweeps its keep-out region over a
+    waiting ego, which would push the ego sideways out of its lane.
+    """
+    found = _in_lane(path, s_now, ego, agent, reach)
+    return found is not None and found[0] < 0.0
+
+
+@dataclass(frozen=True)
+class JunctionZone:
+    """One junction passage of the route: the internal lanes ``vias`` (in driving order) from
+    the stop line at arc length ``entry`` [m] to the junction's exit at ``exit`` [m]."""
+
+    vias: tuple[str, ...]
+    entry: float
+    exit: float
+
+
+def junction_zones(path: RoutePath, route_lanes: Sequence[tuple[str, np.ndarray]]) -> tuple[JunctionZone, ...]:
+    """The junction passages of a route: runs of consecutive internal lanes (SUMO ids starting
+    with ``':'``) of ``route_lanes`` ((lane id, shape (P, 2) [m]) in driving order), located on
+    ``path`` by projecting each run's first and last shape point."""
+    zones: list[JunctionZone] = []
+    run: list[tuple[str, np.ndarray]] = []
+    s_hint: Optional[float] = None
+    for lane, shape in list(route_lanes) + [("", np.zeros((1, 2)))]:
+        if lane.startswith(":"):
+            run.append((lane, np.asarray(shape, float)))
+            continue
+        if run:
+            entry = path.project(run[0][1][0], s_hint=s_hint, window=200.0)
+            exit_ = path.project(run[-1][1][-1], s_hint=entry, window=200.0)
+            zones.append(JunctionZone(tuple(v for v, _ in run), float(entry), float(max(exit_, entry))))
+            s_hint = exit_
+            run = []
+    return tuple(zones)
+
+
+def plan_is_clear(plan: Plan, reference: ReferenceTrajectory, path: RoutePath, zone: JunctionZone,
+                  s_now: float, ego_length: float) -> bool:
+    """True if ``plan`` drives into ``zone`` without hesitating: solved without violation or
+    fallback; its most likely mode's front bumper gets at least ``ENTER_DEPTH`` past the stop
+    line within the horizon (a plan that does not reach the junction says nothing about it:
+    the ego then approaches as if it had to stop); and in every mode each planned step at
+    which the footprint overlaps the junction keeps at least
+    ``CLEAR_SPEED_RATIO`` of the reference speed of that step."""
+    if not plan.success or plan.fallback != "none" or getattr(plan, "violation", 0.0) > 0.0:
+        return False
+    need = CLEAR_SPEED_RATIO * np.hypot(*reference.velocities.T)  # (N,) [m/s]
+    likely = int(np.argmax(plan.mode_weights))
+    for j, mode in enumerate(plan.positions):
+        speeds = np.hypot(*np.diff(mode, axis=0).T) / reference.dt  # (N,) planned speed per step
+        s = np.array([path.project(p, s_hint=s_now, window=80.0) for p in mode[1:]])
+        if j == likely and s[-1] + ego_length / 2.0 < zone.entry + ENTER_DEPTH:
+            return False
+        inside = (s + ego_length / 2.0 > zone.entry) & (s - ego_length / 2.0 < zone.exit)  # footprint in it
+        if np.any(inside & (speeds < need)):
+            return False
+    return True
+
+
+def conflict_beyond_horizon(reference: ReferenceTrajectory, path: RoutePath, zone: JunctionZone, s_now: float,
+                            ego: EgoState, agents: Sequence[AgentState], predictions, horizon: Horizon) -> bool:
+    """True if a predicted agent would meet the ego in the junction after the planning horizon.
+
+    A short horizon (3 s) ends before the ego has crossed a junction: a plan can be clear over
+    its horizon while a car that is 4 s away will arrive while the ego is still in its path.
+    So the gate also continues both past the horizon: the ego along its route at the final
+    reference speed (at least ``YIELD_SPEED``) until its rear has left the junction plus
+    ``CLEARANCE_MARGIN``; each agent's predicted mode means (modes of weight at least
+    ``GATE_MIN_MODE_WEIGHT``) at their last predicted velocity. A conflict is an overlap of the
+    centre-to-centre rectangle (``collision.overlap_half_extents``, the planner's geometry)
+    grown by ``CLEARANCE_BUFFER``, at any time after the horizon. Inside the horizon the
+    plan's own chance constraints decide; only the means are continued, so the predictor
+    still decides what the ego expects.
+    """
+    from sumo_uasmpc.planning.collision import overlap_half_extents
+
+    t_h = horizon.duration
+    ref_speed = float(np.hypot(*reference.velocities[-1]))
+    v_ego = max(ref_speed, YIELD_SPEED)
+    s_h = path.project(reference.positions[-1], s_hint=s_now, window=120.0)
+    s_clear = zone.exit + ego.length / 2.0  # the rear bumper has left the junction
+    if s_h >= s_clear:
+        return False
+    t_end = t_h + (s_clear - s_h) / v_ego + CLEARANCE_MARGIN
+    times = np.arange(t_h, t_end + 1e-9, CLEARANCE_STEP)  # (T,)
+    s_ego = np.minimum(s_h + v_ego * (times - t_h), path.length)
+    ego_xy = path.point_at(s_ego)  # (T, 2)
+    ego_head = np.asarray(path.heading_at(s_ego))  # (T,)
+    c, sn = np.cos(ego_head), np.sin(ego_head)
+    for agent, pred in zip(agents, predictions):
+        keep = pred.weights >= GATE_MIN_MODE_WEIGHT
+        if not np.any(keep):
+            keep = pred.weights == pred.weights.max()
+        for mean in pred.means[keep]:  # (N, 2)
+            vel = (mean[-1] - mean[-2]) / pred.dt if len(mean) > 1 else np.zeros(2)
+            xy = mean[-1] + vel * (times - t_h)[:, None]  # (T, 2)
+            head_a = math.atan2(vel[1], vel[0]) if np.hypot(*vel) > 0.1 else agent.heading
+            r1, r2 = overlap_half_extents(ego.length, ego.width, agent.length, agent.width, 0.0)
+            d = xy - ego_xy
+            lon, lat = d[:, 0] * c + d[:, 1] * sn, -d[:, 0] * sn + d[:, 1] * c
+            rel = head_a - ego_head
+            ac, as_ = np.abs(np.cos(rel)), np.abs(np.sin(rel))
+            half_lon = 0.5 * ego.length + 0.5 * (ac * agent.length + as_ * agent.width) + CLEARANCE_BUFFER
+            half_lat = 0.5 * ego.width + 0.5 * (as_ * agent.length + ac * agent.width) + CLEARANCE_BUFFER
+            del r1, r2
+            if np.any((np.abs(lon) <= half_lon) & (np.abs(lat) <= half_lat)):
+                return True
+    return False
+
+
+@dataclass
+class JunctionGate:
+    """The gate of the next give-way junction on the route (see the module docstring).
+
+    ``pending(obs, s_now, zones, horizon)`` returns, while the ego must give way at the next
+    junction, has not passed its stop line and can still stop before it at
+    ``GATE_COMMIT_DECEL``, a ``GateState``. Else None (no gate, or committed). The ego decides as late as it can: only within ``DECISION_TIME`` of its last
+    point to stop is the "go" plan tried (``plan_is_clear``), so it decides with the most
+    recent view of the crossing traffic; before that it approaches on the hold reference,
+    i.e. at a speed from which it can stop at the line.
+    """
+
+    ego_length: float
+
+    def pending(self, obs: Observation, s_now: float, zones: Sequence[JunctionZone],
+                horizon: Horizon) -> Optional["GateState"]:
+        link = obs.link
+        if link is None or not link.must_yield:
+            return None
+        zone = next((z for z in zones if z.vias and z.vias[0] == link.via), None)
+        if zone is None:
+            return None
+        to_line = zone.entry - (s_now + self.ego_length / 2.0)  # [m] front bumper to the stop line
+        speed = max(obs.ego.speed, 0.0)
+        last_stop = speed * speed / (2.0 * GATE_COMMIT_DECEL)  # [m] the shortest stop still allowed
+        if to_line <= 0.0 or to_line < last_stop:
+            return None  # passed the line, or too late to stop: committed
+        decide = to_line <= last_stop + max(DECISION_DISTANCE, speed * DECISION_TIME)
+        hold_at = zone.entry - self.ego_length / 2.0 - STOP_LINE_MARGIN
+        caps = () if link.state in NO_YIELD_SPEED_STATES else approach_caps(hold_at, obs.speed_limit)
+        return GateState(zone, hold_at, decide, caps)
+
+
+def approach_caps(line: float, limit: float) -> tuple[tuple[float, float, float], ...]:
+    """Speed caps (start, end, cap) of a give-way approach: ``YIELD_SPEED`` over the
+    ``APPROACH_CELL`` after ``line`` [m] (centre arc length where the ego would stop; inside
+    the junction only its curves slow it down), and before it a staircase of 2 m cells following
+    sqrt(YIELD_SPEED^2 + 2 GATE_APPROACH_DECEL d) at distance d before the line, up to the
+    speed ``limit`` [m/s]: the ego slows down gently on the approach instead of braking at
+    the last moment for the stop line."""
+    caps = [(line, line + APPROACH_CELL, YIELD_SPEED)]
+    d = APPROACH_CELL
+    while True:
+        cap = math.sqrt(YIELD_SPEED ** 2 + 2.0 * GATE_APPROACH_DECEL * d)
+        if not math.isfinite(limit) or cap >= limit:
+            break
+        caps.append((line - d, line - d + APPROACH_CELL, cap))
+        d += APPROACH_CELL
+    return tuple(caps)
+
+
+@dataclass(frozen=True)
+class GateState:
+    """A pending gate: the junction ``zone``; ``hold_at`` [m], the centre arc length where the
+    ego stands ``STOP_LINE_MARGIN`` before the line; ``decide``: try the "go" plan this step;
+    ``speed_caps``: (start, end, cap) arc-length speed caps of the approach (down to
+    ``YIELD_SPEED`` at the stop line, ``approach_caps``), for both the go and the hold
+    reference."""
+
+    zone: JunctionZone
+    hold_at: float
+    decide: bool
+    speed_caps: tuple[tuple[float, float, float], ...]

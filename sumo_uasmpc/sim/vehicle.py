@@ -1,0 +1,369 @@
+"""The ego vehicle: a tracking controller drives a kinematic bicycle along the planned trajectory.
+
+UA-SMPC plans with the paper's single integrator at its own dt (0.3 s or 0.8 s): its plan is a
+polyline whose first segment is a chord 0.3 s or 0.8 s long. Steering towards that chord cuts
+every curve (the first wave's actuator did, and left the drivable area on the long horizon with
+no other vehicle at all). Here the ego is a car, as in nuPlan's closed loop (an LQR tracker
+driving a kinematic bicycle). Each 0.1 s simulation step:
+
+1. :func:`plan_curve` fits a smooth curve through the plan of the **most likely mode** (the
+   mode with the largest weight p^j; all modes share the first control, and the plan is
+   re-solved every step, so only the first 0.1 s of the curve is ever driven): a cubic spline
+   in time per coordinate through the planned centre positions, clamped at t = 0 to the
+   current velocity, so it leaves the ego tangentially. It is turned into a rear-axle
+   reference (position, heading, speed, acceleration, curvature) sampled every 0.05 s.
+2. :class:`Tracker` computes the commands. Longitudinal: the reference speed and acceleration
+   a short preview ahead (the actuator lag) plus a proportional speed correction; below a
+   stopping speed, nuPlan's stopping controller (a = -gain * v). Lateral: an LQR on the rear
+   axle's lateral error, heading error and steering error relative to the curvature
+   feed-forward ``atan(L kappa)`` (taken a preview ahead), with the steering rate as input;
+   gains from the discrete Riccati equation of the kinematic bicycle linearised at the current
+   speed (cached per 0.1 m/s).
+3. :class:`KinematicBicycle` integrates the rear-axle kinematic bicycle over the step
+   (midpoint rule) with first-order actuator lags (nuPlan's 0.2 s on the acceleration, 0.05 s
+   on the steering angle) and hard limits on acceleration, steering angle and steering rate.
+   It never reverses: the speed stops at 0.
+
+Frames and units: world frame [m], headings [rad] (0 = east, counter-clockwise), speeds [m/s],
+accelerations [m/s^2]. The rear axle lies ``rear_axle_to_center`` metres behind the footprint
+centre along the heading.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Optional
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+__all__ = [
+    "KinematicBicycle",
+    "PlannedCurve",
+    "Tracker",
+    "TrackerParams",
+    "VehicleParams",
+    "VehicleState",
+    "EgoVehicle",
+    "plan_curve",
+]
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """The ego car. Defaults: a mid-size passenger car (4.8 m x 1.8 m, 2.8 m wheelbase,
+    35 deg maximum road-wheel angle, i.e. a 4 m turning radius at the rear axle).
+
+    length, width [m]; wheelbase [m]; rear_axle_to_center [m] (centre of the footprint ahead of
+    the rear axle); max_steering_angle [rad]; max_steering_rate [rad/s] (of the road wheels);
+    max_accel, max_decel [m/s^2] (> 0; the hardest braking); accel_time_constant,
+    steering_time_constant [s] (first-order lags of the actuators, nuPlan's 0.2 s and 0.05 s).
+    """
+
+    length: float = 4.8
+    width: float = 1.8
+    wheelbase: float = 2.8
+    rear_axle_to_center: float = 1.4
+    max_steering_angle: float = 0.61
+    max_steering_rate: float = 0.7
+    max_accel: float = 1.5
+    max_decel: float = 8.0
+    accel_time_constant: float = 0.2
+    steering_time_constant: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in ("length", "width", "wheelbase", "max_steering_angle", "max_steering_rate", "max_accel",
+                     "max_decel"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"VehicleParams.{name} must be a finite number > 0, got {value!r}")
+        for name in ("rear_axle_to_center", "accel_time_constant", "steering_time_constant"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"VehicleParams.{name} must be a finite number >= 0, got {value!r}")
+        if self.max_steering_angle >= math.pi / 2:
+            raise ValueError("VehicleParams.max_steering_angle must be below pi/2")
+        if self.rear_axle_to_center > self.length / 2:
+            raise ValueError("VehicleParams.rear_axle_to_center must lie within the footprint (<= length / 2)")
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """The kinematic bicycle's state, world frame.
+
+    x, y: rear-axle position [m]; heading [rad]; speed [m/s] (>= 0, of the rear axle, along
+    the heading); accel [m/s^2] (the realised, lagged longitudinal acceleration); steering
+    [rad] (road-wheel angle); yaw_rate [rad/s] (= speed tan(steering) / wheelbase);
+    yaw_accel [rad/s^2] (change of the yaw rate over the last step / step).
+    """
+
+    x: float
+    y: float
+    heading: float
+    speed: float
+    accel: float = 0.0
+    steering: float = 0.0
+    yaw_rate: float = 0.0
+    yaw_accel: float = 0.0
+
+    def rear_axle(self) -> np.ndarray:
+        """(2,) [m]."""
+        return np.array([self.x, self.y])
+
+    def center(self, params: VehicleParams) -> np.ndarray:
+        """(2,) [m] footprint centre."""
+        d = params.rear_axle_to_center
+        return np.array([self.x + d * math.cos(self.heading), self.y + d * math.sin(self.heading)])
+
+    def center_velocity(self, params: VehicleParams) -> np.ndarray:
+        """(2,) [m/s] velocity of the footprint centre (rigid body: v + omega x d)."""
+        c, s = math.cos(self.heading), math.sin(self.heading)
+        lat = self.yaw_rate * params.rear_axle_to_center
+        return np.array([self.speed * c - lat * s, self.speed * s + lat * c])
+
+    @staticmethod
+    def from_center(center: np.ndarray, heading: float, speed: float, params: VehicleParams,
+                    accel: float = 0.0) -> "VehicleState":
+        """A state at rest on the steering (straight wheels) with the given centre pose."""
+        d = params.rear_axle_to_center
+        return VehicleState(float(center[0]) - d * math.cos(heading), float(center[1]) - d * math.sin(heading),
+                            float(heading), max(0.0, float(speed)), float(accel))
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class KinematicBicycle:
+    """Rear-axle kinematic bicycle with actuator lags and limits (see the module docstring)."""
+
+    def __init__(self, params: VehicleParams) -> None:
+        self.params = params
+
+    def step(self, state: VehicleState, accel_cmd: float, steering_rate_cmd: float, dt: float) -> VehicleState:
+        """Propagate ``state`` by ``dt`` [s] under the commanded acceleration [m/s^2] and
+        steering rate [rad/s] (both clipped to the limits first)."""
+        p = self.params
+        rate = float(np.clip(steering_rate_cmd, -p.max_steering_rate, p.max_steering_rate))
+        ideal_steer = float(np.clip(state.steering + rate * dt, -p.max_steering_angle, p.max_steering_angle))
+        steering = state.steering + dt / (dt + p.steering_time_constant) * (ideal_steer - state.steering)
+        ideal_accel = float(np.clip(accel_cmd, -p.max_decel, p.max_accel))
+        accel = state.accel + dt / (dt + p.accel_time_constant) * (ideal_accel - state.accel)
+        speed = state.speed + accel * dt
+        if speed <= 0.0:  # a car does not reverse: it stands, and its acceleration is 0 then
+            t_stop = state.speed / -accel if accel < 0 else 0.0
+            speed, accel = 0.0, 0.0
+            travel_time = min(t_stop, dt)
+        else:
+            travel_time = dt
+        v_mid = 0.5 * (state.speed + speed) if travel_time == dt else 0.5 * state.speed
+        yaw_rate_mid = v_mid * math.tan(0.5 * (state.steering + steering)) / p.wheelbase
+        heading_mid = state.heading + 0.5 * yaw_rate_mid * travel_time
+        x = state.x + v_mid * math.cos(heading_mid) * travel_time
+        y = state.y + v_mid * math.sin(heading_mid) * travel_time
+        heading = _wrap(state.heading + yaw_rate_mid * travel_time)
+        yaw_rate = speed * math.tan(steering) / p.wheelbase
+        return VehicleState(x, y, heading, speed, accel, steering, yaw_rate, (yaw_rate - state.yaw_rate) / dt)
+
+
+@dataclass(frozen=True)
+class PlannedCurve:
+    """The rear-axle reference of one plan, sampled every ``dt`` seconds from now.
+
+    t (K,) [s]; xy (K, 2) [m]; heading (K,) [rad]; speed (K,) [m/s]; accel (K,) [m/s^2];
+    curvature (K,) [1/m] (signed, positive to the left); s (K,) [m] arc length from xy[0].
+    """
+
+    t: np.ndarray
+    xy: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    accel: np.ndarray
+    curvature: np.ndarray
+    s: np.ndarray
+
+    def at_time(self, t: float) -> tuple[float, float, float, float]:
+        """(speed, accel, curvature, heading) interpolated at time ``t`` [s] (clamped)."""
+        t = min(max(t, float(self.t[0])), float(self.t[-1]))
+        return (float(np.interp(t, self.t, self.speed)), float(np.interp(t, self.t, self.accel)),
+                float(np.interp(t, self.t, self.curvature)), float(np.interp(t, self.t, np.unwrap(self.heading))))
+
+    def at_distance(self, s: float) -> float:
+        """Curvature [1/m] at arc length ``s`` [m] (clamped)."""
+        return float(np.interp(s, self.s, self.curvature))
+
+
+#: [s] sampling of a PlannedCurve.
+CURVE_SAMPLE = 0.05
+#: [m/s] below this the curve's direction is not defined by its velocity.
+_STILL = 0.05
+
+
+def plan_curve(positions: np.ndarray, plan_dt: float, state: VehicleState, params: VehicleParams) -> PlannedCurve:
+    """The rear-axle reference through one mode's planned centre positions.
+
+    positions: (N + 1, 2) [m] planned footprint-centre positions at times k * plan_dt (row 0 =
+    the current centre); state: the ego's current state. The centre's path P(t) is a cubic
+    spline in time through the positions, clamped at t = 0 to the current centre velocity (the
+    curve leaves the ego tangentially), sampled every ``CURVE_SAMPLE`` s. The rear axle of a
+    car whose centre follows P trails it at distance d (``rear_axle_to_center``) without side
+    slip: its path is the tractrix of P, ``R_k = P_k - d unit(P_k - R_{k-1})`` from the current
+    rear axle. Unlike the offset ``P - d t_hat`` it never amplifies the curvature of a sharp
+    plan, and on a circle of radius r it is the circle of radius sqrt(r^2 - d^2), exactly what
+    a car's rear axle does. Headings point from R to P; curvature is dheading/ds of R.
+    """
+    pos = np.asarray(positions, dtype=float)
+    times = plan_dt * np.arange(len(pos))
+    velocity = state.center_velocity(params)
+    spline = CubicSpline(times, pos, axis=0, bc_type=((1, velocity), (2, np.zeros(2))))
+    t = np.arange(0.0, times[-1] + 1e-9, CURVE_SAMPLE)
+    centre = spline(t)
+    d = params.rear_axle_to_center
+    rear = np.empty_like(centre)
+    rear[0] = state.rear_axle()
+    heading = np.empty(len(t))
+    heading[0] = state.heading
+    for k in range(1, len(t)):  # the tractrix: the rear axle trails the centre at distance d
+        off = centre[k] - rear[k - 1]
+        norm = math.hypot(off[0], off[1])
+        if norm < 1e-9 or d == 0.0:
+            rear[k] = centre[k] if d == 0.0 else rear[k - 1]
+            heading[k] = heading[k - 1] if d > 0.0 or k == 0 else math.atan2(*(centre[k] - centre[k - 1])[::-1])
+            continue
+        rear[k] = centre[k] - d * off / norm
+        heading[k] = math.atan2(off[1], off[0])
+    heading = np.unwrap(heading)
+    step = np.hypot(*np.diff(rear, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(step)])
+    speed = np.concatenate([step / CURVE_SAMPLE, step[-1:] / CURVE_SAMPLE]) if len(step) else np.zeros(1)
+    curvature = np.zeros(len(t))
+    if len(step):
+        k_seg = np.diff(heading) / np.maximum(step, 1e-6)
+        k_seg[step < 1e-4] = 0.0  # standing still: no curvature
+        curvature[:-1] = k_seg
+        curvature[-1] = k_seg[-1]
+    accel = np.gradient(speed, CURVE_SAMPLE) if len(speed) > 1 else np.zeros(1)
+    return PlannedCurve(t, rear, heading, speed, accel, curvature, s)
+
+
+@dataclass(frozen=True)
+class TrackerParams:
+    """Tracking-controller settings (defaults: nuPlan's LQR tracker where it has one).
+
+    Longitudinal: speed_gain [1/s] proportional speed correction; speed_preview [s] how far
+    ahead the reference speed and acceleration are read (the acceleration lag);
+    stopping_speed [m/s] and stopping_gain [1/s]: nuPlan's stopping controller (a = -gain v
+    when both the reference and the ego are slower than stopping_speed).
+    Lateral (a finite-horizon LQR over ``horizon`` steps of the tracker's dt, nuPlan's
+    tracking_horizon 10): q_lateral [1/m^2], q_heading [1/rad^2], q_steering [1/rad^2] on the
+    errors, r_steering_rate [s^2/rad^2] on the input (nuPlan: [1, 10, 0] and 1).
+    """
+
+    speed_gain: float = 2.0
+    speed_preview: float = 0.2
+    stopping_speed: float = 0.2
+    stopping_gain: float = 0.5
+    horizon: int = 10
+    q_lateral: float = 1.0
+    q_heading: float = 10.0
+    q_steering: float = 0.0
+    r_steering_rate: float = 1.0
+
+
+class Tracker:
+    """Commands (acceleration, steering rate) that make the bicycle follow a PlannedCurve.
+
+    Lateral control is a finite-horizon LQR over the curve's next ``horizon`` tracker steps,
+    as nuPlan's: the rear axle's errors e = (lateral, heading, steering angle) relative to
+    the curve evolve as e_y' = v e_psi, e_psi' = v (delta / L - kappa), delta' = u (kinematic
+    bicycle linearised in the heading error, tan delta ~ delta), with the curve's own speed v_k
+    and curvature kappa_k at each step; the steering rates u_0..u_{H-1} minimising
+    sum_k e_k' Q e_k + r u_k^2 are a linear least-squares problem, and u_0 is applied. Because
+    the plan starts at the ego, the errors at t = 0 are ~0: the controller is driven by the
+    curve ahead (its curvature profile) and by the steering the car already has.
+    """
+
+    def __init__(self, vehicle: VehicleParams, params: Optional[TrackerParams] = None, dt: float = 0.1) -> None:
+        self.vehicle = vehicle
+        self.params = params or TrackerParams()
+        self.dt = float(dt)
+        if self.params.horizon < 1:
+            raise ValueError("TrackerParams.horizon must be >= 1")
+
+    def _steering_rate(self, e0: np.ndarray, speeds: np.ndarray, kappas: np.ndarray) -> float:
+        """u_0 of the finite-horizon LQR: e0 (3,) initial errors; speeds, kappas (H,)."""
+        tp, dt, wb = self.params, self.dt, self.vehicle.wheelbase
+        h = len(speeds)
+        # z_{k+1} = A_k z_k + B u_k + c_k; stacked Z = F z0 + G U + C (Z = z_1..z_H)
+        f = np.zeros((3 * h, 3))
+        g = np.zeros((3 * h, h))
+        c = np.zeros(3 * h)
+        phi = np.eye(3)
+        prev_g = np.zeros((3, h))
+        prev_c = np.zeros(3)
+        for k in range(h):
+            v = speeds[k]
+            a = np.array([[1.0, v * dt, 0.0], [0.0, 1.0, v * dt / wb], [0.0, 0.0, 1.0]])
+            phi = a @ phi
+            gk = a @ prev_g
+            gk[2, k] += dt
+            ck = a @ prev_c + np.array([0.0, -v * kappas[k] * dt, 0.0])
+            f[3 * k:3 * k + 3], g[3 * k:3 * k + 3], c[3 * k:3 * k + 3] = phi, gk, ck
+            prev_g, prev_c = gk, ck
+        w = np.tile([tp.q_lateral, tp.q_heading, tp.q_steering], h)
+        lhs = g.T @ (w[:, None] * g) + tp.r_steering_rate * np.eye(h)
+        rhs = -g.T @ (w * (f @ e0 + c))
+        return float(np.linalg.solve(lhs, rhs)[0])
+
+    def command(self, state: VehicleState, curve: PlannedCurve) -> tuple[float, float]:
+        """(acceleration [m/s^2], steering rate [rad/s]) for the next step."""
+        tp = self.params
+        v_ref, a_ref, _, _ = curve.at_time(tp.speed_preview)
+        if v_ref < tp.stopping_speed and state.speed < tp.stopping_speed:
+            accel = -tp.stopping_gain * state.speed
+        else:
+            accel = a_ref + tp.speed_gain * (v_ref - state.speed)
+        # errors of the rear axle against the curve at its nearest point
+        here = state.rear_axle()
+        k = min(int(np.argmin(np.hypot(*(curve.xy - here).T))), len(curve.t) - 2)
+        seg = curve.xy[k + 1] - curve.xy[k]
+        seg_len = float(np.hypot(*seg))
+        if seg_len > 1e-9:
+            tangent = seg / seg_len
+            along = float(np.clip((here - curve.xy[k]) @ tangent, 0.0, seg_len))
+        else:
+            tangent, along = np.array([math.cos(curve.heading[k]), math.sin(curve.heading[k])]), 0.0
+        e_y = float((here - curve.xy[k]) @ np.array([-tangent[1], tangent[0]]))
+        t_here = float(curve.t[k]) + (along / seg_len * CURVE_SAMPLE if seg_len > 1e-9 else 0.0)
+        e_psi = _wrap(state.heading - float(np.interp(t_here, curve.t, curve.heading)))
+        times = t_here + self.dt * np.arange(tp.horizon)
+        speeds = np.maximum(np.interp(times, curve.t, curve.speed), 0.0)
+        kappas = np.interp(times, curve.t, curve.curvature)
+        rate = self._steering_rate(np.array([e_y, e_psi, state.steering]), speeds, kappas)
+        return float(accel), rate
+
+
+class EgoVehicle:
+    """The ego as the loop drives it: a tracker and a bicycle with one state.
+
+    ``drive(positions, plan_dt)`` advances the state by one simulation step ``dt`` along the
+    given planned centre positions (the most likely mode's, (N + 1, 2) [m]) and returns it.
+    """
+
+    def __init__(self, params: VehicleParams, state: VehicleState, dt: float = 0.1,
+                 tracker: Optional[TrackerParams] = None) -> None:
+        self.params = params
+        self.state = state
+        self.dt = float(dt)
+        self.bicycle = KinematicBicycle(params)
+        self.tracker = Tracker(params, tracker, dt)
+
+    def drive(self, positions: np.ndarray, plan_dt: float) -> VehicleState:
+        curve = plan_curve(positions, plan_dt, self.state, self.params)
+        accel, rate = self.tracker.command(self.state, curve)
+        self.state = self.bicycle.step(self.state, accel, rate, self.dt)
+        return self.state
+
+    def reset_to(self, state: VehicleState) -> None:
+        self.state = replace(state)

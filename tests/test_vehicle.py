@@ -1,0 +1,128 @@
+"""The ego vehicle: kinematic bicycle limits, tractrix reference, and the tracker following plans."""
+
+import math
+
+import numpy as np
+import pytest
+
+from sumo_uasmpc.planning.reference import RoutePath
+from sumo_uasmpc.sim.vehicle import EgoVehicle, KinematicBicycle, VehicleParams, VehicleState, plan_curve
+
+P = VehicleParams()
+
+
+def test_bicycle_limits_hold_under_any_command():
+    """Random, often absurd commands: the steering angle, its rate, the acceleration and the
+    speed never leave their limits, and the car never reverses."""
+    rng = np.random.default_rng(0)
+    bike = KinematicBicycle(P)
+    state = VehicleState(0.0, 0.0, 0.3, 5.0)
+    dt = 0.1
+    for _ in range(2000):
+        prev = state
+        state = bike.step(state, rng.uniform(-30, 30), rng.uniform(-10, 10), dt)
+        assert abs(state.steering) <= P.max_steering_angle + 1e-12
+        assert abs(state.steering - prev.steering) <= P.max_steering_rate * dt + 1e-12
+        assert -P.max_decel - 1e-12 <= state.accel <= P.max_accel + 1e-12
+        assert state.speed >= 0.0
+        # the rear axle moves along the (mean) heading, never backwards
+        move = np.array([state.x - prev.x, state.y - prev.y])
+        mid = prev.heading + 0.5 * ((state.heading - prev.heading + math.pi) % (2 * math.pi) - math.pi)
+        assert move @ np.array([math.cos(mid), math.sin(mid)]) >= -1e-9
+        assert state.yaw_rate == pytest.approx(state.speed * math.tan(state.steering) / P.wheelbase)
+
+
+def test_bicycle_with_constant_steering_drives_the_kinematic_circle():
+    """Constant speed and steering angle delta: the rear axle runs on a circle of radius
+    L / tan(delta) and the yaw rate is v tan(delta) / L."""
+    bike = KinematicBicycle(P)
+    delta, v = 0.2, 8.0
+    state = VehicleState(0.0, 0.0, 0.0, v, 0.0, delta)
+    xs = []
+    for _ in range(400):
+        state = bike.step(state, 0.0, 0.0, 0.1)
+        xs.append((state.x, state.y))
+    radius = P.wheelbase / math.tan(delta)
+    pts = np.array(xs)
+    centre = np.array([0.0, radius])  # turning left from the origin heading east
+    np.testing.assert_allclose(np.hypot(*(pts - centre).T), radius, rtol=2e-3)
+    assert state.yaw_rate == pytest.approx(v * math.tan(delta) / P.wheelbase)
+    assert state.speed == pytest.approx(v)
+
+
+def test_bicycle_stops_and_stays_stopped_when_braking():
+    bike = KinematicBicycle(P)
+    state = VehicleState(0.0, 0.0, 0.0, 3.0)
+    for _ in range(50):
+        state = bike.step(state, -P.max_decel, 0.0, 0.1)
+    assert state.speed == 0.0 and state.accel == 0.0
+    x_stop = state.x
+    state = bike.step(state, -5.0, 0.0, 0.1)
+    assert state.x == x_stop
+
+
+def test_plan_curve_is_the_rear_axle_tractrix():
+    """On a straight plan the curve is straight at the current heading; on a circular plan of
+    centre radius R the rear axle's curvature is 1 / sqrt(R^2 - d^2)."""
+    state = VehicleState.from_center(np.array([0.0, 0.0]), 0.0, 10.0, P)
+    line = np.stack([10.0 * 0.3 * np.arange(11), np.zeros(11)], axis=1)
+    curve = plan_curve(line, 0.3, state, P)
+    np.testing.assert_allclose(curve.heading, 0.0, atol=1e-9)
+    np.testing.assert_allclose(curve.xy[0], state.rear_axle(), atol=1e-12)
+    np.testing.assert_allclose(curve.speed[5:-5], 10.0, rtol=1e-3)
+    radius = 20.0
+    ang = 10.0 / radius * 0.3 * np.arange(11)
+    circle = np.stack([radius * np.sin(ang), radius * (1 - np.cos(ang))], axis=1)
+    # a car already on the circle: heading along it, steering for its rear-axle radius
+    rear_radius = math.sqrt(radius ** 2 - P.rear_axle_to_center ** 2)
+    beta = math.asin(P.rear_axle_to_center / radius)
+    c = np.array([0.0, 0.0])
+    st = VehicleState(c[0] - P.rear_axle_to_center * math.cos(-beta), c[1] - P.rear_axle_to_center * math.sin(-beta),
+                      -beta, 10.0 * rear_radius / radius, 0.0, math.atan(P.wheelbase / rear_radius))
+    st = VehicleState(st.x, st.y, st.heading, st.speed, 0.0, st.steering, st.speed / rear_radius)
+    curve = plan_curve(circle, 0.3, st, P)
+    inner = slice(10, len(curve.t) - 20)  # away from the free end of the spline
+    np.testing.assert_allclose(curve.curvature[inner], 1.0 / rear_radius, rtol=0.03)
+
+
+def _ring(radius: float) -> np.ndarray:
+    lead = np.stack([np.linspace(-60.0, 0.0, 30), np.full(30, -radius)], axis=1)
+    a = np.linspace(-math.pi / 2, 1.5 * math.pi, 200)[1:]
+    return np.concatenate([lead, np.stack([radius * np.cos(a), radius * np.sin(a)], axis=1)])
+
+
+def _turn(radius: float) -> np.ndarray:
+    lead = np.stack([np.linspace(-80.0, 0.0, 40), np.full(40, -radius)], axis=1)
+    a = np.linspace(-math.pi / 2, 0.0, 40)[1:]
+    arc = np.stack([radius * np.cos(a), radius * np.sin(a)], axis=1)
+    out = np.stack([np.full(40, radius), np.linspace(0.0, 80.0, 40)], axis=1)[1:]
+    return np.concatenate([lead, arc, out])
+
+
+def _follow(points: np.ndarray, speed: float, plan_dt: float) -> float:
+    """Receding horizon as in the loop: every 0.1 s a plan of 10 points plan_dt apart along
+    the path from the ego's projection at constant speed (what UA-SMPC returns with no other
+    agent), driven by the tracker and the bicycle. Returns the largest distance [m] of the
+    footprint centre from the path."""
+    path = RoutePath(points, smoothing=0)
+    start = path.point_at(np.array([0.0]))[0]
+    ego = EgoVehicle(P, VehicleState.from_center(start, float(path.heading_at(0.0)), speed, P))
+    worst, s_hint = 0.0, None
+    while True:
+        centre = ego.state.center(P)
+        s0, d = path.frenet(centre, s_hint=s_hint, window=20.0)
+        s_hint = s0
+        worst = max(worst, abs(d))
+        if s0 > path.length - 40.0:
+            return worst
+        plan = np.concatenate([centre[None], path.point_at(s0 + speed * plan_dt * np.arange(1, 11))])
+        ego.drive(plan, plan_dt)
+
+
+@pytest.mark.parametrize("plan_dt", [0.3, 0.8])
+@pytest.mark.parametrize("shape", ["ring", "turn"])
+def test_tracker_follows_a_20_m_ring_and_a_90_degree_turn_at_10_m_s(shape, plan_dt):
+    """The first wave's actuator steered along the plan's first chord (0.8 s long on the long
+    horizon) and cut every curve; the tracker stays within 0.3 m of the centreline."""
+    points = _ring(20.0) if shape == "ring" else _turn(20.0)
+    assert _follow(points, 10.0, plan_dt) <= 0.3
