@@ -4,7 +4,7 @@ seed: 0
 scenario:
   name: four_way_priority      # or four_way_signalized; or `net:` for any SUMO network
   step_length: 0.1             # [s] SUMO step; the planner re-plans every step
-  radius: 80.0                 # [m] neighbour query radius
+  radius: 100.0                # [m] neighbour query radius
 predictor:
   name: constant_velocity
   sigma2: 0.02                 # [m^2] fixed per-step variance (the paper's value)

@@ -153,8 +153,9 @@ class AgentState:
 
 
 #: SUMO link states at which a driver gives way: permissive green, minor road, equal rank, stop
-#: sign, all-way stop, zipper, blinking signal.
-YIELD_LINK_STATES: frozenset[str] = frozenset("gm=swZo")
+#: sign, all-way stop, blinking signal. (Not a zipper merge, ``Z``: there vehicles take turns
+#: and the ego merges by its plan, as on a motorway no one stops at the merge point.)
+YIELD_LINK_STATES: frozenset[str] = frozenset("gm=swo")
 
 
 @dataclass(frozen=True)

@@ -110,13 +110,16 @@ def _crossing(arrival: float, speed: float = 10.0) -> tuple[AgentState, GMMPredi
     return agent, GMMPrediction("c", np.ones(1), means, np.tile(0.02 * np.eye(2), (1, 10, 1, 1)), SHORT.dt)
 
 
-def test_predictions_are_continued_past_a_short_horizon_at_the_junction():
-    """A car 4 s away is beyond the 3 s horizon, but arrives while the ego (at 5 m/s, 13 m from
-    the junction) is still inside it: a conflict. A car 12 s away is not."""
+def test_gap_acceptance_continues_the_predictions_past_a_short_horizon():
+    """A car 5 s away is beyond the 3 s horizon, but arrives while the ego (at 5 m/s, 13 m from
+    the junction) is still inside it: a conflict. A car 12 s away is not; nor is one that
+    passes before the ego gets there."""
     ego = ego_at(87.0, 5.0)
     ref = reference_trajectory(PATH, ego, SHORT, desired_speed=5.0, speed_limit=5.0)
     (zone,) = ZONES
     soon = _crossing(arrival=5.0)
     late = _crossing(arrival=12.0)
-    assert rules.conflict_beyond_horizon(ref, PATH, zone, 87.0, ego, [soon[0]], [soon[1]], SHORT)
-    assert not rules.conflict_beyond_horizon(ref, PATH, zone, 87.0, ego, [late[0]], [late[1]], SHORT)
+    assert rules.passage_conflict(ref, PATH, zone, 87.0, ego, [soon[0]], [soon[1]], SHORT)
+    assert not rules.passage_conflict(ref, PATH, zone, 87.0, ego, [late[0]], [late[1]], SHORT)
+    early = _crossing(arrival=0.5)
+    assert not rules.passage_conflict(ref, PATH, zone, 87.0, ego, [early[0]], [early[1]], SHORT)

@@ -67,7 +67,8 @@ class ScenarioConfig(_Strict):
     ego_depart: Optional[float] = Field(default=None, ge=0, description="[s] ego insertion time")
     time_limit: Optional[float] = Field(default=None, gt=0, description="[s] episode length cap")
     step_length: float = Field(default=0.1, gt=0, le=1.0, description="[s] SUMO step")
-    radius: float = Field(default=80.0, gt=0, le=500, description="[m] neighbour query radius (a driver yielding to 50 km/h traffic looks ~60-70 m down the road)")
+    radius: float = Field(default=100.0, gt=0, le=500,
+                          description="[m] neighbour query radius (yielding to 50 km/h traffic needs 6 s of view)")
     end_on_at_fault_collision: bool = Field(
         default=False, description="end the episode at the first at-fault collision (nuPlan goes on)")
 

@@ -11,15 +11,16 @@ never as changes to the optimisation problem (numpy only, no SUMO):
   Gipps-style safe stop point behind it;
 * **followers** (``is_follower``) are not given to the planner as obstacles;
 * **junction gate** (``JunctionGate``): where the ego must give way (a minor road, a
-  permissive green, a roundabout entry, a zipper: ``LinkAhead.must_yield``), it enters the
+  permissive green, a roundabout entry: ``LinkAhead.must_yield``), it enters the
   junction only when the planner's plan into it is *clear*: solved without violation or
   fallback, reaching ``ENTER_DEPTH`` past the stop line, and not slowing below half the
   reference speed inside the junction in any mode (``plan_is_clear``). Otherwise the
-  reference holds the ego at the stop line. Where the horizon ends before the ego has
-  crossed, the gate also continues the predictions past it (``conflict_beyond_horizon``).
-  So the ego approaches a give-way junction at a
+  reference holds the ego at the stop line. The gate also checks the ego's intended passage
+  against the predicted agents, continued past a horizon that ends before the ego has crossed
+  (``passage_conflict``: gap acceptance on the predictions). So the ego approaches a give-way
+  junction at a
   speed from which it can stop until its plan through it is clear, and crosses the line at
-  no more than ``YIELD_SPEED`` (except at zipper merges). Once the
+  no more than ``YIELD_SPEED``. Once the
   front bumper has passed the stop line, or the ego can no longer stop before it at
   ``GATE_COMMIT_DECEL``, the ego is committed and the gate no longer applies: it never decides
   to stop inside the box. This is what keeps the ego from entering against crossing traffic
@@ -49,7 +50,7 @@ __all__ = [
     "junction_zones",
     "leader_stop_point",
     "plan_is_clear",
-    "conflict_beyond_horizon",
+    "passage_conflict",
     "signal_stop",
 ]
 
@@ -58,28 +59,29 @@ STOP_LINE_MARGIN = 1.0
 #: [m/s^2] the deceleration the reference uses to stop (``reference_trajectory``'s max_decel)
 #: and to decide whether a yellow light's stop line can still be reached comfortably.
 COMFORT_DECEL = 3.0
-#: [m/s^2] a gate still holds the ego if it can stop before the line braking at most this hard
-#: (just inside nuPlan's comfort bound of 4.05): committing later keeps more decisions open.
-GATE_COMMIT_DECEL = 4.0
+#: [m/s^2] a gate still holds the ego if it can stop before the line braking at most this hard;
+#: past that point the ego is committed (a late change of mind would brake harder than a
+#: comfortable stop, and the planner itself still avoids whatever it then meets)
+GATE_COMMIT_DECEL = COMFORT_DECEL
 #: a plan is not clear if, inside the junction, it is slower than this share of the reference.
 CLEAR_SPEED_RATIO = 0.5
 #: [m] a plan must take the front bumper at least this far past the stop line to be clear.
 ENTER_DEPTH = 3.0
 #: [m/s] while a gate is pending the ego crosses the stop line at most this fast (a driver
-#: approaching a give-way line slows down to look; not at a zipper merge, where it must keep up)
-YIELD_SPEED = 5.0
-#: link states whose gate does not cap the approach speed
-NO_YIELD_SPEED_STATES = frozenset("Z")
+#: approaching a give-way line slows down to look)
+YIELD_SPEED = 4.0
 #: [m/s^2] the gentle deceleration of a give-way approach (``approach_caps``)
 GATE_APPROACH_DECEL = 1.5
 #: [m] cell length of the approach caps
 APPROACH_CELL = 2.0
-#: [s] after the ego has left the junction, the agents' continued predictions must still be clear
+#: [s] after the ego has left the junction, the agents' predictions must still be clear of it
 CLEARANCE_MARGIN = 1.0
 #: [m] the overlap rectangle is grown by this much for the continued predictions
 CLEARANCE_BUFFER = 1.0
 #: [s] time step of the continuation
 CLEARANCE_STEP = 0.1
+#: [s] the smallest post-encroachment time the gate accepts (see ``passage_conflict``)
+GATE_PET = 2.0
 #: modes below this weight are not continued (the most likely mode always is)
 GATE_MIN_MODE_WEIGHT = 0.1
 #: [s] the gate tries the "go" plan only this close (in time at the current speed) to the last
@@ -233,33 +235,36 @@ def plan_is_clear(plan: Plan, reference: ReferenceTrajectory, path: RoutePath, z
     return True
 
 
-def conflict_beyond_horizon(reference: ReferenceTrajectory, path: RoutePath, zone: JunctionZone, s_now: float,
-                            ego: EgoState, agents: Sequence[AgentState], predictions, horizon: Horizon) -> bool:
-    """True if a predicted agent would meet the ego in the junction after the planning horizon.
+def passage_conflict(reference: ReferenceTrajectory, path: RoutePath, zone: JunctionZone, s_now: float,
+                     ego: EgoState, agents: Sequence[AgentState], predictions, horizon: Horizon) -> bool:
+    """True if a predicted agent would meet the ego while it passes through the junction.
 
-    A short horizon (3 s) ends before the ego has crossed a junction: a plan can be clear over
-    its horizon while a car that is 4 s away will arrive while the ego is still in its path.
-    So the gate also continues both past the horizon: the ego along its route at the final
-    reference speed (at least ``YIELD_SPEED``) until its rear has left the junction plus
-    ``CLEARANCE_MARGIN``; each agent's predicted mode means (modes of weight at least
-    ``GATE_MIN_MODE_WEIGHT``) at their last predicted velocity. A conflict is an overlap of the
-    centre-to-centre rectangle (``collision.overlap_half_extents``, the planner's geometry)
-    grown by ``CLEARANCE_BUFFER``, at any time after the horizon. Inside the horizon the
-    plan's own chance constraints decide; only the means are continued, so the predictor
-    still decides what the ego expects.
+    The gate's gap acceptance: the ego's intended passage is its reference (the speed profile
+    it would drive with no one else around) continued past the horizon at its final speed (at
+    least ``YIELD_SPEED``) until its rear has left the junction plus ``CLEARANCE_MARGIN``; each
+    agent's predicted mode means (modes of weight at least ``GATE_MIN_MODE_WEIGHT``) are
+    continued past the horizon at their last predicted velocity. A conflict is an overlap of
+    the centre-to-centre rectangle (both footprints, oriented as the ego and the agent move)
+    grown by ``CLEARANCE_BUFFER``, between the ego at a time its footprint is in the junction
+    and the agent less than ``GATE_PET`` earlier or later (a post-encroachment time below it). This
+    matters most where the horizon is short (3 s) and a plan can be feasible by entering the
+    junction and waiting inside it, in the path of a car with priority.
     """
-    from sumo_uasmpc.planning.collision import overlap_half_extents
-
     t_h = horizon.duration
-    ref_speed = float(np.hypot(*reference.velocities[-1]))
-    v_ego = max(ref_speed, YIELD_SPEED)
-    s_h = path.project(reference.positions[-1], s_hint=s_now, window=120.0)
+    dt = reference.dt
+    ref_s = np.array([path.project(p, s_hint=s_now, window=120.0) for p in reference.positions])  # (N+1,)
+    v_end = max(float(np.hypot(*reference.velocities[-1])), YIELD_SPEED)
     s_clear = zone.exit + ego.length / 2.0  # the rear bumper has left the junction
-    if s_h >= s_clear:
+    t_end = t_h + max(s_clear - ref_s[-1], 0.0) / v_end + CLEARANCE_MARGIN
+    times = np.arange(0.0, t_end + 1e-9, CLEARANCE_STEP)  # (T,)
+    knots = dt * np.arange(len(ref_s))
+    s_ego = np.where(times <= t_h, np.interp(times, knots, ref_s), ref_s[-1] + v_end * (times - t_h))
+    s_ego = np.minimum(s_ego, path.length)
+    in_zone = (s_ego + ego.length / 2.0 > zone.entry) & (s_ego - ego.length / 2.0 < zone.exit)
+    if not np.any(in_zone):
         return False
-    t_end = t_h + (s_clear - s_h) / v_ego + CLEARANCE_MARGIN
-    times = np.arange(t_h, t_end + 1e-9, CLEARANCE_STEP)  # (T,)
-    s_ego = np.minimum(s_h + v_ego * (times - t_h), path.length)
+    times_a = times  # the agents over the whole window, the ego while it is in the junction
+    times, s_ego = times[in_zone], s_ego[in_zone]
     ego_xy = path.point_at(s_ego)  # (T, 2)
     ego_head = np.asarray(path.heading_at(s_ego))  # (T,)
     c, sn = np.cos(ego_head), np.sin(ego_head)
@@ -267,19 +272,29 @@ def conflict_beyond_horizon(reference: ReferenceTrajectory, path: RoutePath, zon
         keep = pred.weights >= GATE_MIN_MODE_WEIGHT
         if not np.any(keep):
             keep = pred.weights == pred.weights.max()
-        for mean in pred.means[keep]:  # (N, 2)
-            vel = (mean[-1] - mean[-2]) / pred.dt if len(mean) > 1 else np.zeros(2)
-            xy = mean[-1] + vel * (times - t_h)[:, None]  # (T, 2)
-            head_a = math.atan2(vel[1], vel[0]) if np.hypot(*vel) > 0.1 else agent.heading
-            r1, r2 = overlap_half_extents(ego.length, ego.width, agent.length, agent.width, 0.0)
-            d = xy - ego_xy
-            lon, lat = d[:, 0] * c + d[:, 1] * sn, -d[:, 0] * sn + d[:, 1] * c
-            rel = head_a - ego_head
+        for mean in pred.means[keep]:  # (N, 2) at dt, 2 dt, ...
+            pts = np.concatenate([agent.position[None], mean])  # (N+1, 2) from now
+            vel = (pts[-1] - pts[-2]) / pred.dt
+            knots_a = pred.dt * np.arange(len(pts))
+            xy = np.stack([np.interp(times_a, knots_a, pts[:, 0]), np.interp(times_a, knots_a, pts[:, 1])], axis=1)
+            late = times_a > knots_a[-1]
+            xy[late] = pts[-1] + vel * (times_a[late] - knots_a[-1])[:, None]
+            step_vel = np.gradient(xy, axis=0) if len(xy) > 1 else np.zeros_like(xy)
+            moving = np.hypot(*step_vel.T) > 1e-3
+            head_a = np.where(moving, np.arctan2(step_vel[:, 1], step_vel[:, 0]), agent.heading)
+            # every (ego time i, agent time j) pair less than GATE_PET apart: the post-encroachment
+            # time (how long after one of them leaves a spot the other reaches it) must be at least
+            # GATE_PET, else SUMO's drivers, who react to an ego in the junction, brake for it and
+            # both end up waiting in each other's way
+            close = np.abs(times[:, None] - times_a[None, :]) < GATE_PET  # (T, Ta)
+            d = xy[None, :, :] - ego_xy[:, None, :]  # (T, Ta, 2)
+            lon = d[..., 0] * c[:, None] + d[..., 1] * sn[:, None]
+            lat = -d[..., 0] * sn[:, None] + d[..., 1] * c[:, None]
+            rel = head_a[None, :] - ego_head[:, None]
             ac, as_ = np.abs(np.cos(rel)), np.abs(np.sin(rel))
             half_lon = 0.5 * ego.length + 0.5 * (ac * agent.length + as_ * agent.width) + CLEARANCE_BUFFER
             half_lat = 0.5 * ego.width + 0.5 * (as_ * agent.length + ac * agent.width) + CLEARANCE_BUFFER
-            del r1, r2
-            if np.any((np.abs(lon) <= half_lon) & (np.abs(lat) <= half_lat)):
+            if np.any(close & (np.abs(lon) <= half_lon) & (np.abs(lat) <= half_lat)):
                 return True
     return False
 
@@ -313,7 +328,7 @@ class JunctionGate:
             return None  # passed the line, or too late to stop: committed
         decide = to_line <= last_stop + max(DECISION_DISTANCE, speed * DECISION_TIME)
         hold_at = zone.entry - self.ego_length / 2.0 - STOP_LINE_MARGIN
-        caps = () if link.state in NO_YIELD_SPEED_STATES else approach_caps(hold_at, obs.speed_limit)
+        caps = approach_caps(hold_at, obs.speed_limit)
         return GateState(zone, hold_at, decide, caps)
 
 

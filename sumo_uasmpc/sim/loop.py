@@ -342,8 +342,8 @@ class _Loop:
                 ref = self.reference(obs, s_now, stop, pending.speed_caps)
                 plan = self.planner.plan(PlannerInput(obs.ego, agents, kept, ref))
                 clear = rules.plan_is_clear(plan, ref, self.path, pending.zone, s_now, cfg.ego.length) and \
-                    not rules.conflict_beyond_horizon(ref, self.path, pending.zone, s_now, obs.ego, agents, kept,
-                                                      self.horizon)
+                    not rules.passage_conflict(ref, self.path, pending.zone, s_now, obs.ego, agents, kept,
+                                               self.horizon)
                 gate = "go" if clear else "hold"
             else:
                 gate = "hold"
@@ -375,7 +375,7 @@ class _Loop:
     def actuate(self, plan: Plan) -> None:
         """Drive the vehicle along the plan's most likely mode for one step, inject it, step SUMO."""
         mode = int(np.argmax(plan.mode_weights))
-        st = self.vehicle.drive(plan.positions[mode], self.horizon.dt)
+        st = self.vehicle.drive(plan.positions[mode], self.horizon.dt, plan.controls[mode])
         self.bridge.inject(st.center(self.params), st.heading, st.speed)
         self.bridge.step()
 

@@ -200,7 +200,8 @@ CURVE_SAMPLE = 0.05
 _STILL = 0.05
 
 
-def plan_curve(positions: np.ndarray, plan_dt: float, state: VehicleState, params: VehicleParams) -> PlannedCurve:
+def plan_curve(positions: np.ndarray, plan_dt: float, state: VehicleState, params: VehicleParams,
+               controls: Optional[np.ndarray] = None) -> PlannedCurve:
     """The rear-axle reference through one mode's planned centre positions.
 
     positions: (N + 1, 2) [m] planned footprint-centre positions at times k * plan_dt (row 0 =
@@ -212,6 +213,9 @@ def plan_curve(positions: np.ndarray, plan_dt: float, state: VehicleState, param
     rear axle. Unlike the offset ``P - d t_hat`` it never amplifies the curvature of a sharp
     plan, and on a circle of radius r it is the circle of radius sqrt(r^2 - d^2), exactly what
     a car's rear axle does. Headings point from R to P; curvature is dheading/ds of R.
+    controls: (N, 2) [m/s] the mode's planned velocities; with them the speed profile runs
+    through (k dt, |u_{k-1}|) from the current speed (see the comment below), else it is the
+    rear axle's speed along the tractrix.
     """
     pos = np.asarray(positions, dtype=float)
     times = plan_dt * np.arange(len(pos))
@@ -243,6 +247,13 @@ def plan_curve(positions: np.ndarray, plan_dt: float, state: VehicleState, param
         k_seg[step < 1e-4] = 0.0  # standing still: no curvature
         curvature[:-1] = k_seg
         curvature[-1] = k_seg[-1]
+    if controls is not None:
+        # speeds from the plan's velocities, each reached at the end of its step: the single
+        # integrator jumps to u_0 at once, and matching its positions would ask a car for
+        # twice the planned acceleration over the first step (2 (u_0 - v) / dt)
+        knots = plan_dt * np.arange(len(controls) + 1)
+        values = np.r_[state.speed, np.hypot(*np.asarray(controls, dtype=float).T)]
+        speed = np.interp(t, knots, values)
     accel = np.gradient(speed, CURVE_SAMPLE) if len(speed) > 1 else np.zeros(1)
     return PlannedCurve(t, rear, heading, speed, accel, curvature, s)
 
@@ -254,7 +265,11 @@ class TrackerParams:
     Longitudinal: speed_gain [1/s] proportional speed correction; speed_preview [s] how far
     ahead the reference speed and acceleration are read (the acceleration lag);
     stopping_speed [m/s] and stopping_gain [1/s]: nuPlan's stopping controller (a = -gain v
-    when both the reference and the ego are slower than stopping_speed).
+    when both the reference at the end of the tracking horizon and the ego are slower than
+    stopping_speed). The commanded
+    acceleration changes by at most comfort_jerk [m/s^3] per second while it stays within
+    [-comfort_decel, max accel] (a new plan does not jolt the car; nuPlan's comfort bound on
+    the longitudinal jerk is 4.13 m/s^3), and by up to emergency_jerk when braking harder.
     Lateral (a finite-horizon LQR over ``horizon`` steps of the tracker's dt, nuPlan's
     tracking_horizon 10): q_lateral [1/m^2], q_heading [1/rad^2], q_steering [1/rad^2] on the
     errors, r_steering_rate [s^2/rad^2] on the input (nuPlan: [1, 10, 0] and 1).
@@ -264,6 +279,9 @@ class TrackerParams:
     speed_preview: float = 0.2
     stopping_speed: float = 0.2
     stopping_gain: float = 0.5
+    comfort_jerk: float = 4.0
+    comfort_decel: float = 3.0
+    emergency_jerk: float = 15.0
     horizon: int = 10
     q_lateral: float = 1.0
     q_heading: float = 10.0
@@ -288,6 +306,7 @@ class Tracker:
         self.vehicle = vehicle
         self.params = params or TrackerParams()
         self.dt = float(dt)
+        self._last_accel = 0.0  # [m/s^2] the previous command (jerk limit)
         if self.params.horizon < 1:
             raise ValueError("TrackerParams.horizon must be >= 1")
 
@@ -320,10 +339,14 @@ class Tracker:
         """(acceleration [m/s^2], steering rate [rad/s]) for the next step."""
         tp = self.params
         v_ref, a_ref, _, _ = curve.at_time(tp.speed_preview)
-        if v_ref < tp.stopping_speed and state.speed < tp.stopping_speed:
+        v_later = curve.at_time(self.dt * tp.horizon)[0]  # nuPlan: the speed at the tracking horizon
+        if v_later < tp.stopping_speed and state.speed < tp.stopping_speed:
             accel = -tp.stopping_gain * state.speed
         else:
             accel = a_ref + tp.speed_gain * (v_ref - state.speed)
+        jerk = tp.emergency_jerk if accel < -tp.comfort_decel else tp.comfort_jerk
+        accel = float(np.clip(accel, self._last_accel - jerk * self.dt, self._last_accel + jerk * self.dt))
+        self._last_accel = accel
         # errors of the rear axle against the curve at its nearest point
         here = state.rear_axle()
         k = min(int(np.argmin(np.hypot(*(curve.xy - here).T))), len(curve.t) - 2)
@@ -347,8 +370,9 @@ class Tracker:
 class EgoVehicle:
     """The ego as the loop drives it: a tracker and a bicycle with one state.
 
-    ``drive(positions, plan_dt)`` advances the state by one simulation step ``dt`` along the
-    given planned centre positions (the most likely mode's, (N + 1, 2) [m]) and returns it.
+    ``drive(positions, plan_dt, controls)`` advances the state by one simulation step ``dt``
+    along the given planned centre positions (the most likely mode's, (N + 1, 2) [m]) at its
+    planned velocities, and returns it.
     """
 
     def __init__(self, params: VehicleParams, state: VehicleState, dt: float = 0.1,
@@ -358,9 +382,12 @@ class EgoVehicle:
         self.dt = float(dt)
         self.bicycle = KinematicBicycle(params)
         self.tracker = Tracker(params, tracker, dt)
+        self.tracker._last_accel = state.accel
 
-    def drive(self, positions: np.ndarray, plan_dt: float) -> VehicleState:
-        curve = plan_curve(positions, plan_dt, self.state, self.params)
+    def drive(self, positions: np.ndarray, plan_dt: float, controls: Optional[np.ndarray] = None) -> VehicleState:
+        """One step along a mode's planned centre positions (N + 1, 2) [m] and, if given, its
+        planned velocities (N, 2) [m/s] (the speed profile to follow)."""
+        curve = plan_curve(positions, plan_dt, self.state, self.params, controls)
         accel, rate = self.tracker.command(self.state, curve)
         self.state = self.bicycle.step(self.state, accel, rate, self.dt)
         return self.state
