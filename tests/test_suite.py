@@ -20,9 +20,9 @@ sumo = pytest.importorskip("sumo")
 sumolib = pytest.importorskip("sumolib")
 
 from sumo_uasmpc.cli import EXIT_BAD_INPUT, main  # noqa: E402
+from sumo_uasmpc import scenarios as su  # noqa: E402
+from sumo_uasmpc.scenarios import ScenarioError, check_route  # noqa: E402
 from sumo_uasmpc.scenarios import layouts as lay  # noqa: E402
-from sumo_uasmpc.scenarios import suite as su  # noqa: E402
-from sumo_uasmpc.scenarios.defaults import ScenarioError, check_route  # noqa: E402
 from sumo_uasmpc.sumo.runtime import sumo_binary  # noqa: E402
 
 pytestmark = pytest.mark.sumo
@@ -30,7 +30,7 @@ pytestmark = pytest.mark.sumo
 REPO = Path(__file__).resolve().parents[1]
 STANDARD = REPO / "configs" / "suites" / "standard.yaml"
 LAYOUTS = list(lay.LAYOUTS)
-CASES = [(layout, m) for layout in LAYOUTS for m in lay.LAYOUTS[layout][2]]
+CASES = [(layout, m) for layout in LAYOUTS for m in lay.LAYOUTS[layout].maneuvers]
 #: The turn SUMO assigns to the junction link of each manoeuvre ('s' straight, 'l' left, 'r'
 #: right; a roundabout's ring links are all 'r'/'l' so only the exit arm is checked there).
 DIRECTION = {"left": "l", "right": "r", "straight": "s"}
@@ -168,7 +168,7 @@ def _measured_rates(folder: Path, tmp: Path) -> tuple[dict, float, int, Counter]
 @pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("density", ["medium", 450])
 def test_inserted_traffic_matches_the_requested_density(layout, density, tmp_path):
-    maneuver = lay.LAYOUTS[layout][2][0]
+    maneuver = lay.LAYOUTS[layout].maneuvers[0]
     folder = _gen(tmp_path / "s", layout, maneuver, density, 3)
     desc, window, inserted, per_source = _measured_rates(folder, tmp_path)
     value = desc["density"]["value"]
@@ -408,7 +408,7 @@ def test_default_scenario_density_regenerates_its_traffic(tmp_path):
     (routes,) = res.route_files
     assert routes.parent == tmp_path and "400 veh/h/lane" in routes.read_text()
     n = len(ET.parse(routes).getroot().findall("vehicle"))
-    n_default = len(ET.parse(REPO / "routes" / "four_way_priority.rou.xml").getroot().findall("vehicle"))
+    n_default = len(ET.parse(REPO / "networks" / "four_way_priority" / "traffic.rou.xml").getroot().findall("vehicle"))
     assert 1.6 < n / n_default < 2.4  # 400 against the shipped 200 veh/h/lane
     (tmp_path / "b").mkdir()
     other = resolve_scenario(load_config(None, ["scenario.density=400", "seed=5"]), tmp_path / "b")

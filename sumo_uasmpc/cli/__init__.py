@@ -42,7 +42,7 @@ def _build_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point; returns the exit status."""
     from sumo_uasmpc.config import ConfigError
-    from sumo_uasmpc.scenarios.defaults import ScenarioError
+    from sumo_uasmpc.scenarios import ScenarioError
 
     args = _build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,

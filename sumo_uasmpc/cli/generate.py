@@ -4,6 +4,7 @@
 
     sumo-uasmpc generate LAYOUT --maneuver M --density D [--seed S] [--out DIR] [--figure PNG]
     sumo-uasmpc generate --suite configs/suites/standard.yaml --out DIR
+    sumo-uasmpc generate --suite configs/suites/defaults.yaml --out networks --force   # the shipped defaults
 
 Bad parameters raise ScenarioError / BadInput (exit status 2) before any folder exists.
 """
@@ -38,7 +39,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _cmd_generate(args: argparse.Namespace) -> int:
     from sumo_uasmpc.cli import BadInput
-    from sumo_uasmpc.scenarios import suite
+    from sumo_uasmpc import scenarios
 
     if args.suite is not None:
         single = [f for f, v in (("LAYOUT", args.layout), ("--maneuver", args.maneuver), ("--density", args.density),
@@ -48,7 +49,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
         if single:
             raise BadInput(f"--suite: cannot be combined with {', '.join(single)}")
         out = args.out or Path("scenarios") / args.suite.name.split(".")[0]
-        folders = suite.generate_suite(args.suite, out, overwrite=args.force, progress=True)
+        folders = scenarios.generate_suite(args.suite, out, overwrite=args.force, progress=True)
         print(f"wrote {len(folders)} scenarios to {out}/")
         return 0
     missing = [f for f, v in (("LAYOUT", args.layout), ("--maneuver", args.maneuver), ("--density", args.density))
@@ -60,14 +61,14 @@ def _cmd_generate(args: argparse.Namespace) -> int:
         density = float(args.density)
     except ValueError:
         pass  # a level name; validated by the generator
-    spec = suite.ScenarioSpec(layout=args.layout, maneuver=args.maneuver, density=density, seed=args.seed,
+    spec = scenarios.ScenarioSpec(layout=args.layout, maneuver=args.maneuver, density=density, seed=args.seed,
                               lanes=args.lanes, speed=args.speed, approach_length=args.approach_length,
                               time_limit=args.time_limit)
     out = args.out or Path("scenarios") / spec.default_name()
-    sc = suite.generate_scenario(spec, out, overwrite=args.force)
+    sc = scenarios.generate_scenario(spec, out, overwrite=args.force)
     print(f"wrote {out}/: {sc.name}, ego {' -> '.join(sc.ego_route)}, depart {sc.ego_depart:g} s, "
           f"time limit {sc.time_limit:g} s, {sc.density_veh_h_lane:g} veh/h/lane")
     if args.figure is not None:
-        suite.plot_scenario(out, args.figure)
+        scenarios.plot_scenario(out, args.figure)
         print(f"wrote {args.figure}")
     return 0

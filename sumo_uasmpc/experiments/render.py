@@ -68,7 +68,7 @@ def _lanes(net_file: Optional[str]) -> tuple:
     if not net_file or not Path(net_file).is_file():
         log.warning("network %s not found: drawing without lanes", net_file)
         return ()
-    from sumo_uasmpc.scenarios.defaults import load_network
+    from sumo_uasmpc.scenarios import load_network
 
     net = load_network(net_file)
     out = []

@@ -1,6 +1,8 @@
-"""Network builders for the scenario generator: one function per layout.
+"""The layout catalogue of the scenario generator and one network builder per layout.
 
-Each builder returns a :class:`Layout`: the plain netconvert sources (node, edge and, where
+:data:`LAYOUTS` says what each layout is before it is built (default geometry, manoeuvres,
+density family, geometry limits); :func:`layout_params` checks geometry overrides against it
+and :func:`build_layout` builds one. Each builder returns a :class:`Layout`: the plain netconvert sources (node, edge and, where
 lanes must be wired exactly, connection XML, all written with ``xml.etree``), the netconvert
 options, the traffic sources (entry edges with their turning movements) and the ego route of
 every manoeuvre the layout offers. Coordinates in metres, x east, y north, right-hand traffic;
@@ -33,18 +35,24 @@ from __future__ import annotations
 import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from typing import Callable, Mapping, Optional
+from typing import Callable, Literal, Mapping, Optional
+
+from sumo_uasmpc.scenarios.errors import FieldError
+from sumo_uasmpc.scenarios.xmlfiles import comment_root as _root
+from sumo_uasmpc.scenarios.xmlfiles import fmt as _fmt
 
 __all__ = [
     "LAYOUTS",
     "MANEUVERS",
     "Layout",
+    "LayoutInfo",
     "LayoutParams",
     "Movement",
     "Source",
     "build_layout",
     "default_params",
     "exclusive_pedestrian_programme",
+    "layout_params",
 ]
 
 MANEUVERS: tuple[str, ...] = ("left", "straight", "right", "merge")
@@ -65,7 +73,7 @@ class LayoutParams:
 class Movement:
     """One background movement from a source: its route edges, the turn label ('straight',
     'left', 'right'), its share of the source's vehicles (0..1), and whether heavy vehicles
-    (trucks, buses) may take it (see ``scenario.MAJOR_THROUGH_TYPE_SHARES`` for why not all)."""
+    (trucks, buses) may take it (see ``vtypes`` for why not all)."""
 
     turn: str
     edges: tuple[str, ...]
@@ -95,8 +103,7 @@ class Layout:
     netconvert_options: extra netconvert arguments; sources: background traffic entries;
     ego_routes: manoeuvre -> ego route edges; crossings: (from edge, to edge) sidewalk pairs a
     pedestrian walks between (each crosses one arm on its crossing); ego_depart, time_limit [s];
-    signalized: has traffic lights; motorway: a motorway (its own density levels);
-    pedestrian_phase: if set, the signal programme is rebuilt with an exclusive pedestrian
+    signalized: has traffic lights; pedestrian_phase: if set, the signal programme is rebuilt with an exclusive pedestrian
     phase (:func:`exclusive_pedestrian_programme`) and kept as ``network.tll.xml``.
     """
 
@@ -110,7 +117,6 @@ class Layout:
     ego_depart: float  # [s]
     time_limit: float  # [s]
     signalized: bool
-    motorway: bool = False
     pedestrian_phase: Optional[tuple[float, float, float]] = None  # [s] (walk, clearance, offset)
 
 
@@ -122,8 +128,8 @@ JUNCTION_RADIUS = 8.0  # [m] urban kerb radius that trucks and buses turn throug
 URBAN_DEPART = 30.0  # [s] traffic has reached the junction on every arm by then
 URBAN_TIME_LIMIT = 120.0  # [s] ~400 m route (~30 s) plus waiting for gaps, a green, or pedestrians
 #: Static signal timing (netconvert builds the phases): green per direction group [s], yellow,
-#: all-red clearance. The all-red is 3 s (the default scenarios' 1 s let a left turner still
-#: clearing the junction meet the next group's left turner: a background collision).
+#: all-red clearance. The all-red is 3 s (with 1 s a left turner still clearing the junction
+#: met the next group's left turner: a background collision).
 TLS_TIMES = ("--tls.green.time", "30", "--tls.yellow.time", "4", "--tls.allred.time", "3")
 
 #: Arm -> unit vector from the centre (x east, y north).
@@ -135,7 +141,7 @@ TURNS: dict[str, dict[str, str]] = {
     "E": {"left": "S", "straight": "W", "right": "N"},
     "W": {"left": "N", "straight": "E", "right": "S"},
 }
-#: Turning shares at a 4-way junction (as the default scenarios).
+#: Turning shares at a 4-way junction.
 FOUR_WAY_SHARES = {"straight": 0.6, "left": 0.2, "right": 0.2}
 MAJOR = ("E", "W")
 #: The minor road of an unsignalized priority junction carries this fraction of the stated
@@ -143,18 +149,6 @@ MAJOR = ("E", "W")
 #: capacity against two busy major streams, and at the full density the minor approaches
 #: saturate and the (SUMO-driven) ego waits minutes for the queue ahead and beside it.
 MINOR_RATE_FACTOR = 0.5
-
-
-def _fmt(value: float) -> str:
-    """A number for XML without float noise (two decimals, trailing zeros removed)."""
-    text = f"{value:.2f}".rstrip("0").rstrip(".")
-    return "0" if text in ("-0", "") else text
-
-
-def _root(tag: str, comment: str) -> ET.Element:
-    root = ET.Element(tag)
-    root.append(ET.Comment(f" {comment} "))
-    return root
 
 
 def _node(root: ET.Element, nid: str, x: float, y: float, ntype: str, **extra: str) -> None:
@@ -457,51 +451,84 @@ def _highway_merge(p: LayoutParams) -> Layout:
     )
     ego = {"merge": ("R2M", "M2A", "A2E"), "straight": ("W2M", "M2A", "A2E")}
     return Layout("highway_merge", p, {"nod": nodes, "edg": edges, "con": cons}, (), sources, ego, (),
-                  30.0, 90.0, False, motorway=True)
+                  30.0, 90.0, False)
 
 
-#: layout -> (builder, default parameters, manoeuvres offered).
-LAYOUTS: dict[str, tuple[Callable[[LayoutParams], Layout], LayoutParams, tuple[str, ...]]] = {
-    "four_way_priority": (lambda p: _four_way(p, False), LayoutParams(1, 13.89, 200.0), ("left", "straight", "right")),
-    "four_way_signalized": (lambda p: _four_way(p, True), LayoutParams(1, 13.89, 200.0), ("left", "straight", "right")),
-    "t_junction": (_t_junction, LayoutParams(1, 13.89, 200.0), ("left", "right")),
-    "roundabout": (_roundabout, LayoutParams(1, 13.89, 200.0), ("left", "straight", "right")),
-    "arterial": (_arterial, LayoutParams(2, 16.67, 250.0), ("left", "straight", "right")),
-    "highway_merge": (_highway_merge, LayoutParams(2, 27.78, 600.0), ("merge", "straight")),
-}
-
-#: Parameter ranges [lanes], [m/s], [m] accepted by :func:`build_layout`.
+#: Parameter ranges [lanes], [m/s], [m] accepted by :func:`layout_params`.
 LANES_RANGE = (1, 4)
 SPEED_RANGE = (5.0, 40.0)
 LENGTH_RANGE = (100.0, 2000.0)
 
 
+@dataclass(frozen=True)
+class LayoutInfo:
+    """What the catalogue knows of a layout before building it: its builder, default geometry,
+    the manoeuvres it offers (the first is its default), its density family ('urban' or
+    'motorway': the named density levels differ), and the shortest approach length [m] its
+    geometry fits in."""
+
+    build: Callable[[LayoutParams], Layout]
+    defaults: LayoutParams
+    maneuvers: tuple[str, ...]
+    family: Literal["urban", "motorway"] = "urban"
+    min_approach_length: float = LENGTH_RANGE[0]  # [m]
+
+
+_URBAN = LayoutParams(1, 13.89, 200.0)
+_TURNS3 = ("left", "straight", "right")
+#: The layout catalogue: name -> what it is.
+LAYOUTS: Mapping[str, LayoutInfo] = {
+    "four_way_priority": LayoutInfo(lambda p: _four_way(p, False), _URBAN, _TURNS3),
+    "four_way_signalized": LayoutInfo(lambda p: _four_way(p, True), _URBAN, _TURNS3),
+    "t_junction": LayoutInfo(_t_junction, _URBAN, ("left", "right")),
+    "roundabout": LayoutInfo(_roundabout, _URBAN, _TURNS3),
+    # the approach holds the turn-lane section twice: the plain road before it, then the section
+    "arterial": LayoutInfo(_arterial, LayoutParams(2, 16.67, 250.0), _TURNS3,
+                           min_approach_length=2 * (TURN_LANE_LENGTH + JUNCTION_RADIUS + 2 * LANE_WIDTH)),
+    # the main line upstream of the merge is longer than the ramp (the ramp's node lies beside it)
+    "highway_merge": LayoutInfo(_highway_merge, LayoutParams(2, 27.78, 600.0), ("merge", "straight"),
+                                family="motorway", min_approach_length=RAMP_LENGTH + 50.0),
+}
+
+
 def default_params(layout: str) -> LayoutParams:
     """The default geometry of ``layout`` (KeyError if unknown; see :data:`LAYOUTS`)."""
-    return LAYOUTS[layout][1]
+    return LAYOUTS[layout].defaults
+
+
+def _number_in(field: str, value: object, lo: float, hi: float, unit: str) -> float:
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not (ok and lo <= value <= hi):  # type: ignore[operator]
+        raise FieldError(field, f"must be a number in [{_fmt(lo)}, {_fmt(hi)}] {unit}, got {value!r}")
+    return float(value)  # type: ignore[arg-type]
+
+
+def layout_params(layout: str, lanes: Optional[int] = None, speed: Optional[float] = None,
+                  approach_length: Optional[float] = None) -> LayoutParams:
+    """The geometry of ``layout`` with optional overrides (None: the layout's default), checked.
+
+    Raises ``FieldError`` naming 'layout', 'lanes', 'speed' or 'approach_length' for an unknown
+    layout or a value out of range (:data:`LANES_RANGE`, :data:`SPEED_RANGE`,
+    :data:`LENGTH_RANGE` and the layout's ``min_approach_length``).
+    """
+    if layout not in LAYOUTS:
+        raise FieldError("layout", f"unknown layout {layout!r}; choose one of {list(LAYOUTS)}")
+    info = LAYOUTS[layout]
+    base = info.defaults
+    lanes = base.lanes if lanes is None else lanes
+    if isinstance(lanes, bool) or not isinstance(lanes, int) or not LANES_RANGE[0] <= lanes <= LANES_RANGE[1]:
+        raise FieldError("lanes", f"must be an integer in [{LANES_RANGE[0]}, {LANES_RANGE[1]}], got {lanes!r}")
+    return LayoutParams(
+        int(lanes),
+        _number_in("speed", base.speed if speed is None else speed, *SPEED_RANGE, "m/s"),
+        _number_in("approach_length", base.approach_length if approach_length is None else approach_length,
+                   max(LENGTH_RANGE[0], info.min_approach_length), LENGTH_RANGE[1], f"m for {layout}"),
+    )
 
 
 def build_layout(layout: str, lanes: Optional[int] = None, speed: Optional[float] = None,
                  approach_length: Optional[float] = None) -> Layout:
     """The :class:`Layout` ``layout`` with optional geometry overrides (None: the default).
-
-    Raises ``ValueError('<field>: <message>')`` for an unknown layout or an out-of-range
-    parameter; the suite turns it into a ScenarioError naming the field.
-    """
-    if layout not in LAYOUTS:
-        raise ValueError(f"layout: unknown layout {layout!r}; choose one of {sorted(LAYOUTS)}")
-    builder, base, _ = LAYOUTS[layout]
-    p = LayoutParams(base.lanes if lanes is None else lanes, base.speed if speed is None else speed,
-                     base.approach_length if approach_length is None else approach_length)
-    if isinstance(p.lanes, bool) or not isinstance(p.lanes, int) or not LANES_RANGE[0] <= p.lanes <= LANES_RANGE[1]:
-        raise ValueError(f"lanes: must be an integer in [{LANES_RANGE[0]}, {LANES_RANGE[1]}], got {p.lanes!r}")
-    for field, value, (lo, hi), unit in (("speed", p.speed, SPEED_RANGE, "m/s"),
-                                         ("approach_length", p.approach_length, LENGTH_RANGE, "m")):
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-        if not (ok and lo <= value <= hi):
-            raise ValueError(f"{field}: must be a number in [{_fmt(lo)}, {_fmt(hi)}] {unit}, got {value!r}")
-    if layout == "arterial" and p.approach_length < 2 * (TURN_LANE_LENGTH + JUNCTION_RADIUS + 2 * LANE_WIDTH):
-        raise ValueError(f"approach_length: the arterial needs >= 2 x the turn-lane section, got {p.approach_length}")
-    if layout == "highway_merge" and p.approach_length < RAMP_LENGTH + 50:
-        raise ValueError(f"approach_length: the motorway needs >= {_fmt(RAMP_LENGTH + 50)} m upstream of the merge")
-    return builder(LayoutParams(int(p.lanes), float(p.speed), float(p.approach_length)))
+    Raises ``FieldError`` as :func:`layout_params` does."""
+    params = layout_params(layout, lanes, speed, approach_length)
+    return LAYOUTS[layout].build(params)

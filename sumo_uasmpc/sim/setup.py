@@ -1,11 +1,12 @@
 """Turn a validated ``RunConfig`` into the concrete files and ego route of one episode.
 
-Three sources: a default scenario shipped with the project (``scenario.name``; with
-``scenario.density`` its traffic is regenerated at that density, seeded by ``cfg.seed``), a
-scenario folder written by ``sumo-uasmpc generate`` (``scenario.dir``), or any user network
-(``scenario.net``) with the ego route computed between two edges and background traffic from
-route files or generated at a density. All checks (files exist, edges exist
-and connect) run here, before SUMO starts and before anything is written.
+Three sources: a default scenario shipped with the project (``scenario.name``: an entry of
+``configs/suites/defaults.yaml``, generated into ``networks/<name>/``; with ``scenario.density``
+its traffic is generated again at that density, seeded by ``cfg.seed``), a scenario folder
+written by ``sumo-uasmpc generate`` (``scenario.dir``), or any user network (``scenario.net``)
+with the ego route computed between two edges and background traffic from route files or
+generated at a density. All checks (files exist, edges exist and connect) run here, before SUMO
+starts and before anything but the generated traffic in ``work`` is written.
 """
 
 from __future__ import annotations
@@ -16,20 +17,14 @@ from typing import Optional
 
 import numpy as np
 
-from sumo_uasmpc.config import PROJECT_ROOT, RunConfig
-
-#: [s] ego insertion time on a user network with generated traffic: lets traffic fill in first.
-USER_NET_DEPART = 20.0
-#: [s] episode length cap on a user network when the config gives none.
-USER_NET_TIME_LIMIT = 120.0
-#: [veh/h] generated traffic on a user network when neither routes nor density are given.
-USER_NET_DENSITY = 600.0
+from sumo_uasmpc.config import RunConfig
 
 
 @dataclass(frozen=True)
 class ResolvedScenario:
-    """The files and ego route of one episode. density: [veh/h/lane] for default scenarios,
-    [veh/h] (whole network) for generated traffic on a user network."""
+    """The files and ego route of one episode. ego_depart, time_limit [s]; density:
+    [veh/h/lane] for default scenarios and folders, [veh/h] (whole network) for generated
+    traffic on a user network (``density_unit`` says which)."""
 
     name: str
     net_file: Path
@@ -66,56 +61,60 @@ def resolve_scenario(cfg: RunConfig, work: Path) -> ResolvedScenario:
 
     Raises ``ScenarioError``/``ConfigError`` naming the file and field on bad input.
     """
-    from sumo_uasmpc.scenarios import defaults as sc
+    from sumo_uasmpc import scenarios
 
     s = cfg.scenario
-    if s.dir is not None or s.net is None:
-        if s.dir is not None:
-            from sumo_uasmpc.scenarios.suite import load_scenario_dir
+    if s.net is not None:
+        return _user_network(cfg, work)
+    folder = Path(s.dir) if s.dir is not None else scenarios.default_scenario_dir(s.name)
+    base = scenarios.load_scenario_dir(folder)
+    route_files, density = base.route_files, base.density_veh_h_lane
+    if s.density is not None:  # the folder's traffic at another density (the config allows it with name only)
+        out = Path(work) / f"{base.name}-{s.density:g}.rou.xml"
+        try:
+            route_files = (scenarios.write_traffic(folder, out, s.density, seed=cfg.seed),)
+        except scenarios.ScenarioError as exc:
+            raise scenarios.ScenarioError(folder, f"scenario.{exc.field}", exc.message) from None
+        density = float(s.density)
+    ego_route = scenarios.check_route(base.net_file, tuple(s.ego_route)) if s.ego_route else base.ego_route
+    return ResolvedScenario(
+        name=base.name,
+        net_file=base.net_file,
+        route_files=route_files,
+        ego_route=ego_route,
+        ego_depart=s.ego_depart if s.ego_depart is not None else base.ego_depart,
+        time_limit=s.time_limit if s.time_limit is not None else base.time_limit,
+        density=density,
+        density_unit="veh/h/lane",
+    )
 
-            base = load_scenario_dir(s.dir)
-        else:
-            base = sc.default_scenario(s.name, PROJECT_ROOT)
-        route_files = tuple(Path(p) for p in base.route_files)
-        density = base.density_veh_h_lane
-        if s.dir is None and s.density is not None:  # the default scenario's traffic at another density
-            out = work / f"{base.name}-{s.density:g}.rou.xml"
-            route_files = (sc.write_default_traffic(base.name, out, s.density, seed=cfg.seed),)
-            density = float(s.density)
-        ego_route = sc.check_route(base.net_file, tuple(s.ego_route)) if s.ego_route else tuple(base.ego_route)
-        return ResolvedScenario(
-            name=base.name,
-            net_file=Path(base.net_file),
-            route_files=route_files,
-            ego_route=ego_route,
-            ego_depart=s.ego_depart if s.ego_depart is not None else base.ego_depart,
-            time_limit=s.time_limit if s.time_limit is not None else base.time_limit,
-            density=density,
-            density_unit="veh/h/lane",
-        )
 
+def _user_network(cfg: RunConfig, work: Path) -> ResolvedScenario:
+    """``scenario.net``: the ego route between two edges (or as given) and the given route files,
+    else random traffic at ``scenario.density`` [veh/h] (``user_networks`` defaults)."""
+    from sumo_uasmpc.scenarios import ScenarioError
+    from sumo_uasmpc.scenarios import user_networks as un
+
+    s = cfg.scenario
     net = Path(s.net)
-    if s.ego_route:
-        route = sc.check_route(net, tuple(s.ego_route))
-    else:
-        route = sc.ego_route_between(net, s.ego_from, s.ego_to)
+    route = un.check_route(net, tuple(s.ego_route)) if s.ego_route else un.ego_route_between(net, s.ego_from, s.ego_to)
     for r in s.routes:
         if not Path(r).is_file():
-            raise sc.ScenarioError(str(r), "scenario.routes", "route file not found")
+            raise ScenarioError(str(r), "scenario.routes", "route file not found")
     routes = tuple(Path(r) for r in s.routes)
     density = None
     if not routes:
-        density = s.density if s.density is not None else USER_NET_DENSITY
-        out = work / "traffic.rou.xml"
-        sc.generate_traffic(net, out, density_veh_h=density, seed=cfg.seed)
+        density = s.density if s.density is not None else un.USER_NET_DENSITY
+        out = Path(work) / "traffic.rou.xml"
+        un.generate_traffic(net, out, density_veh_h=density, seed=cfg.seed)
         routes = (out,)
     return ResolvedScenario(
         name=net.name.split(".")[0],
         net_file=net,
         route_files=routes,
         ego_route=tuple(route),
-        ego_depart=s.ego_depart if s.ego_depart is not None else (USER_NET_DEPART if density else 0.0),
-        time_limit=s.time_limit if s.time_limit is not None else USER_NET_TIME_LIMIT,
+        ego_depart=s.ego_depart if s.ego_depart is not None else (un.USER_NET_DEPART if density else 0.0),
+        time_limit=s.time_limit if s.time_limit is not None else un.USER_NET_TIME_LIMIT,
         density=density,
         density_unit="veh/h",
     )

@@ -1,6 +1,6 @@
 <?xml version='1.0' encoding='UTF-8'?>
 <edges>
-    <!-- major road E-W (priority 3), minor road N-S (priority 1); 1 lane per direction, 13.89 m/s -->
+    <!-- major road E-W (priority 3), minor N-S (priority 1); 1 lane(s) per approach, 13.89 m/s -->
     <edge id="N2C" from="N" to="C" priority="1" numLanes="1" speed="13.89" width="3.5" />
     <edge id="C2N" from="C" to="N" priority="1" numLanes="1" speed="13.89" width="3.5" />
     <edge id="E2C" from="E" to="C" priority="3" numLanes="1" speed="13.89" width="3.5" />

@@ -1,7 +1,7 @@
 <?xml version='1.0' encoding='UTF-8'?>
 <nodes>
-    <!-- built by sumo_uasmpc.scenarios.defaults; coordinates in metres, x east, y north -->
-    <node id="C" x="0" y="0" type="priority" radius="8" />
+    <!-- four_way_signalized: built by sumo_uasmpc.scenarios.layouts; metres, x east, y north -->
+    <node id="C" x="0" y="0" type="traffic_light" radius="8" tlType="static" />
     <node id="N" x="0" y="200" type="priority" />
     <node id="E" x="200" y="0" type="priority" />
     <node id="S" x="0" y="-200" type="priority" />

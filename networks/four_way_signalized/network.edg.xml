@@ -1,0 +1,12 @@
+<?xml version='1.0' encoding='UTF-8'?>
+<edges>
+    <!-- major road E-W (priority 3), minor N-S (priority 1); 1 lane(s) per approach, 13.89 m/s, 2 m sidewalks -->
+    <edge id="N2C" from="N" to="C" priority="1" numLanes="1" speed="13.89" width="3.5" sidewalkWidth="2" />
+    <edge id="C2N" from="C" to="N" priority="1" numLanes="1" speed="13.89" width="3.5" sidewalkWidth="2" />
+    <edge id="E2C" from="E" to="C" priority="3" numLanes="1" speed="13.89" width="3.5" sidewalkWidth="2" />
+    <edge id="C2E" from="C" to="E" priority="3" numLanes="1" speed="13.89" width="3.5" sidewalkWidth="2" />
+    <edge id="S2C" from="S" to="C" priority="1" numLanes="1" speed="13.89" width="3.5" sidewalkWidth="2" />
+    <edge id="C2S" from="C" to="S" priority="1" numLanes="1" speed="13.89" width="3.5" sidewalkWidth="2" />
+    <edge id="W2C" from="W" to="C" priority="3" numLanes="1" speed="13.89" width="3.5" sidewalkWidth="2" />
+    <edge id="C2W" from="C" to="W" priority="3" numLanes="1" speed="13.89" width="3.5" sidewalkWidth="2" />
+</edges>

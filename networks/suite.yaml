@@ -1,0 +1,4 @@
+suite: defaults.yaml
+scenarios:
+- four_way_priority
+- four_way_signalized

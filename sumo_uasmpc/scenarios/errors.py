@@ -1,0 +1,35 @@
+"""The errors of bad scenario input.
+
+``ScenarioError`` is the one error the scenario code raises for bad input (a suite file, a
+``scenario.yaml``, a network, an edge id, a density): one line naming the file and the field,
+which the CLI prints and turns into exit status 2. It is a ``ConfigError``, so every caller that
+handles bad configs handles it too. ``FieldError`` is a bad value found where the file is not
+known yet (the layout catalogue checking geometry); the file models add the file and the field
+path around it.
+"""
+
+from __future__ import annotations
+
+from sumo_uasmpc.config.run import ConfigError
+
+__all__ = ["FieldError", "ScenarioError"]
+
+
+class ScenarioError(ConfigError):
+    """A bad scenario input: the file, the offending field, and what is wrong.
+
+    ``str()`` is one line, ``"<file>: <field>: <message>"``, suitable for a CLI error
+    (exit status 2).
+    """
+
+    def __init__(self, file: object, field: str, message: str) -> None:
+        self.file = str(file)
+        super().__init__(self.file, field, " ".join(str(message).split()))  # one line, whatever the cause
+
+
+class FieldError(ValueError):
+    """A bad value of ``field`` (a name relative to the object being checked); ``message`` says why."""
+
+    def __init__(self, field: str, message: str) -> None:
+        self.field, self.message = field, message
+        super().__init__(f"{field}: {message}")
