@@ -19,31 +19,36 @@ from __future__ import annotations
 import xml.etree.ElementTree as ET
 from typing import Iterable, Mapping
 
+from sumo_uasmpc.scenarios.xmlfiles import fmt
 from sumo_uasmpc.types import CLASSES
 
 __all__ = ["MIXES", "USER_NETWORK_MIX", "VEHICLE_CLASSES", "VTYPES", "add_vtypes", "vtype_attributes"]
 
+#: Vehicle classes: vClass, length, width, minGap [m], accel, decel, emergencyDecel [m/s^2],
+#: maxSpeed [m/s], sigma, guiShape (None: SUMO's default), color.
+_VEHICLE_ROWS: dict[str, tuple] = {
+    "car": ("passenger", 4.5, 1.8, 2.5, 2.6, 4.5, 9, 50, 0.5, None, "yellow"),
+    "truck": ("truck", 12, 2.5, 3, 1.3, 4, 7, 25, 0.5, "truck", "blue"),
+    "bus": ("bus", 12, 2.5, 3, 1.2, 4, 7, 22, 0.5, "bus", "green"),
+    "motorcycle": ("motorcycle", 2.2, 0.9, 2, 4, 7, 10, 40, 0.5, "motorcycle", "red"),
+    "bicycle": ("bicycle", 1.8, 0.65, 0.5, 1.2, 3, 7, 5.5, 0.5, "bicycle", "magenta"),
+}
+_VEHICLE_COLUMNS = ("vClass", "length", "width", "minGap", "accel", "decel", "emergencyDecel", "maxSpeed", "sigma",
+                    "guiShape", "color")
+
+
+def _attributes(columns: tuple[str, ...], row: tuple) -> dict[str, str]:
+    """vType attributes from a table row: numbers as ``xmlfiles.fmt`` writes them, None left out."""
+    return {k: (fmt(v) if isinstance(v, (int, float)) else v) for k, v in zip(columns, row) if v is not None}
+
+
 #: class -> vType attributes (the id is the class name).
 VTYPES: Mapping[str, Mapping[str, str]] = {
-    "car": {"vClass": "passenger", "length": "4.5", "width": "1.8", "minGap": "2.5",
-            "accel": "2.6", "decel": "4.5", "emergencyDecel": "9", "maxSpeed": "50", "sigma": "0.5",
-            "color": "yellow"},
-    "truck": {"vClass": "truck", "length": "12", "width": "2.5", "minGap": "3",
-              "accel": "1.3", "decel": "4", "emergencyDecel": "7", "maxSpeed": "25", "sigma": "0.5",
-              "guiShape": "truck", "color": "blue"},
-    "bus": {"vClass": "bus", "length": "12", "width": "2.5", "minGap": "3",
-            "accel": "1.2", "decel": "4", "emergencyDecel": "7", "maxSpeed": "22", "sigma": "0.5",
-            "guiShape": "bus", "color": "green"},
-    "motorcycle": {"vClass": "motorcycle", "length": "2.2", "width": "0.9", "minGap": "2",
-                   "accel": "4", "decel": "7", "emergencyDecel": "10", "maxSpeed": "40", "sigma": "0.5",
-                   "guiShape": "motorcycle", "color": "red"},
-    "bicycle": {"vClass": "bicycle", "length": "1.8", "width": "0.65", "minGap": "0.5",
-                "accel": "1.2", "decel": "3", "emergencyDecel": "7", "maxSpeed": "5.5", "sigma": "0.5",
-                "guiShape": "bicycle", "color": "magenta"},
-    # a walking adult's footprint; maxSpeed is the walking speed
-    "pedestrian": {"vClass": "pedestrian", "length": "0.3", "width": "0.5", "minGap": "0.25",
-                   "maxSpeed": "1.3", "color": "cyan"},
-}  # fmt: skip
+    **{cls: _attributes(_VEHICLE_COLUMNS, row) for cls, row in _VEHICLE_ROWS.items()},
+    # a walking adult's footprint [m]; maxSpeed is the walking speed [m/s]
+    "pedestrian": _attributes(("vClass", "length", "width", "minGap", "maxSpeed", "color"),
+                              ("pedestrian", 0.3, 0.5, 0.25, 1.3, "cyan")),
+}
 #: The classes that are vehicles (everything but the pedestrian), in table order.
 VEHICLE_CLASSES: tuple[str, ...] = tuple(c for c in VTYPES if c != "pedestrian")
 
