@@ -77,7 +77,6 @@ def test_approach_caps_slow_down_gently_to_the_yield_speed_at_the_line():
 
 
 def _plan(positions: np.ndarray, status: str = "Solve_Succeeded", success: bool = True) -> Plan:
-    n = positions.shape[1] - 1
     controls = np.diff(positions, axis=1) / SHORT.dt
     return Plan(control=controls[0, 0], positions=positions, controls=controls,
                 mode_weights=np.full(len(positions), 1.0 / len(positions)), status=status, success=success,

@@ -82,6 +82,9 @@ CLEARANCE_BUFFER = 1.0
 CLEARANCE_STEP = 0.1
 #: [s] the smallest post-encroachment time the gate accepts (see ``passage_conflict``)
 GATE_PET = 2.0
+#: [m/s] agents slower than this, and predicted to stay so, are not part of the gap acceptance:
+#: what stands still is an obstacle for the plan, not a gap to time
+GATE_MOVING_SPEED = 0.5
 #: modes below this weight are not continued (the most likely mode always is)
 GATE_MIN_MODE_WEIGHT = 0.1
 #: [s] the gate tries the "go" plan only this close (in time at the current speed) to the last
@@ -274,6 +277,8 @@ def passage_conflict(reference: ReferenceTrajectory, path: RoutePath, zone: Junc
             keep = pred.weights == pred.weights.max()
         for mean in pred.means[keep]:  # (N, 2) at dt, 2 dt, ...
             pts = np.concatenate([agent.position[None], mean])  # (N+1, 2) from now
+            if agent.speed < GATE_MOVING_SPEED and np.hypot(*(pts[-1] - pts[0])) < GATE_MOVING_SPEED * t_h:
+                continue  # standing (a pedestrian waiting at the kerb): the plan's keep-out decides
             vel = (pts[-1] - pts[-2]) / pred.dt
             knots_a = pred.dt * np.arange(len(pts))
             xy = np.stack([np.interp(times_a, knots_a, pts[:, 0]), np.interp(times_a, knots_a, pts[:, 1])], axis=1)
