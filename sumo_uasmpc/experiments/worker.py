@@ -97,10 +97,9 @@ def sweep_provenance() -> dict[str, Any]:
 
 
 def pin_threads() -> None:
-    """One thread per worker: numeric libraries must not oversubscribe the cores."""
+    """One thread per worker: numeric libraries must not oversubscribe the cores (the
+    learned predictors set torch's own thread count when they are made: ``sim.loop``)."""
     os.environ.update(THREAD_ENV)
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)
 
 
 def _now() -> str:
@@ -164,10 +163,6 @@ def execute_run(task: RunTask) -> dict[str, Any]:
     run: the exception type and message become ``error``, the traceback ``error.txt``)."""
     pin_threads()
     cfg = task.config
-    if cfg.predictor.name != "constant_velocity":
-        import torch  # the learned predictors use torch: one intra-op thread per worker
-
-        torch.set_num_threads(1)
     from sumo_uasmpc.sim.loop import run_episode
     from sumo_uasmpc.sumo.runtime import sumo_version
 

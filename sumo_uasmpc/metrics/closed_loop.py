@@ -238,7 +238,6 @@ class _EgoArrays:
     corners: np.ndarray
     polys: np.ndarray
     rear: np.ndarray  # (N, 2) rear-axle positions
-
     rear_offset: np.ndarray  # (N,) [m] rear axle behind the centre
 
     @staticmethod

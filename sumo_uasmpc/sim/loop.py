@@ -74,11 +74,10 @@ def vehicle_params(cfg: RunConfig) -> VehicleParams:
 def _seed_everything(seed: int) -> None:
     """numpy's and (when loaded) torch's global seeds; SUMO gets ``--seed`` from the bridge and
     the perception model its own seeded generator."""
-    import sys
+    from sumo_uasmpc.prediction import torch_runtime
 
     np.random.seed(seed)
-    if "torch" in sys.modules:
-        sys.modules["torch"].manual_seed(seed)
+    torch_runtime.seed(seed)
 
 
 def _make_planner(cfg: RunConfig, horizon: Horizon):
@@ -105,11 +104,9 @@ def _make_predictor(cfg: RunConfig, horizon: Horizon):
     checkpoint = pc.checkpoint or default_checkpoint(pc.name, horizon)
     if not Path(checkpoint).is_file():
         raise ConfigError(str(checkpoint), "predictor.checkpoint", "checkpoint file not found")
-    import torch
+    from sumo_uasmpc.prediction import torch_runtime
 
-    # A 50k-parameter model runs fastest on one thread (5 ms for 8 agents); torch's default of
-    # one thread per core made each step ~300 ms by contending with SUMO and IPOPT.
-    torch.set_num_threads(1)
+    torch_runtime.one_thread()
     return make_predictor(pc.name, checkpoint=Path(checkpoint))
 
 
@@ -180,7 +177,7 @@ def run_episode(
                 ego=steps, agents=agents_df, expert=expert, route=path.points,
                 drivable=drivable_geometry(lanes, path.points), dt=cfg.scenario.step_length,
                 sumo_collisions=int(steps["sumo_collision"].sum()),
-                lanes=lane_polygons(lanes, path.points),
+                lanes=lane_polygons(lanes, path.points), rear_axle_to_center=cfg.ego.rear_axle_to_center,
             )
             # per-step TTC [s] as the metric sees it (inf: no collision projected within 3 s)
             steps["ttc"] = ttc_series(episode_log)
