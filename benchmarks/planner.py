@@ -2,15 +2,25 @@
 
     python benchmarks/planner.py                       # table over A, Xi, N (warm and cold)
     python benchmarks/planner.py --agents 8 --modes 3 --steps 10 --json   # one JSON line
-    python benchmarks/planner.py --policy feedback --agents 8 --modes 3 --steps 10
+    python benchmarks/planner.py --solver fatrop --agents 8 --modes 3 --steps 10 --json
+    python benchmarks/planner.py --recorded            # recorded closed-loop problems: infeasible-step cost
 
-Each cell builds the NLP once (build time reported), then runs ``--solves`` consecutive plan()
-calls in a scene where A agents move at constant velocity around the ego (lead and following
-cars in three lanes, oncoming traffic, crossing agents) and the ego applies the first planned
-control each step. "warm" = warm start from the previous solution (the default in closed loop);
-"cold" = the same sequence, each solve started from the simple initial guesses. Size flags
-restrict the grid; with --json exactly one cell is run and printed as one JSON line.
-Run it alone on the machine: the numbers are wall times of single-threaded solves.
+Synthetic cells build the planner once (build time and keep-out kernel origin reported), then
+run ``--solves`` consecutive plan() calls in a scene where A agents move at constant velocity
+around the ego (lead and following cars in three lanes, oncoming traffic, crossing agents) and
+the ego applies the first planned control each step. "warm" = warm start from the previous
+solution (the default in closed loop); "cold" = the same sequence, each solve started from the
+simple initial guesses. Size flags restrict the grid; with --json exactly one cell is run and
+printed as one JSON line (warm, plus the same figures for the recorded problems when
+``--recorded`` is given).
+
+Times: ``solve`` is the wall time of the solver call (``Plan.solve_time_ms``); ``python`` is
+the rest of ``plan()`` (its wall time minus the solver's): packing, margins, warm start, plan.
+``--recorded`` replays ``tests/data/closed_loop_problems.npz`` (problems recorded from real
+closed-loop episodes, consecutive steps per episode, warm-started in order) and reports the
+median solve time and iterations of steps by status: the cost of an infeasible ('violation')
+step against a feasible ('solved') one. Run it alone on the machine and note ``uptime``: the
+numbers are wall times of single-threaded solves.
 """
 
 from __future__ import annotations
@@ -20,12 +30,14 @@ import json
 import os
 import sys
 import time
+from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 from sumo_uasmpc.planning.uasmpc import UASMPC, UASMPCConfig  # noqa: E402
 from sumo_uasmpc.types import (  # noqa: E402
@@ -39,6 +51,7 @@ from sumo_uasmpc.types import (  # noqa: E402
 
 DT = 0.3  # [s]
 SPEED = 10.0  # [m/s] ego desired speed
+RECORDED = ROOT / "tests" / "data" / "closed_loop_problems.npz"
 
 
 def make_agents(count: int, seed: int) -> list[tuple[np.ndarray, np.ndarray, float]]:
@@ -86,14 +99,35 @@ def reference(ego_pos: np.ndarray, steps: int) -> ReferenceTrajectory:
     return ReferenceTrajectory(pos, np.diff(pos, axis=0) / DT, DT, SPEED + 3, SPEED)
 
 
-def run_cell(agents: int, modes: int, steps: int, policy: str, solves: int, warm: bool, seed: int = 0) -> dict:
+def _timed_plan(planner: UASMPC, inp: PlannerInput, warm: bool) -> tuple:
+    """(plan, solver wall [ms], Python share [ms]) of one plan() call."""
+    t0 = time.perf_counter()
+    plan = planner.plan(inp, warm_start=warm)
+    wall = time.perf_counter() - t0
+    return plan, plan.solve_time_ms, 1e3 * (wall - planner.last_solver_seconds)
+
+
+def _stats(times: list[float], iters: list[int], python: list[float]) -> dict:
+    return {
+        "median_ms": float(np.median(times)) if times else float("nan"),
+        "p95_ms": float(np.percentile(times, 95)) if times else float("nan"),
+        "median_iterations": float(np.median(iters)) if iters else float("nan"),
+        "python_ms": float(np.median(python)) if python else float("nan"),
+        "count": len(times),
+    }
+
+
+def run_cell(agents: int, modes: int, steps: int, policy: str, solves: int, warm: bool, seed: int = 0,
+             solver: str = "ipopt") -> dict:
     """Build once, then ``solves`` consecutive closed-loop solves; returns timing statistics."""
     t0 = time.perf_counter()
-    planner = UASMPC(UASMPCConfig(horizon=Horizon(DT, steps), a_max=max(agents, 1), modes=modes, policy=policy))
+    planner = UASMPC(UASMPCConfig(horizon=Horizon(DT, steps), a_max=max(agents, 1), modes=modes, policy=policy,
+                                  solver=solver))
     build_s = time.perf_counter() - t0
     init = make_agents(agents, seed)
     ego = EgoState(np.zeros(2), np.array([SPEED, 0.0]), 0.0, SPEED)
-    times, iters, fallbacks = [], [], 0
+    times, iters, python, statuses = [], [], [], []
+    fallbacks = 0
     for step in range(solves):
         t = step * DT
         states = tuple(
@@ -101,28 +135,64 @@ def run_cell(agents: int, modes: int, steps: int, policy: str, solves: int, warm
             for i, (p, v, L) in enumerate(init)
         )
         preds = tuple(prediction(a.agent_id, a.position, a.velocity, modes, steps) for a in states)
-        plan = planner.plan(PlannerInput(ego, states, preds, reference(ego.position, steps)), warm_start=warm)
-        times.append(plan.solve_time_ms)
+        plan, ms, py = _timed_plan(planner, PlannerInput(ego, states, preds, reference(ego.position, steps)), warm)
+        times.append(ms)
         iters.append(plan.iterations)
+        python.append(py)
+        statuses.append(plan.status)
         fallbacks += plan.fallback != "none"
         v = plan.control
         sp = float(np.linalg.norm(v))
         heading = float(np.arctan2(v[1], v[0])) if sp > 0.2 else ego.heading
         ego = EgoState(ego.position + DT * v, v, heading, sp)
     assert planner.build_count == 1
-    return {
-        "agents": agents,
-        "modes": modes,
-        "steps": steps,
-        "policy": policy,
-        "warm": warm,
-        "solves": solves,
-        "median_ms": float(np.median(times)),
-        "p95_ms": float(np.percentile(times, 95)),
-        "median_iterations": float(np.median(iters)),
+    kernel = planner.kernel
+    out = {"agents": agents, "modes": modes, "steps": steps, "policy": policy, "solver": solver, "warm": warm,
+           "solves": solves}
+    out.update(_stats(times, iters, python))
+    out.update({
+        "violations": statuses.count("violation"),
         "fallbacks": fallbacks,
         "build_s": build_s,
-    }
+        "kernel": kernel.origin if kernel else "none",
+        "kernel_s": kernel.seconds if kernel else 0.0,
+    })
+    return out
+
+
+def run_recorded(solver: str, path: Path = RECORDED) -> dict:
+    """Replay the recorded closed-loop problems (each episode's consecutive steps, warm-started
+    in order, after a reset per episode); solve time, iterations and Python share by status."""
+    sys.path.insert(0, str(path.parent))
+    from make_closed_loop_problems import unpack  # the fixture's own reader
+
+    data = dict(np.load(path))
+    info = data["ref_info"]
+    planner = UASMPC(UASMPCConfig(horizon=Horizon(float(info[0, 0]), data["ref_velocities"].shape[1]),
+                                  solver=solver))
+    episodes: dict[str, list[int]] = {}
+    for i, src in enumerate(data["source"]):
+        name, step = str(src).split(":")
+        episodes.setdefault(name, []).append((int(step), i))
+    by_status: dict[str, tuple[list, list, list]] = {}
+    for name, items in episodes.items():
+        planner.reset()
+        prev_step = None
+        for step, i in sorted(items):
+            if prev_step is not None and step != prev_step + 1:
+                planner.reset()  # not consecutive: a new warm-start chain
+            prev_step = step
+            plan, ms, py = _timed_plan(planner, unpack(data, i), True)
+            lists = by_status.setdefault(plan.status, ([], [], []))
+            lists[0].append(ms)
+            lists[1].append(plan.iterations)
+            lists[2].append(py)
+    out = {"solver": solver, "problems": int(len(data["ego"]))}
+    for status, (t, it, py) in sorted(by_status.items()):
+        out[status] = _stats(t, it, py)
+    if "solved" in out and "violation" in out:
+        out["violation_over_solved"] = out["violation"]["median_ms"] / out["solved"]["median_ms"]
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -131,29 +201,40 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", type=int, help="modes Xi (default: grid 1, 3, 5)")
     ap.add_argument("--steps", type=int, help="horizon steps N (default: grid 10, 20)")
     ap.add_argument("--policy", default="mode_controls", choices=["mode_controls", "feedback"])
+    ap.add_argument("--solver", default="ipopt", choices=["ipopt", "fatrop"])
     ap.add_argument("--solves", type=int, default=30, help="consecutive solves per cell (>= 30)")
     ap.add_argument("--json", action="store_true", help="one cell, one JSON line (warm start)")
     ap.add_argument("--cold", action="store_true", help="with --json: cold instead of warm starts")
+    ap.add_argument("--recorded", action="store_true",
+                    help="replay the recorded closed-loop problems (cost of infeasible steps)")
     args = ap.parse_args(argv)
+    if args.recorded and not args.json and args.agents is None:
+        print(json.dumps(run_recorded(args.solver)))
+        return 0
     grid_a = [args.agents] if args.agents is not None else [0, 2, 4, 8, 16]
     grid_m = [args.modes] if args.modes is not None else [1, 3, 5]
     grid_n = [args.steps] if args.steps is not None else [10, 20]
     if args.json:
         if len(grid_a) * len(grid_m) * len(grid_n) != 1:
             ap.error("--json needs --agents, --modes and --steps")
-        print(json.dumps(run_cell(grid_a[0], grid_m[0], grid_n[0], args.policy, args.solves, not args.cold)))
+        out = run_cell(grid_a[0], grid_m[0], grid_n[0], args.policy, args.solves, not args.cold, solver=args.solver)
+        if args.recorded:
+            out["recorded"] = run_recorded(args.solver)
+        print(json.dumps(out))
         return 0
-    print(f"UA-SMPC solve time [ms], policy={args.policy}, {args.solves} consecutive closed-loop solves per cell")
-    print(f"{'A':>3} {'Xi':>3} {'N':>3} | {'warm med':>8} {'p95':>7} {'it':>4} | {'cold med':>8} {'p95':>7} {'it':>4} | {'fb':>3} {'build s':>7}")
+    print(f"UA-SMPC solve time [ms], solver={args.solver}, policy={args.policy}, "
+          f"{args.solves} consecutive closed-loop solves per cell; py = Python share of plan() [ms]")
+    print(f"{'A':>3} {'Xi':>3} {'N':>3} | {'warm med':>8} {'p95':>7} {'it':>4} {'py':>5} | "
+          f"{'cold med':>8} {'p95':>7} {'it':>4} | {'viol':>4} {'fb':>3} {'build s':>7}")
     for n in grid_n:
         for m in grid_m:
             for a in grid_a:
-                w = run_cell(a, m, n, args.policy, args.solves, True)
-                c = run_cell(a, m, n, args.policy, args.solves, False)
+                w = run_cell(a, m, n, args.policy, args.solves, True, solver=args.solver)
+                c = run_cell(a, m, n, args.policy, args.solves, False, solver=args.solver)
                 print(
-                    f"{a:>3} {m:>3} {n:>3} | {w['median_ms']:>8.1f} {w['p95_ms']:>7.1f} {w['median_iterations']:>4.0f} | "
-                    f"{c['median_ms']:>8.1f} {c['p95_ms']:>7.1f} {c['median_iterations']:>4.0f} | "
-                    f"{w['fallbacks'] + c['fallbacks']:>3} {w['build_s']:>7.2f}",
+                    f"{a:>3} {m:>3} {n:>3} | {w['median_ms']:>8.1f} {w['p95_ms']:>7.1f} {w['median_iterations']:>4.0f} "
+                    f"{w['python_ms']:>5.2f} | {c['median_ms']:>8.1f} {c['p95_ms']:>7.1f} {c['median_iterations']:>4.0f} | "
+                    f"{w['violations'] + c['violations']:>4} {w['fallbacks'] + c['fallbacks']:>3} {w['build_s']:>7.2f}",
                     flush=True,
                 )
     return 0

@@ -275,6 +275,11 @@ class PlannerInput:
                 raise ValueError(f"PlannerInput: prediction {p.agent_id!r} given for agent {a.agent_id!r}")
 
 
+#: The planner's per-step statuses (``Plan.status``); ``sumo_uasmpc.planning.status`` maps each
+#: solver's own codes onto them.
+PLAN_STATUSES: tuple[str, ...] = ("solved", "violation", "max_iter", "time_limit", "infeasible", "numerical_error")
+
+
 @dataclass(frozen=True)
 class Plan:
     """The planner's output at one step, world frame.
@@ -283,11 +288,16 @@ class Plan:
     positions: (Xi, N + 1, 2) [m] planned ego positions per mode (row 0 = current position);
     controls: (Xi, N, 2) [m/s] planned velocities per mode (identical first row);
     mode_weights: (Xi,) cost weights p^j used for the expectation;
-    status: the solver's return status (e.g. ``Solve_Succeeded``) or the reason for a fallback;
-    success: True when IPOPT returned an acceptable solution that was used;
+    status: one of ``PLAN_STATUSES``: 'solved'; 'violation' (the solver converged, but its best
+    plan violates a keep-out row: the least-violation plan of an infeasible step); 'max_iter',
+    'time_limit', 'infeasible', 'numerical_error' (the solver failed; see ``fallback``);
+    success: True when the solver converged and its plan is the one returned;
     fallback: ``'none'``, ``'shifted'`` (previous plan shifted by one step) or ``'brake'``;
-    iterations: IPOPT iterations; solve_time_ms: wall time of the solve [ms];
-    cost_terms: {'tracking', 'control', 'smoothness', 'total'} of the returned plan.
+    iterations: solver iterations; solve_time_ms: wall time of the solve [ms];
+    cost_terms: {'tracking', 'control', 'smoothness', 'total'} of the returned plan;
+    violation: the returned plan's largest keep-out violation, max over agents, modes and steps
+    of max(0, -margin) [Mahalanobis units] (0 for a plan that keeps out of every region);
+    solver_message: the solver's own status (e.g. ``Solve_Succeeded``) and notes.
     """
 
     control: np.ndarray
@@ -300,7 +310,13 @@ class Plan:
     iterations: int
     solve_time_ms: float
     cost_terms: dict = field(default_factory=dict)
+    violation: float = 0.0
+    solver_message: str = ""
 
     def __post_init__(self) -> None:
         if self.fallback not in ("none", "shifted", "brake"):
             raise ValueError(f"Plan.fallback must be none|shifted|brake, got {self.fallback!r}")
+        if self.status not in PLAN_STATUSES:
+            raise ValueError(f"Plan.status must be one of {'|'.join(PLAN_STATUSES)}, got {self.status!r}")
+        if not (np.isfinite(self.violation) and self.violation >= 0):
+            raise ValueError(f"Plan.violation must be finite and >= 0, got {self.violation}")

@@ -6,6 +6,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from sumo_uasmpc.planning._kernel import keepout_row_sx, row_params
 from sumo_uasmpc.planning._nlp import NLPLayout
 from sumo_uasmpc.planning.base import Planner
 from sumo_uasmpc.planning.collision import in_collision, keepout_margins, overlap_half_extents, signed_keepout_margins
@@ -78,6 +79,12 @@ def small() -> UASMPC:
 
 
 @pytest.fixture(scope="module")
+def small_fallback() -> UASMPC:
+    """``small`` with the fallback (shifted plan, else braking) for steps that stay infeasible."""
+    return UASMPC(UASMPCConfig(horizon=H, a_max=3, modes=2, infeasible="fallback"))
+
+
+@pytest.fixture(scope="module")
 def lane_keeping() -> UASMPC:
     """Lateral motion limited, so that obstacles on the lane must be handled by braking."""
     return UASMPC(UASMPCConfig(horizon=H, a_max=2, modes=1, v_min=(0.0, -0.3), v_max=(25.0, 0.3)))
@@ -100,6 +107,14 @@ def lane_keeping() -> UASMPC:
         (dict(accel_min=(1.0, -1.0)), "accel_min"),
         (dict(max_iter=0), "max_iter"),
         (dict(tol=0.0), "tol"),
+        (dict(solver="snopt"), "solver"),
+        (dict(solver="fatrop", policy="feedback"), "solver"),
+        (dict(infeasible="brake"), "infeasible"),
+        (dict(penalty=None), "infeasible"),
+        (dict(penalty=-1.0), "penalty"),
+        (dict(penalty=float("inf")), "penalty"),
+        (dict(evaluator="jit"), "evaluator"),
+        (dict(violation_tol=-1.0), "violation_tol"),
     ],
 )
 def test_config_validation_names_the_field(kwargs, field):
@@ -238,23 +253,26 @@ def test_two_mode_prediction_is_safe_under_both_modes():
     assert keepout_margins(pos0, prob.mu[1, 0], prob.cov[1, 0], prob.half[0], 0.95).min() < 0
 
 
-def test_infeasible_start_falls_back_without_raising(small):
+def test_infeasible_start_falls_back_without_raising(small_fallback):
+    small = small_fallback
     small.reset()
     ego = ego_at((0, 0), 0.0, 8.0)
     blocker = AgentState("b", np.array([2.0, 0.0]), np.zeros(2), 0.0, 0.0, 4.5, 1.8)  # overlapping now
     inp = PlannerInput(ego, (blocker,), (cv_prediction(blocker, 0.05),), straight_ref((0, 0), 0.0, 8.0))
     plan = small.plan(inp)
     assert not plan.success and plan.fallback == "brake"
-    assert "start inside keep-out of agent 'b'" in plan.status
+    assert plan.status == "violation"  # the solver converged, but to a plan inside the keep-out region
+    assert "start inside keep-out of agent 'b'" in plan.solver_message
     speeds = np.linalg.norm(plan.controls[0], axis=1)
     assert np.all(np.diff(speeds) <= 1e-9) and speeds[0] < 8.0  # decelerating along the reference
     assert np.allclose(plan.controls[0][:, 1], 0.0)
+    assert plan.violation == pytest.approx(np.sqrt(-2 * np.log(0.05)))  # the braking plan overlaps the car
 
     # after a successful plan, a failure returns that plan shifted by one step
     small.reset()
     free = PlannerInput(ego, (), (), straight_ref((0, 0), 0.0, 8.0))
     good = small.plan(free)
-    assert good.success
+    assert good.success and good.status == "solved" and good.violation == 0.0
     moved = EgoState(good.positions[0, 1], good.controls[0, 0], 0.0, 8.0)
     blocker2 = AgentState("b", moved.position + np.array([1.0, 0.0]), np.zeros(2), 0.0, 0.0, 4.5, 1.8)
     inp2 = PlannerInput(moved, (blocker2,), (cv_prediction(blocker2, 0.05),), straight_ref(moved.position, 0.0, 8.0))
@@ -262,6 +280,30 @@ def test_infeasible_start_falls_back_without_raising(small):
     assert shifted.fallback == "shifted" and not shifted.success
     assert np.allclose(shifted.controls[:, :-1], good.controls[:, 1:])
     assert np.allclose(shifted.positions[:, 0], moved.position)
+
+
+def test_infeasible_start_returns_least_violation_plan(small):
+    """The default: the same blocked start gives the solver's plan of least violation (it
+    swerves and brakes at the limits), marked 'violation' with its size, instead of braking."""
+    small.reset()
+    ego = ego_at((0, 0), 0.0, 8.0)
+    blocker = AgentState("b", np.array([2.0, 0.0]), np.zeros(2), 0.0, 0.0, 4.5, 1.8)
+    inp = PlannerInput(ego, (blocker,), (cv_prediction(blocker, 0.05),), straight_ref((0, 0), 0.0, 8.0))
+    plan = small.plan(inp)
+    assert plan.status == "violation" and plan.success and plan.fallback == "none"
+    assert "start inside keep-out of agent 'b'" not in plan.solver_message
+    m = plan_margins(small, plan, inp)
+    assert plan.violation == pytest.approx(max(0.0, -m.min()))
+    assert plan.violation > 1.0  # the first steps cannot leave the region
+    assert m[:, :, -1].min() > m[:, :, 0].min()  # ... but the plan gets out of it
+    # it leaves the region sooner than the braking fallback would: less violation in total
+    brake = UASMPC(UASMPCConfig(horizon=H, a_max=3, modes=2, infeasible="fallback")).plan(inp)
+    assert brake.fallback == "brake"
+
+    def total(p):
+        return float(np.sum(np.maximum(0.0, -plan_margins(small, p, inp))))
+
+    assert total(plan) < total(brake) - 1.0
 
 
 def _moving_scene(step: int, ego: EgoState):
@@ -322,8 +364,8 @@ def test_nlp_constraint_equals_closed_form():
     """The keep-out rows of the built NLP, evaluated at random positions and random agents,
     equal keepout_margin (outside the overlap rectangle) and the signed margin (everywhere)."""
     planner = UASMPC(UASMPCConfig(horizon=H, a_max=3, modes=2, alpha=2.0, p=0.9))
-    oracle = planner._nlp.solver.oracle()
-    lay = planner._nlp.layout
+    oracle = planner._backend.built.solver.oracle()
+    lay = planner._backend.layout
     rng = np.random.default_rng(0)
     checked_out = checked_in = 0
     for trial in range(15):
@@ -343,7 +385,7 @@ def test_nlp_constraint_equals_closed_form():
         inp = PlannerInput(ego, tuple(agents), tuple(preds), straight_ref(ego.position, ego.heading, 10.0))
         prob = planner._problem(inp)
         pvec = planner._pack(prob)
-        xs = np.zeros(NLPLayout.size(lay.x))
+        xs = np.zeros(NLPLayout.size(lay.x))  # slacks S = 0: the rows are the margins themselves
         # positions near the predicted means, so that many rows are near or inside keep-outs
         pos = prob.mu[:, 0] + rng.normal(0, 3, (2, N, 2))
         NLPLayout.put(xs, lay.x, "X", pos)
@@ -365,11 +407,11 @@ def test_nlp_constraint_equals_closed_form():
 
 
 def test_signed_distance_has_escape_gradient_at_rectangle_centre():
-    from sumo_uasmpc.planning._nlp import signed_distance_sx
-
-    d, s, half = ca.SX.sym("d", 2), ca.SX.sym("s", 3), ca.SX.sym("h", 2)
-    grad = ca.Function("g", [d, s, half], [ca.gradient(signed_distance_sx(d, s, half), d)])
-    assert np.linalg.norm(np.asarray(grad([0, 0], [3, 0.5, 2], [4, 2]))) > 0.1
+    x, q = ca.SX.sym("x", 2), ca.SX.sym("q", 13)
+    grad = ca.Function("g", [x, q], [ca.gradient(keepout_row_sx(x, q), x)])
+    s3 = np.array([3.0, 0.5, 2.0])  # (s11, s12, s22) of an SPD Sigma^-1/2
+    params = row_params(np.zeros(2), s3, np.array([4.0, 2.0]), np.array(1.0), 2.45)
+    assert np.linalg.norm(np.asarray(grad([0, 0], params))) > 0.1
 
 
 @pytest.mark.parametrize("seed", [2, 3, 5, 7])
@@ -404,12 +446,13 @@ def test_feedback_policy_reaches_the_same_optimum(seed):
 
 
 def test_iteration_limit_falls_back():
-    """An iteration limit is a solver failure: the braking fallback (no previous plan), the
-    IPOPT status reported, no exception."""
+    """An iteration limit is a solver failure: the braking fallback (no previous plan), status
+    'max_iter' with IPOPT's own message, no exception."""
     planner = UASMPC(UASMPCConfig(horizon=H, a_max=2, modes=2, max_iter=1))
     inp = _moving_scene(0, ego_at((0, 0), 0.0, 10.0))
     plan = planner.plan(inp, warm_start=False)
     assert plan.fallback == "brake" and not plan.success
-    assert plan.status.startswith("Maximum_Iterations_Exceeded")
+    assert plan.status == "max_iter"
+    assert plan.solver_message.startswith("Maximum_Iterations_Exceeded")
     assert plan.iterations == 1
     assert plan.cost_terms["total"] > 0 and np.isfinite(plan.solve_time_ms)

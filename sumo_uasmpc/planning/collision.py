@@ -27,8 +27,9 @@ negative, so the two constraints ``>= 0`` have the same feasible set.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
-from scipy.stats import chi2
 
 __all__ = [
     "chi2_radius",
@@ -37,15 +38,18 @@ __all__ = [
     "keepout_margin",
     "keepout_margins",
     "signed_keepout_margins",
+    "factored_keepout_margins",
     "in_collision",
 ]
 
 
 def chi2_radius(p: float) -> float:
-    """``sqrt(beta)`` with ``beta = chi2.ppf(p, df=2)`` (closed form ``-2 log(1 - p)``)."""
+    """``sqrt(beta)`` with ``beta = chi2.ppf(p, df=2) = -2 log(1 - p)`` (the chi-square
+    distribution with 2 degrees of freedom is exponential with mean 2, so its quantile has this
+    closed form; computed without scipy, it costs a microsecond)."""
     if not 0.0 < p < 1.0:
         raise ValueError(f"p must be in (0, 1), got {p}")
-    return float(np.sqrt(chi2.ppf(p, 2)))
+    return math.sqrt(-2.0 * math.log1p(-p))
 
 
 def inv_sqrt_2x2(cov: np.ndarray) -> np.ndarray:
@@ -95,11 +99,11 @@ def _segment_dist(w: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.linalg.norm(w - t[..., None] * v, axis=-1)
 
 
-def _dist_parts(x, mean, cov, half_extents):
-    """Return (inside (...,) bool, outside distance (...,), inside signed depth (...,))."""
+def _dist_parts(x, mean, s_mat, half_extents):
+    """Return (inside (...,) bool, outside distance (...,), inside signed depth (...,)) for
+    ``s_mat`` (..., 2, 2) the symmetric Sigma^{-1/2}."""
     x, mean = np.asarray(x, float), np.asarray(mean, float)
     half = np.broadcast_to(np.asarray(half_extents, float), np.broadcast_shapes(x.shape, mean.shape))
-    s_mat = inv_sqrt_2x2(cov)
     d = x - mean
     z = np.einsum("...ab,...b->...a", s_mat, d)
     v1 = s_mat[..., :, 0] * half[..., 0:1]
@@ -118,19 +122,25 @@ def _dist_parts(x, mean, cov, half_extents):
     return inside, dist, depth
 
 
+def factored_keepout_margins(x, mean, inv_sqrt, half_extents, radius: float, signed: bool = False) -> np.ndarray:
+    """``keepout_margins`` (or, with ``signed``, ``signed_keepout_margins``) from a precomputed
+    ``inv_sqrt`` (..., 2, 2) = ``inv_sqrt_2x2(cov)`` and ``radius = chi2_radius(p)``: the same
+    numbers, for callers that evaluate many plans against the same predictions."""
+    inside, dist, depth = _dist_parts(x, mean, inv_sqrt, half_extents)
+    return np.where(inside, depth if signed else 0.0, dist) - radius
+
+
 def keepout_margins(x, mean, cov, half_extents, p: float) -> np.ndarray:
     """Vectorised ``keepout_margin``: x (..., 2) [m], mean (..., 2) [m], cov (..., 2, 2) [m^2],
     half_extents (..., 2) [m] (broadcast). Returns (...,) ``dist_2(z, B) - sqrt(beta)``
     (dimensionless, Mahalanobis units); >= 0 means the chance constraint holds."""
-    inside, dist, _ = _dist_parts(x, mean, cov, half_extents)
-    return np.where(inside, 0.0, dist) - chi2_radius(p)
+    return factored_keepout_margins(x, mean, inv_sqrt_2x2(cov), half_extents, chi2_radius(p))
 
 
 def signed_keepout_margins(x, mean, cov, half_extents, p: float) -> np.ndarray:
     """Like ``keepout_margins`` but with the signed distance to ``B`` (negative depth inside).
     Equal to ``keepout_margins`` wherever ``x - mean`` is outside the overlap rectangle."""
-    inside, dist, depth = _dist_parts(x, mean, cov, half_extents)
-    return np.where(inside, depth, dist) - chi2_radius(p)
+    return factored_keepout_margins(x, mean, inv_sqrt_2x2(cov), half_extents, chi2_radius(p), signed=True)
 
 
 def keepout_margin(x, mean, cov, half_extents, p: float) -> float:

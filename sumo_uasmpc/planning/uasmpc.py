@@ -1,192 +1,85 @@
-"""UA-SMPC: the uncertainty-aware stochastic MPC of the paper (section III), CasADi + IPOPT.
+"""UA-SMPC: the uncertainty-aware stochastic MPC of the paper (section III), CasADi + IPOPT/FATROP.
 
 Problem solved every step (planner frame: centred on the current ego position, x along the
 ego heading, y to its left; positions [m], controls = velocities [m/s])::
 
     min   sum_j p^j sum_{k=0}^{N-1} [ dx_{k+1}' Q dx_{k+1} + du_k' R1 du_k
-                                     + (u_k - u_{k-1})' R2 (u_k - u_{k-1}) ]
+                                     + (u_k - u_{k-1})' R2 (u_k - u_{k-1}) ]  +  rho sum s
     s.t.  x_{k+1}^j = x_k^j + dt u_k^j,  x_0 = 0                  (single integrator)
           v_min <= u_k^j <= v_max                                  (component-wise)
           accel_min dt <= u_k^j - u_{k-1}^j <= accel_max dt        (per-step velocity change)
-          dist_2(S (x_{k}^j - mu_{k}^{i,j}), S R^i) >= sqrt(beta)   for all i, j, k = 1..N
+          dist_2(S (x_{k}^j - mu_{k}^{i,j}), S R^i) - sqrt(beta) + s_{k}^{i,j} >= 0,  s >= 0
           u_0^j = u_0 shared by all modes
 
 with dx = x - x_ref, du = u - u_ref (u_ref from finite differences of the reference),
-S = (alpha Sigma)^{-1/2} and beta = chi2.ppf(p, 2).
+S = (alpha Sigma)^{-1/2}, beta = chi2.ppf(p, 2) = -2 log(1 - p). The slacks s make the problem
+an exact penalty of the paper's: whenever the hard problem has a local optimum whose keep-out
+multipliers are all below rho, that point (with s = 0) is an optimum of this one, and when no
+feasible plan exists the solver returns the plan of least (l1) violation instead of spending its
+time limit proving infeasibility (docs/planner.md). ``penalty=None`` drops the slacks.
 
 Decisions taken where the paper is silent (all documented in docs/planner.md):
 
-* **u_{-1} is the current ego velocity** (planner frame, clipped into the velocity box). The
-  paper's smoothness sum over k = 0..N-1 of (u_{k+1} - u_k) reaches u_N, outside the horizon;
-  we index it backwards, (u_k - u_{k-1}) for k = 0..N-1: the same number of terms, and the
-  first control is then tied to the current motion by both the cost and the rate bound.
+* **u_{-1} is the current ego velocity** (planner frame, clipped into the velocity box); the
+  smoothness sum is indexed backwards, (u_k - u_{k-1}) for k = 0..N-1.
 * **Shared mode index**: each agent's modes are sorted by probability and its top-Xi kept
-  (``GMMPrediction.top_modes``, renormalised). An agent with fewer than Xi modes repeats its
-  most likely mode in the missing slots (it must still be avoided there) and contributes
-  probability 0 to them. ``p^j`` = mean over the valid agents of their j-th mode probability
-  (a mean of distributions, so it sums to 1). A shared mode that no agent has (p^j = 0, e.g.
-  with no agents at all) is replaced by a copy of mode 0 and mode 0's weight is split equally
-  over the copies: identical sub-problems have identical solutions, so the optimum is that of
-  the problem with fewer modes (with no agents: a single mode), and no variable is left without
-  curvature, as masking the mode out would do.
-* **Collision constraint**: the closed form of ``collision.py`` written in CasADi, as the
-  *signed* distance (negative inside the overlap parallelogram). Outside it equals the paper's
-  dist_2 exactly (tested to 1e-6 against ``keepout_margin``); inside, both are negative, so the
-  feasible set is the same, but the solver keeps a gradient out of an infeasible region.
-* **Padding** to A_max neighbour slots with a mask (rows become the constant 1 >= 0).
-  If more than A_max agents are given, the A_max nearest are used; a neighbour keeps its slot
-  from one step to the next so that the dual warm start stays meaningful.
-* **Overlap rectangle**: ``collision.overlap_half_extents`` with the agent's current heading
-  relative to the ego, kept for all steps of the horizon.
+  (renormalised); an agent with fewer modes repeats its most likely one (probability 0 there);
+  ``p^j`` = mean over the valid agents of their j-th mode probability. A shared mode no agent
+  has (p^j = 0) is a copy of mode 0 and mode 0's weight is split over the copies.
+* **Collision constraint**: the closed form written as a *signed* distance (negative inside
+  the overlap parallelogram), evaluated by the compiled kernel of ``_kernel`` (two edges suffice
+  outside, see there). Equal to ``collision.keepout_margin`` outside; the same feasible set.
+* **Padding** to A_max neighbour slots with a mask (rows become the constant 1 >= 0); more
+  agents than A_max: the nearest are used; a neighbour keeps its slot from step to step.
+* **Overlap rectangle**: ``collision.overlap_half_extents`` with the agent's current heading.
 
-Policies (``UASMPCConfig.policy``):
-
-* ``'feedback'``: the paper's u_0 = h_0 + sum_i K^i o^i, u_k^j = h_k^j + sum_i K_k^{i,j} mu_k^{i,j}
-  with h, K decision variables (2x2 gains), implemented as linear equalities on lifted controls.
-* ``'mode_controls'`` (default): u_0 and u_k^j are the decision variables themselves (= the
-  feedback policy with K = 0). Why this loses nothing: the predictions are deterministic
-  (f = mu), so every term K mu is a *known* vector at solve time and h + K mu ranges over exactly
-  the same set of controls as h alone. The cost and constraints depend on (h, K) only through
-  u, and neither h nor K is penalised, so both formulations have the same optimal cost and
-  controls, and the gains are not identifiable (any K is optimal with h = u - K mu). The gains
-  only add (M (N-1) A + A) * 4 variables with zero curvature. Tests check that both policies
-  reach the same cost and first control.
+Policies (``UASMPCConfig.policy``): ``'mode_controls'`` (default: u_0 and u_k^j are the decisions)
+and ``'feedback'`` (the paper's h + K gains, lifted; IPOPT only). With deterministic predictions
+the gains only multiply known vectors, so both reach the same optimal controls and cost (tested).
 
 Warm start: the previous solution rotated into the new planner frame and shifted by one step
-(last control repeated), with its multipliers shifted likewise (IPOPT ``warm_start_init_point``,
-small ``mu_init``). A badly infeasible shift (a cut-in) is replaced by the best of three simple
-guesses, solved by a second IPOPT instance of the same NLP with IPOPT's own initialisation.
+(last control repeated); IPOPT also gets its multipliers shifted likewise. A badly infeasible
+shift (a cut-in) is replaced by the best of three simple guesses, solved cold.
 
-Fallback (never raises on solver trouble): when IPOPT does not return Solve_Succeeded /
-Solved_To_Acceptable_Level (infeasible, iteration or time limit, numerical trouble), when the
-returned plan violates a constraint by more than ``violation_tol`` (checked with numpy), the
-previous plan shifted by one step is returned (``fallback='shifted'``) if there is one and it has
-not been shifted N - 1 times already; otherwise a braking manoeuvre along the reference
-(``fallback='brake'``: decelerate at ``brake_decel`` along the reference directions). When the
-current ego position lies inside a keep-out region of the first step, the status says so.
+Outcome of a step (``Plan.status`` / ``fallback``; ``plan`` never raises on solver trouble):
+the solver converged and the plan keeps out of every region: 'solved'. It converged but the
+plan violates a keep-out row by more than ``violation_tol``: 'violation', and with
+``infeasible='least_violation'`` that plan is returned (success, its ``violation`` logged),
+with ``'fallback'`` the fallback is. The solver failed (iteration or time limit, numerical
+trouble): the fallback, i.e. the previous plan shifted by one step if there is one and it has
+not been shifted N - 1 times already, else braking along the reference at ``brake_decel``. A
+signal during a solve raises ``SolveInterrupted`` (a ``KeyboardInterrupt``) instead.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
 
-from sumo_uasmpc.planning._nlp import BuiltNLP, NLPLayout, build_nlp, sd_aux
-from sumo_uasmpc.planning.collision import inv_sqrt_2x2, keepout_margins, overlap_half_extents
-from sumo_uasmpc.types import Horizon, Plan, PlannerInput
+from sumo_uasmpc.planning._kernel import keepout_rows_np, row_params
+from sumo_uasmpc.planning._solvers import SolveResult, StepData, make_backend
+from sumo_uasmpc.planning.collision import chi2_radius, inv_sqrt_2x2, overlap_half_extents
+from sumo_uasmpc.planning.config import UASMPCConfig
+from sumo_uasmpc.planning.status import SolveInterrupted
+from sumo_uasmpc.types import Plan, PlannerInput
 
 log = logging.getLogger(__name__)
 
-__all__ = ["UASMPCConfig", "UASMPC", "cost_terms"]
+__all__ = ["UASMPCConfig", "UASMPC", "SolveInterrupted", "cost_terms"]
 
-_OK_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 _FAR = 1.0e4  # [m] where padding slots put their (masked) neighbour, to keep arithmetic finite
-
-
-def _pair(name: str, value, positive: bool = False) -> tuple[float, float]:
-    arr = np.asarray(value, dtype=float)
-    if arr.shape != (2,) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"UASMPCConfig.{name}: expected two finite numbers, got {value!r}")
-    if positive and np.any(arr <= 0):
-        raise ValueError(f"UASMPCConfig.{name}: weights must be > 0, got {value!r}")
-    return (float(arr[0]), float(arr[1]))
-
-
-@dataclass(frozen=True)
-class UASMPCConfig:
-    """UA-SMPC settings. Pairs are (longitudinal, lateral) in the planner frame.
-
-    horizon: steps N and dt [s]; must match the predictions and the reference.
-    a_max: neighbour slots A_max (the nearest agents are used); modes: Xi shared modes.
-    p: per-step coverage level in (0, 1); alpha: covariance scale (Sigma -> alpha Sigma), > 0.
-    policy: 'mode_controls' (default, fast) or 'feedback' (paper's h + K gains).
-    Q, R1, R2: diagonal weights of tracking (on m^2), control tracking and smoothness (on
-    (m/s)^2), all > 0 as in the paper (Q, R1, R2 positive definite).
-    v_min, v_max: velocity bounds [m/s]; accel_min, accel_max: bounds on the velocity change
-    per step expressed as an acceleration [m/s^2] (multiplied by dt in the NLP).
-    brake_decel: deceleration of the braking fallback [m/s^2].
-    max_iter, max_cpu_time [s], tol: IPOPT limits (hitting a limit triggers the fallback);
-    mu_strategy, mu_init, mu_init_cold: IPOPT barrier strategy and initial barrier parameter
-    of warm starts (small: they begin close to the solution) and of cold starts; ipopt_extra: further IPOPT options as
-    (name, value) pairs; jit: compile the NLP's C code with gcc -O1 (about 30 % faster solves,
-    but a one-off compile of minutes on a 2-core machine; needs a C compiler).
-    violation_tol: largest accepted violation of a returned plan's keep-out margin
-    [Mahalanobis units] before it is rejected in favour of the fallback.
-    """
-
-    horizon: Horizon = field(default_factory=lambda: Horizon(0.3, 10))
-    a_max: int = 8
-    modes: int = 3
-    p: float = 0.95
-    alpha: float = 1.0
-    policy: str = "mode_controls"
-    Q: tuple[float, float] = (1.0, 1.0)
-    R1: tuple[float, float] = (0.5, 0.5)
-    R2: tuple[float, float] = (2.0, 2.0)
-    v_min: tuple[float, float] = (0.0, -8.0)
-    v_max: tuple[float, float] = (25.0, 8.0)
-    accel_min: tuple[float, float] = (-6.0, -4.0)
-    accel_max: tuple[float, float] = (3.0, 4.0)
-    brake_decel: float = 3.0
-    max_iter: int = 100
-    max_cpu_time: float = 1.0
-    tol: float = 1e-4
-    mu_strategy: str = "monotone"
-    mu_init: float = 1e-3
-    mu_init_cold: float = 0.1
-    ipopt_extra: tuple[tuple[str, object], ...] = ()
-    jit: bool = False
-    violation_tol: float = 1e-3
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.horizon, Horizon):
-            raise ValueError("UASMPCConfig.horizon must be a Horizon")
-        if self.horizon.steps < 2:
-            raise ValueError("UASMPCConfig.horizon: at least 2 steps are needed")
-        if not (isinstance(self.a_max, int) and self.a_max >= 0):
-            raise ValueError(f"UASMPCConfig.a_max must be an int >= 0, got {self.a_max!r}")
-        if not (isinstance(self.modes, int) and self.modes >= 1):
-            raise ValueError(f"UASMPCConfig.modes must be an int >= 1, got {self.modes!r}")
-        if not (0.0 < self.p < 1.0):
-            raise ValueError(f"UASMPCConfig.p must be in (0, 1), got {self.p}")
-        if not (self.alpha > 0 and np.isfinite(self.alpha)):
-            raise ValueError(f"UASMPCConfig.alpha must be > 0, got {self.alpha}")
-        if self.policy not in ("mode_controls", "feedback"):
-            raise ValueError(f"UASMPCConfig.policy must be 'mode_controls' or 'feedback', got {self.policy!r}")
-        for name in ("Q", "R1", "R2"):
-            object.__setattr__(self, name, _pair(name, getattr(self, name), positive=True))
-        for name in ("v_min", "v_max", "accel_min", "accel_max"):
-            object.__setattr__(self, name, _pair(name, getattr(self, name)))
-        if np.any(np.asarray(self.v_min) > np.asarray(self.v_max)):
-            raise ValueError("UASMPCConfig.v_min must be <= v_max")
-        if np.any(np.asarray(self.accel_min) > 0) or np.any(np.asarray(self.accel_max) < 0):
-            raise ValueError("UASMPCConfig.accel_min must be <= 0 <= accel_max")
-        if not self.brake_decel > 0:
-            raise ValueError(f"UASMPCConfig.brake_decel must be > 0, got {self.brake_decel}")
-        if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
-            raise ValueError(f"UASMPCConfig.max_iter must be an int >= 1, got {self.max_iter!r}")
-        if not self.max_cpu_time > 0:
-            raise ValueError(f"UASMPCConfig.max_cpu_time must be > 0, got {self.max_cpu_time}")
-        if not self.tol > 0:
-            raise ValueError(f"UASMPCConfig.tol must be > 0, got {self.tol}")
-        if self.mu_strategy not in ("monotone", "adaptive"):
-            raise ValueError(f"UASMPCConfig.mu_strategy must be 'monotone' or 'adaptive', got {self.mu_strategy!r}")
-        for name in ("mu_init", "mu_init_cold"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"UASMPCConfig.{name} must be > 0, got {getattr(self, name)}")
-        if not self.violation_tol >= 0:
-            raise ValueError(f"UASMPCConfig.violation_tol must be >= 0, got {self.violation_tol}")
-        object.__setattr__(self, "ipopt_extra", tuple((str(k), v) for k, v in self.ipopt_extra))
+_RESTART_MARGIN = -1.0  # a shifted plan violating a region by more than this is not warm-started
 
 
 def cost_terms(
     u: np.ndarray, xref: np.ndarray, uref: np.ndarray, v0: np.ndarray, w: np.ndarray, cfg: UASMPCConfig
 ) -> dict[str, float]:
-    """The expected cost split into its terms, numpy (same formula as the NLP).
+    """The expected cost split into its terms, numpy (same formula as the NLP, without the
+    penalty).
 
     u: (M, N, 2) planner-frame controls [m/s]; xref: (N, 2) reference positions at steps 1..N
     [m]; uref: (N, 2) reference velocities [m/s]; v0: (2,) current ego velocity (u_{-1});
@@ -207,112 +100,97 @@ def cost_terms(
 
 @dataclass(frozen=True)
 class _Problem:
-    """One step's problem data in the planner frame (what ``plan`` packs into the NLP)."""
+    """One step's problem data in the planner frame (what ``plan`` packs into the solver).
+    A = a_max slots, M = Xi modes, N steps; alpha is already applied to ``cov``."""
 
     rot: np.ndarray  # (2, 2) planner -> world rotation
     origin: np.ndarray  # (2,) ego position, world [m]
-    mu: np.ndarray  # (M, A, N, 2)
-    cov: np.ndarray  # (M, A, N, 2, 2) alpha already applied
-    half: np.ndarray  # (A, 2)
+    mu: np.ndarray  # (M, A, N, 2) [m]
+    cov: np.ndarray  # (M, A, N, 2, 2) [m^2]
+    half: np.ndarray  # (A, 2) [m]
     mask: np.ndarray  # (A,)
-    obs: np.ndarray  # (A, 2) observed neighbour positions
+    obs: np.ndarray  # (A, 2) observed neighbour positions [m]
     ids: tuple  # (A,) agent ids or None
-    xref: np.ndarray  # (N, 2)
-    uref: np.ndarray  # (N, 2)
+    xref: np.ndarray  # (N, 2) [m]
+    uref: np.ndarray  # (N, 2) [m/s]
     w: np.ndarray  # (M,)
-    v0: np.ndarray  # (2,)
+    v0: np.ndarray  # (2,) [m/s]
+    step: StepData  # the same, as the back ends take it
 
 
 class UASMPC:
-    """The UA-SMPC planner (``Planner`` protocol). The NLP is built once in the constructor
-    (``build_count`` counts builds, ``build_time_s`` the last one) and solved every ``plan``
-    call with a warm start from the previous solution shifted by one step."""
+    """The UA-SMPC planner (``Planner`` protocol). The solver is built once in the constructor
+    (``build_count`` counts builds, ``build_time_s`` the last one; ``kernel`` tells how the
+    keep-out rows are evaluated) and solved every ``plan`` call with a warm start from the
+    previous solution shifted by one step."""
 
     def __init__(self, config: Optional[UASMPCConfig] = None) -> None:
         self.config = config or UASMPCConfig()
         self.build_count = 0
-        self._nlp: BuiltNLP = self._build()
+        self._radius = chi2_radius(self.config.p)
+        self._backend = self._build()
         self.reset()
 
     # ------------------------------------------------------------------ public API
     @property
     def build_time_s(self) -> float:
-        """Wall time of the last NLP build [s]."""
-        return self._nlp.build_time_s
+        """Wall time of the last build [s] (kernel load or compile included)."""
+        return self._backend.built.build_time_s
+
+    @property
+    def kernel(self):
+        """The keep-out kernel (``_kernel.Kernel``: compiled or interpreted, built or loaded from
+        the cache, and how long that took), or None without neighbour slots."""
+        return self._backend.kernel
+
+    @property
+    def last_solver_seconds(self) -> float:
+        """Wall time of the last solver call [s] (``plan()`` wall time minus this is the Python
+        share of a step)."""
+        return self._last_solver_s
 
     def reset(self) -> None:
         """Forget the warm start, neighbour slots and previous plan (start of an episode)."""
         self._prev_plan: Optional[Plan] = None
-        self._prev_sol: Optional[dict] = None  # world-frame controls + duals of the last solve
+        self._prev_sol: Optional[dict] = None  # world-frame controls + the back end's warm data
         self._slots: dict[str, int] = {}
         self._shifts = 0
+        self._last_solver_s = 0.0
 
     def plan(self, inp: PlannerInput, warm_start: bool = True) -> Plan:
         """Plan one step. World frame in and out (see ``Plan``). ``warm_start=False`` solves
-        from the reference (cold) but still records the solution. Raises ``ValueError`` only
-        for inconsistent input (prediction/reference steps or dt not matching the horizon)."""
+        from the simple guesses (cold) but still records the solution. Raises ``ValueError``
+        for inconsistent input (prediction/reference steps or dt not matching the horizon) and
+        ``SolveInterrupted`` when a signal interrupts the solve; never on solver trouble."""
         self._check(inp)
         prob = self._problem(inp)
-        nlp, lay, cfg = self._nlp, self._nlp.layout, self.config
-        pvec = self._pack(prob)
-        x0, lam_x0, lam_g0 = self._initial_guess(prob, warm_start)
-        lbx, ubx = nlp.lbx.copy(), nlp.ubx.copy()
-        if cfg.policy == "feedback":  # gains of padding slots are fixed to 0 (removed by IPOPT)
-            k0 = np.broadcast_to(prob.mask[:, None, None], (cfg.a_max, 2, 2)).astype(bool)
-            kk = np.broadcast_to(prob.mask[None, None, :, None, None], lay.x["KK"][1]).astype(bool)
-            for name, keep in (("K0", k0), ("KK", kk)):
-                lo, hi = NLPLayout.get(lbx, lay.x, name).copy(), NLPLayout.get(ubx, lay.x, name).copy()
-                lo[~keep], hi[~keep] = 0.0, 0.0
-                NLPLayout.put(lbx, lay.x, name, lo)
-                NLPLayout.put(ubx, lay.x, name, hi)
-        args = dict(x0=x0, p=pvec, lbx=lbx, ubx=ubx, lbg=nlp.lbg, ubg=nlp.ubg)
-        solver = nlp.cold_solver
-        if lam_g0 is not None:
-            args.update(lam_x0=lam_x0, lam_g0=lam_g0)
-            solver = nlp.solver
-        t0 = time.perf_counter()
-        try:
-            sol = solver(**args)
-            stats = solver.stats()
-            status, iters = str(stats.get("return_status", "unknown")), int(stats.get("iter_count", -1))
-        except RuntimeError as err:  # CasADi raises on evaluation errors (NaN etc.)
-            sol, status, iters = None, f"solver_error: {err}", -1
-        ms = 1e3 * (time.perf_counter() - t0)
-
-        if sol is not None and status in _OK_STATUSES:
-            xs = np.asarray(sol["x"]).ravel()
-            u = self._controls(xs)
-            worst = self._worst_margin(prob, u)
-            if worst >= -cfg.violation_tol:
-                plan = self._make_plan(prob, u, status, True, "none", iters, ms)
-                self._prev_sol = {
-                    "u_world": np.einsum("ab,mkb->mka", prob.rot, u),
-                    "lam_x": np.asarray(sol["lam_x"]).ravel(),
-                    "lam_g": np.asarray(sol["lam_g"]).ravel(),
-                    "slots": dict(self._slots),
-                }
-                self._prev_plan, self._shifts = plan, 0
-                return plan
-            status = f"{status}; constraint violated by {-worst:.3g}"
-        return self._fallback(inp, prob, status, iters, ms)
+        u0, prev, margins = self._initial_controls(prob, warm_start)
+        slacks = self.config.penalty * np.maximum(0.0, -margins) if self.config.soft else None
+        res = self._backend.solve(prob.step, u0, slacks, prev)
+        self._last_solver_s = res.seconds
+        return self._outcome(inp, prob, res)
 
     # ------------------------------------------------------------------ internals
-    def _build(self) -> BuiltNLP:
+    def _build(self):
         self.build_count += 1
-        nlp = build_nlp(self.config)
-        log.debug("UA-SMPC NLP built in %.2f s", nlp.build_time_s)
-        return nlp
+        backend = make_backend(self.config)
+        log.debug("UA-SMPC %s built in %.2f s (keep-out kernel: %s)", backend.name, backend.built.build_time_s,
+                  backend.kernel.origin if backend.kernel else "none")
+        return backend
 
     def _check(self, inp: PlannerInput) -> None:
         N, dt = self.config.horizon.steps, self.config.horizon.dt
+        def close(a: float) -> bool:  # np.isclose(a, dt, rtol=1e-6, atol=1e-9), without its overhead
+            return abs(a - dt) <= 1e-9 + 1e-6 * abs(dt)
+
         for pred in inp.predictions:
-            if pred.steps != N or not np.isclose(pred.dt, dt, rtol=1e-6, atol=1e-9):
+            if pred.steps != N or not close(pred.dt):
                 raise ValueError(
                     f"prediction {pred.agent_id!r}: {pred.steps} steps at dt={pred.dt} do not match the "
                     f"planner horizon ({N} steps at dt={dt})"
                 )
         ref = inp.reference
-        if ref.steps != N or not np.isclose(ref.dt, dt, rtol=1e-6, atol=1e-9):
+        if ref.steps != N or not close(ref.dt):
             raise ValueError(
                 f"reference: {ref.steps} steps at dt={ref.dt} do not match the planner horizon ({N} steps at dt={dt})"
             )
@@ -320,7 +198,8 @@ class UASMPC:
     def _assign_slots(self, ids: list[str]) -> list[int]:
         """Slot per selected agent: agents seen last step keep theirs, new ones take free slots."""
         keep = {a: s for a, s in self._slots.items() if a in ids}
-        free = [s for s in range(self.config.a_max) if s not in keep.values()]
+        used = set(keep.values())
+        free = [s for s in range(self.config.a_max) if s not in used]
         slots = [keep[a] if a in keep else free.pop(0) for a in ids]
         self._slots = dict(zip(ids, slots))
         return slots
@@ -333,36 +212,44 @@ class UASMPC:
         rot = np.array([[c, -s], [s, c]])  # planner -> world
         origin = ego.position
 
-        def to_planner(pts: np.ndarray) -> np.ndarray:
-            return (np.asarray(pts) - origin) @ rot  # = rot.T @ (p - origin), row-wise
-
         # the A_max nearest agents, nearest first
-        dists = [float(np.linalg.norm(a.position - origin)) for a in inp.agents]
-        order = sorted(range(len(inp.agents)), key=lambda n: dists[n])[:A]
+        if inp.agents:
+            dists = np.linalg.norm(np.array([a.position for a in inp.agents]) - origin, axis=1)
+            order = [int(n) for n in np.argsort(dists, kind="stable")[:A]]
+        else:
+            order = []
         slots = self._assign_slots([inp.agents[n].agent_id for n in order])
 
-        mu = np.zeros((M, A, N, 2))
-        mu[..., 0] = _FAR
-        cov = np.broadcast_to(np.eye(2), (M, A, N, 2, 2)).copy()
+        mu_w = np.zeros((M, A, N, 2))  # world frame, rotated below in one go
+        mu_w[..., 0] = _FAR
+        cov_w = np.broadcast_to(np.eye(2), (M, A, N, 2, 2)).copy()
         half = np.ones((A, 2))
         mask = np.zeros(A)
         obs = np.zeros((A, 2))
         ids: list = [None] * A
         probs = np.zeros((len(order), M))
         for row, (n, slot) in enumerate(zip(order, slots)):
-            agent, pred = inp.agents[n], inp.predictions[n].top_modes(M)
-            k = pred.num_modes
-            take = np.where(np.arange(M) < k, np.arange(M), 0)  # missing modes repeat the top one
-            mu[:, slot] = to_planner(pred.means[take])
-            # Sigma_planner = rot' Sigma_world rot, then alpha scaling
-            cov[:, slot] = cfg.alpha * np.einsum("ba,mkbc,cd->mkad", rot, pred.covs[take], rot)
+            agent, pred = inp.agents[n], inp.predictions[n]
+            top = np.argsort(-pred.weights, kind="stable")[:M]  # most probable modes first
+            k = len(top)
+            take = top[np.where(np.arange(M) < k, np.arange(M), 0)]  # missing modes repeat the top one
+            mu_w[:, slot] = pred.means[take]
+            cov_w[:, slot] = pred.covs[take]
             half[slot] = overlap_half_extents(
                 ego.length, ego.width, agent.length, agent.width, agent.heading - ego.heading
             )
             mask[slot] = 1.0
-            obs[slot] = to_planner(agent.position)
+            obs[slot] = agent.position
             ids[slot] = agent.agent_id
-            probs[row, :k] = pred.weights
+            wk = pred.weights[top]
+            probs[row, :k] = wk / wk.sum()
+        # planner frame: p_planner = rot' (p - origin); Sigma_planner = rot' Sigma rot, times alpha
+        real = mask > 0
+        mu = mu_w.copy()
+        mu[:, real] = (mu_w[:, real] - origin) @ rot
+        cov = cov_w.copy()
+        cov[:, real] = cfg.alpha * np.einsum("ba,...bc,cd->...ad", rot, cov_w[:, real], rot)
+        obs[real] = (obs[real] - origin) @ rot
         w = probs.mean(axis=0) if len(order) else np.eye(M)[0]
         w = w / w.sum()
         unused = w <= 1e-12
@@ -372,124 +259,107 @@ class UASMPC:
             w[0], w[unused] = share, share
 
         ref = inp.reference
-        xref = to_planner(ref.positions[1:])
+        xref = (ref.positions[1:] - origin) @ rot
         uref = ref.velocities @ rot
         v0 = np.clip(ego.velocity @ rot, cfg.v_min, cfg.v_max)
-        return _Problem(rot, origin, mu, cov, half, mask, obs, tuple(ids), xref, uref, w, v0)
+        inv_sqrt = inv_sqrt_2x2(cov)
+        s3 = np.stack([inv_sqrt[..., 0, 0], inv_sqrt[..., 0, 1], inv_sqrt[..., 1, 1]], axis=-1)
+        rows = row_params(mu, s3, np.broadcast_to(half[None, :, None], (M, A, N, 2)),
+                          np.broadcast_to(mask[None, :, None], (M, A, N)), self._radius)
+        step = StepData(rows, xref, uref, w, v0, obs, mask, dict(self._slots))
+        return _Problem(rot, origin, mu, cov, half, mask, obs, tuple(ids), xref, uref, w, v0, step)
 
     def _pack(self, prob: _Problem) -> np.ndarray:
-        lay = self._nlp.layout
-        pvec = np.zeros(NLPLayout.size(lay.p))
-        sm = inv_sqrt_2x2(prob.cov)
-        NLPLayout.put(pvec, lay.p, "mu", prob.mu)
-        s3 = np.stack([sm[..., 0, 0], sm[..., 0, 1], sm[..., 1, 1]], axis=-1)
-        NLPLayout.put(pvec, lay.p, "S", s3)
-        NLPLayout.put(pvec, lay.p, "aux", sd_aux(s3, np.broadcast_to(prob.half[None, :, None], s3.shape[:-1] + (2,))))
-        for name in ("half", "mask", "xref", "uref", "w", "v0"):
-            NLPLayout.put(pvec, lay.p, name, getattr(prob, name))
-        NLPLayout.put(pvec, lay.p, "o", prob.obs)
-        return pvec
+        """The solver's parameter vector of a step."""
+        return self._backend.pack(prob.step)
 
-    def _controls(self, xs: np.ndarray) -> np.ndarray:
-        """(M, N, 2) planner-frame controls from a decision vector."""
-        lay = self._nlp.layout
-        u0, U = NLPLayout.get(xs, lay.x, "u0"), NLPLayout.get(xs, lay.x, "U")
-        return np.concatenate([np.broadcast_to(u0, (U.shape[0], 1, 2)), U], axis=1)
+    def _margins(self, prob: _Problem, u: np.ndarray, signed: bool = False) -> np.ndarray:
+        """(M, A, N) keep-out margins of the positions planned by controls u (M, N, 2), padding
+        slots +inf (``keepout_rows_np``; equal to ``collision.keepout_margins``, or with
+        ``signed`` to ``collision.signed_keepout_margins``)."""
+        pos = self.config.horizon.dt * np.cumsum(u, axis=1)  # (M, N, 2)
+        return keepout_rows_np(pos[:, None], prob.step.rows, signed)
 
-    def _pack_controls(self, u: np.ndarray, xs: np.ndarray) -> None:
-        """Write (M, N, 2) controls into a decision vector (feedback: h = u, K = 0)."""
-        lay = self._nlp.layout
-        NLPLayout.put(xs, lay.x, "u0", u[0, 0])
-        NLPLayout.put(xs, lay.x, "U", u[:, 1:])
-        NLPLayout.put(xs, lay.x, "X", self.config.horizon.dt * np.cumsum(u, axis=1))
-        if self.config.policy == "feedback":
-            NLPLayout.put(xs, lay.x, "h0", u[0, 0])
-            NLPLayout.put(xs, lay.x, "H", u[:, 1:])
+    def _worst(self, signed_margins: np.ndarray) -> float:
+        """Worst margin of the paper's (unsigned) kind from signed ones: inside the overlap
+        rectangle the signed margin is below -sqrt(beta) and the unsigned one equals it."""
+        return max(float(signed_margins.min()), -self._radius) if signed_margins.size else np.inf
 
-    def _initial_guess(self, prob: _Problem, warm: bool):
-        """Primal (and dual) starting point: the previous solution shifted one step, else the best
-        simple guess. Returns (x0, lam_x0, lam_g0); the multipliers are None for a cold start."""
-        cfg, lay = self.config, self._nlp.layout
-        M = cfg.modes
-        xs = np.zeros(NLPLayout.size(lay.x))
+    def _worst_margin(self, prob: _Problem, u: np.ndarray) -> float:
+        return self._worst(self._margins(prob, u, signed=True))
+
+    def _initial_controls(self, prob: _Problem, warm: bool) -> tuple[np.ndarray, Optional[dict], np.ndarray]:
+        """Starting controls (M, N, 2), the previous solve's warm data (None: cold start) and the
+        start's signed margins (M, A, N): the previous solution shifted one step, else the best
+        simple guess."""
+        cfg = self.config
         prev = self._prev_sol if warm else None
-        if prev is not None:
-            u_prev = np.einsum("ba,mkb->mka", prob.rot, prev["u_world"])  # world -> current planner frame
-            u = np.concatenate([u_prev[:, 1:], u_prev[:, -1:]], axis=1)
-            u[:, 0] = u[0, 0]  # the new shared first control: the most likely mode's
-            u = np.clip(u, cfg.v_min, cfg.v_max)
-            # only a badly infeasible shift is replaced (a cut-in, a new agent): small violations
-            # (e.g. the repeated last control in car following) are what the duals fix quickly
-            if self._worst_margin(prob, u) < -1.0:
-                best = self._best_simple_guess(prob)
-                if self._worst_margin(prob, best) > self._worst_margin(prob, u):
-                    u, prev = best, None
-        else:
-            u = self._best_simple_guess(prob)
-        self._pack_controls(u, xs)
-        if prev is None or prev["lam_x"] is None:
-            return xs, None, None
+        if prev is None:
+            return self._cold_start(prob)
+        u_prev = np.einsum("ba,mkb->mka", prob.rot, prev["u_world"])  # world -> current planner frame
+        u = np.concatenate([u_prev[:, 1:], u_prev[:, -1:]], axis=1)
+        u[:, 0] = u[0, 0]  # the new shared first control: the most likely mode's
+        u = np.clip(u, cfg.v_min, cfg.v_max)
+        margins = self._margins(prob, u, signed=True)
+        # only a badly infeasible shift is replaced (a cut-in, a new agent): small violations
+        # (e.g. the repeated last control in car following) are what the multipliers fix quickly
+        worst = self._worst(margins)
+        if worst < _RESTART_MARGIN:
+            best, best_margins = self._best_simple_guess(prob)
+            if self._worst(best_margins) > worst:
+                return best, None, best_margins
+        return u, prev["warm"], margins
 
-        lam_x = np.zeros_like(xs)
-        full = self._controls(prev["lam_x"])
-        full = np.concatenate([full[:, 1:], full[:, -1:]], axis=1)
-        NLPLayout.put(lam_x, lay.x, "u0", full[0, 0])
-        NLPLayout.put(lam_x, lay.x, "U", full[:, 1:])
+    def _cold_start(self, prob: _Problem) -> tuple[np.ndarray, None, np.ndarray]:
+        best, margins = self._best_simple_guess(prob)
+        return best, None, margins
 
-        lam_g = np.zeros(NLPLayout.size(lay.g))
-        old = prev["lam_g"]
-        pairs = [("acc0", "accU")] + ([("feq0", "feqU")] if cfg.policy == "feedback" else [])
-        for first, rest in pairs:
-            r = NLPLayout.get(old, lay.g, rest)
-            f = np.concatenate([np.broadcast_to(NLPLayout.get(old, lay.g, first), (M, 1, 2)), r], axis=1)
-            f = np.concatenate([f[:, 1:], f[:, -1:]], axis=1)
-            NLPLayout.put(lam_g, lay.g, first, f[0, 0])
-            NLPLayout.put(lam_g, lay.g, rest, f[:, 1:])
-        dyn = NLPLayout.get(old, lay.g, "dyn")
-        NLPLayout.put(lam_g, lay.g, "dyn", np.concatenate([dyn[:, 1:], dyn[:, -1:]], axis=1))
-        coll_old = NLPLayout.get(old, lay.g, "coll")
-        coll = np.zeros_like(coll_old)
-        for agent, slot in self._slots.items():  # a neighbour's multipliers follow it, shifted in k
-            if agent in prev["slots"]:
-                c = coll_old[:, prev["slots"][agent]]
-                coll[:, slot] = np.concatenate([c[:, 1:], c[:, -1:]], axis=1)
-        NLPLayout.put(lam_g, lay.g, "coll", coll)
-        return xs, lam_x, lam_g
-
-    def _best_simple_guess(self, prob: _Problem) -> np.ndarray:
-        """(M, N, 2) cold-start controls: the first feasible of (reference velocities, current
-        velocity held, braking at ``brake_decel``), else the one with the largest worst margin.
-        Starting the interior-point method outside the keep-out regions avoids most local
-        infeasibility reports (e.g. a reference running straight through a stopped car)."""
+    def _best_simple_guess(self, prob: _Problem) -> tuple[np.ndarray, np.ndarray]:
+        """(M, N, 2) cold-start controls and their signed margins: the first feasible of
+        (reference velocities, current velocity held, braking at ``brake_decel``), else the one
+        with the largest worst margin. Starting the interior-point method outside the keep-out
+        regions avoids most local infeasibility reports (e.g. a reference running straight
+        through a stopped car)."""
         cfg = self.config
         M, N, dt = cfg.modes, cfg.horizon.steps, cfg.horizon.dt
         speed = max(0.0, float(prob.v0[0]))
         brake = np.maximum(0.0, speed - cfg.brake_decel * dt * np.arange(1, N + 1))[:, None] * np.array([1.0, 0.0])
         cands = [np.clip(prob.uref, cfg.v_min, cfg.v_max), np.broadcast_to(prob.v0, (N, 2)), brake]
-        cands = [np.broadcast_to(c, (M, N, 2)).copy() for c in cands]
-        worst = [self._worst_margin(prob, c) for c in cands]
-        for c, m in zip(cands, worst):
-            if m >= 0:
-                return c
-        return cands[int(np.argmax(worst))]
+        best, best_worst = None, -np.inf
+        for c in cands:
+            c = np.broadcast_to(c, (M, N, 2)).copy()
+            m = self._margins(prob, c, signed=True)
+            worst = self._worst(m)
+            if worst >= 0:
+                return c, m
+            if worst > best_worst:
+                best, best_worst = (c, m), worst
+        return best
 
-    def _margins(self, prob: _Problem, u: np.ndarray) -> np.ndarray:
-        """(M, A, N) keep-out margins of planned positions (numpy reference, masked = +inf)."""
-        pos = self.config.horizon.dt * np.cumsum(u, axis=1)  # (M, N, 2)
-        m = keepout_margins(
-            pos[:, None], prob.mu, prob.cov, prob.half[None, :, None, :], self.config.p
-        )
-        return np.where(prob.mask[None, :, None] > 0, m, np.inf)
+    def _outcome(self, inp: PlannerInput, prob: _Problem, res: SolveResult) -> Plan:
+        """The plan of a solve: the solver's, or the fallback (see the module docstring)."""
+        cfg = self.config
+        status, message = res.status, res.message
+        if res.controls is not None and status == "solved":
+            violation = max(0.0, -self._worst_margin(prob, res.controls))
+            if violation > cfg.violation_tol:
+                status = "violation"
+            if status == "solved" or cfg.infeasible == "least_violation":
+                plan = self._make_plan(prob, res.controls, status, True, "none", res, message, violation)
+                self._prev_sol = {"u_world": plan.controls, "warm": res.warm}
+                self._prev_plan, self._shifts = plan, 0
+                return plan
+            message = f"{message}; keep-out violated by {violation:.3g}"
+        return self._fallback(inp, prob, status, message, res)
 
-    def _worst_margin(self, prob: _Problem, u: np.ndarray) -> float:
-        m = self._margins(prob, u)
-        return float(m.min()) if m.size else np.inf
-
-    def _make_plan(self, prob, u, status, success, fallback, iters, ms) -> Plan:
+    def _make_plan(self, prob: _Problem, u: np.ndarray, status: str, success: bool, fallback: str,
+                   res: SolveResult, message: str, violation: Optional[float] = None) -> Plan:
         cfg = self.config
         pos = np.concatenate([np.zeros((u.shape[0], 1, 2)), cfg.horizon.dt * np.cumsum(u, axis=1)], axis=1)
         pos_w = prob.origin + pos @ prob.rot.T
         u_w = u @ prob.rot.T
+        if violation is None:
+            violation = max(0.0, -self._worst_margin(prob, u))
         return Plan(
             control=u_w[0, 0].copy(),
             positions=pos_w,
@@ -498,20 +368,21 @@ class UASMPC:
             status=status,
             success=success,
             fallback=fallback,
-            iterations=iters,
-            solve_time_ms=ms,
+            iterations=res.iterations,
+            solve_time_ms=1e3 * res.seconds,
             cost_terms=cost_terms(u, prob.xref, prob.uref, prob.v0, prob.w, cfg),
+            violation=float(violation),
+            solver_message=message,
         )
 
-    def _fallback(self, inp: PlannerInput, prob: _Problem, status: str, iters: int, ms: float) -> Plan:
+    def _fallback(self, inp: PlannerInput, prob: _Problem, status: str, message: str, res: SolveResult) -> Plan:
         cfg = self.config
         M, N, dt = cfg.modes, cfg.horizon.steps, cfg.horizon.dt
         # does the start lie inside a keep-out region of the first predicted step?
-        first = keepout_margins(np.zeros(2), prob.mu[:, :, 0], prob.cov[:, :, 0], prob.half[None], cfg.p)
-        first = np.where(prob.mask[None] > 0, first, np.inf)
+        first = keepout_rows_np(np.zeros(2), prob.step.rows[:, :, 0])
         if first.size and first.min() < 0:
             slot = int(np.unravel_index(np.argmin(first), first.shape)[1])
-            status = f"{status}; start inside keep-out of agent {prob.ids[slot]!r}"
+            message = f"{message}; start inside keep-out of agent {prob.ids[slot]!r}"
         if self._prev_plan is not None and self._shifts < N - 1:
             prev = self._prev_plan.controls @ prob.rot  # world -> planner
             u = np.concatenate([prev[:, 1:], prev[:, -1:]], axis=1)
@@ -525,9 +396,9 @@ class UASMPC:
             u = np.broadcast_to(speeds[:, None] * dirs, (M, N, 2)).copy()
             kind = "brake"
             self._shifts = N  # nothing left to shift until the next successful solve
-        log.info("UA-SMPC fallback %s: %s", kind, status)
-        plan = self._make_plan(prob, u, status, False, kind, iters, ms)
+        log.info("UA-SMPC fallback %s (%s): %s", kind, status, message)
+        plan = self._make_plan(prob, u, status, False, kind, res, message)
         self._prev_plan = plan
-        # the next solve starts from this plan (primal only: the old duals are one step stale)
-        self._prev_sol = {"u_world": plan.controls, "lam_x": None, "lam_g": None, "slots": dict(self._slots)}
+        # the next solve starts from this plan (primal only: the old multipliers are stale)
+        self._prev_sol = {"u_world": plan.controls, "warm": None}
         return plan

@@ -1,0 +1,147 @@
+"""``UASMPCConfig``: every UA-SMPC setting, validated (imports nothing else of the planner)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+from sumo_uasmpc.types import Horizon
+
+__all__ = ["UASMPCConfig", "SOLVERS", "INFEASIBLE_POLICIES", "EVALUATORS"]
+
+SOLVERS = ("ipopt", "fatrop")
+INFEASIBLE_POLICIES = ("least_violation", "fallback")
+EVALUATORS = ("compiled", "interpreted")
+
+
+def _pair(name: str, value, positive: bool = False) -> tuple[float, float]:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (2,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"UASMPCConfig.{name}: expected two finite numbers, got {value!r}")
+    if positive and np.any(arr <= 0):
+        raise ValueError(f"UASMPCConfig.{name}: weights must be > 0, got {value!r}")
+    return (float(arr[0]), float(arr[1]))
+
+
+def _choice(name: str, value, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ValueError(f"UASMPCConfig.{name} must be one of {'|'.join(allowed)}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class UASMPCConfig:
+    """UA-SMPC settings. Pairs are (longitudinal, lateral) in the planner frame.
+
+    Problem:
+      horizon: N steps of dt [s]; must match the predictions and the reference.
+      a_max: neighbour slots A_max (the nearest agents are used); modes: Xi shared modes.
+      p: per-step coverage level in (0, 1); alpha: covariance scale (Sigma -> alpha Sigma), > 0.
+      policy: 'mode_controls' (default, fast) or 'feedback' (the paper's h + K gains; IPOPT only).
+      Q, R1, R2: diagonal weights of tracking (on m^2), control tracking and smoothness (on
+      (m/s)^2), all > 0 as in the paper.
+      v_min, v_max: velocity bounds [m/s]; accel_min, accel_max: bounds on the velocity change
+      per step expressed as an acceleration [m/s^2] (multiplied by dt in the NLP).
+    Infeasible steps:
+      penalty: exact-penalty weight rho on the keep-out slacks [cost per Mahalanobis unit];
+      the soft problem has the hard problem's optimum whenever every keep-out multiplier is
+      below rho (docs/planner.md). None: hard keep-out rows (the paper's problem; an infeasible
+      step then ends in the solver's infeasibility detection, which is slow).
+      infeasible: what a step whose best plan still violates a keep-out row by more than
+      ``violation_tol`` returns: 'least_violation' (that plan, status 'violation'; needs a
+      penalty) or 'fallback' (the previous plan shifted, else braking at ``brake_decel``).
+      violation_tol: keep-out violation [Mahalanobis units] above which a plan counts as violating.
+      brake_decel: deceleration of the braking fallback [m/s^2].
+    Solver:
+      solver: 'ipopt' (MUMPS) or 'fatrop' (structure-exploiting, stage-wise formulation).
+      evaluator: 'compiled' (the keep-out rows as one C kernel, cached on disk; falls back to
+      'interpreted' without a C compiler) or 'interpreted' (CasADi's SX virtual machine).
+      max_iter, tol: iteration limit and tolerance of either solver; max_cpu_time [s]: IPOPT's
+      time limit (FATROP has none: its iterations are bounded by max_iter).
+      mu_strategy, mu_init, mu_init_cold: IPOPT barrier strategy and initial barrier parameter of
+      warm starts (small: they begin close to the solution) and of cold starts.
+      ipopt_extra, fatrop_extra: further solver options as (name, value) pairs.
+    """
+
+    horizon: Horizon = field(default_factory=lambda: Horizon(0.3, 10))
+    a_max: int = 8
+    modes: int = 3
+    p: float = 0.95
+    alpha: float = 1.0
+    policy: str = "mode_controls"
+    Q: tuple[float, float] = (1.0, 1.0)
+    R1: tuple[float, float] = (0.5, 0.5)
+    R2: tuple[float, float] = (2.0, 2.0)
+    v_min: tuple[float, float] = (0.0, -8.0)
+    v_max: tuple[float, float] = (25.0, 8.0)
+    accel_min: tuple[float, float] = (-6.0, -4.0)
+    accel_max: tuple[float, float] = (3.0, 4.0)
+    penalty: Optional[float] = 1.0e5
+    infeasible: str = "least_violation"
+    violation_tol: float = 1e-3
+    brake_decel: float = 3.0
+    solver: str = "ipopt"
+    evaluator: str = "compiled"
+    max_iter: int = 100
+    max_cpu_time: float = 1.0
+    tol: float = 1e-4
+    mu_strategy: str = "monotone"
+    mu_init: float = 1e-3
+    mu_init_cold: float = 0.1
+    ipopt_extra: tuple[tuple[str, object], ...] = ()
+    fatrop_extra: tuple[tuple[str, object], ...] = ()
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.horizon, Horizon):
+            raise ValueError("UASMPCConfig.horizon must be a Horizon")
+        if self.horizon.steps < 2:
+            raise ValueError("UASMPCConfig.horizon: at least 2 steps are needed")
+        if not (isinstance(self.a_max, int) and self.a_max >= 0):
+            raise ValueError(f"UASMPCConfig.a_max must be an int >= 0, got {self.a_max!r}")
+        if not (isinstance(self.modes, int) and self.modes >= 1):
+            raise ValueError(f"UASMPCConfig.modes must be an int >= 1, got {self.modes!r}")
+        if not (0.0 < self.p < 1.0):
+            raise ValueError(f"UASMPCConfig.p must be in (0, 1), got {self.p}")
+        if not (self.alpha > 0 and np.isfinite(self.alpha)):
+            raise ValueError(f"UASMPCConfig.alpha must be > 0, got {self.alpha}")
+        _choice("policy", self.policy, ("mode_controls", "feedback"))
+        for name in ("Q", "R1", "R2"):
+            object.__setattr__(self, name, _pair(name, getattr(self, name), positive=True))
+        for name in ("v_min", "v_max", "accel_min", "accel_max"):
+            object.__setattr__(self, name, _pair(name, getattr(self, name)))
+        if np.any(np.asarray(self.v_min) > np.asarray(self.v_max)):
+            raise ValueError("UASMPCConfig.v_min must be <= v_max")
+        if np.any(np.asarray(self.accel_min) > 0) or np.any(np.asarray(self.accel_max) < 0):
+            raise ValueError("UASMPCConfig.accel_min must be <= 0 <= accel_max")
+        if self.penalty is not None and not (math.isfinite(self.penalty) and self.penalty > 0):
+            raise ValueError(f"UASMPCConfig.penalty must be a finite number > 0 or None, got {self.penalty}")
+        _choice("infeasible", self.infeasible, INFEASIBLE_POLICIES)
+        if self.infeasible == "least_violation" and self.penalty is None:
+            raise ValueError("UASMPCConfig.infeasible='least_violation' needs a penalty (the soft keep-out rows)")
+        if not self.violation_tol >= 0:
+            raise ValueError(f"UASMPCConfig.violation_tol must be >= 0, got {self.violation_tol}")
+        if not self.brake_decel > 0:
+            raise ValueError(f"UASMPCConfig.brake_decel must be > 0, got {self.brake_decel}")
+        _choice("solver", self.solver, SOLVERS)
+        if self.solver == "fatrop" and self.policy != "mode_controls":
+            raise ValueError("UASMPCConfig.solver='fatrop' supports policy='mode_controls' only")
+        _choice("evaluator", self.evaluator, EVALUATORS)
+        if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
+            raise ValueError(f"UASMPCConfig.max_iter must be an int >= 1, got {self.max_iter!r}")
+        if not self.max_cpu_time > 0:
+            raise ValueError(f"UASMPCConfig.max_cpu_time must be > 0, got {self.max_cpu_time}")
+        if not self.tol > 0:
+            raise ValueError(f"UASMPCConfig.tol must be > 0, got {self.tol}")
+        _choice("mu_strategy", self.mu_strategy, ("monotone", "adaptive"))
+        for name in ("mu_init", "mu_init_cold"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"UASMPCConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("ipopt_extra", "fatrop_extra"):
+            object.__setattr__(self, name, tuple((str(k), v) for k, v in getattr(self, name)))
+
+    @property
+    def soft(self) -> bool:
+        """True when the keep-out rows carry exact-penalty slacks."""
+        return self.penalty is not None
