@@ -57,12 +57,12 @@ class SolveResult:
     warm: Optional[dict]
 
 
-def _timed_call(solver, args: dict):
+def _timed_call(solver, args: dict, stop_on_signal: bool = True):
     """Call a CasADi solver under a ``SignalGuard``; re-raise what a signal handler raised
     (``SolveInterrupted`` for Ctrl-C). Returns (solution or None, error message, seconds)."""
     t0 = time.perf_counter()
     sol, err = None, ""
-    with SignalGuard() as guard:
+    with SignalGuard(stop=stop_on_signal) as guard:
         try:
             sol = solver(**args)
         except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN etc.)
@@ -244,7 +244,7 @@ class FatropBackend:
         ubx[lay.u[0, 0]] = np.minimum(cfg.v_max, step.v0 + np.asarray(cfg.accel_max) * dt)
         x0 = np.clip(self.primal(u, slacks), lbx, ubx)
         args = dict(x0=x0, p=self.pack(step), lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)
-        sol, err, seconds = _timed_call(built.solver, args)
+        sol, err, seconds = _timed_call(built.solver, args, stop_on_signal=False)
         if sol is None:
             return SolveResult(None, "numerical_error", err, -1, seconds, None)
         stats = built.solver.stats()

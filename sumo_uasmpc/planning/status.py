@@ -13,9 +13,10 @@
 
 The raw solver message goes to ``Plan.solver_message``. A signal that arrives during a solve
 (Ctrl-C, or any signal whose Python handler raises) is not a status: IPOPT swallows the
-``KeyboardInterrupt`` CasADi raises in it and reports ``NonIpopt_Exception_Thrown``, and
-FATROP finishes its solve and drops it. ``SignalGuard`` sees the handler's exception and
-``plan()`` re-raises it after the solve (a ``KeyboardInterrupt`` as ``SolveInterrupted``).
+``KeyboardInterrupt`` CasADi raises in it and reports ``NonIpopt_Exception_Thrown``, and FATROP
+drops it and carries on (its iterations derailed). ``SignalGuard`` sees the handler's exception
+and ``plan()`` re-raises it after the solve (a ``KeyboardInterrupt`` as ``SolveInterrupted``):
+IPOPT is stopped at once, FATROP is left to finish its (short) solve undisturbed.
 """
 
 from __future__ import annotations
@@ -65,15 +66,19 @@ def fatrop_status(return_flag: int) -> tuple[str, str]:
 
 class SignalGuard:
     """Context manager around a solve that remembers what the Python handlers of SIGINT and
-    SIGTERM raised while it ran (the handlers still run, and their exception still stops
-    IPOPT). ``raised`` is that exception or None; ``reraise()`` raises it (a
-    ``KeyboardInterrupt`` as ``SolveInterrupted``). Outside the main thread it does nothing:
-    Python runs signal handlers in the main thread only, so no solve there is interrupted."""
+    SIGTERM raised while it ran. The handlers still run; with ``stop=True`` their exception also
+    reaches the solver (IPOPT then stops at once), with ``stop=False`` it is held back until the
+    solve ends (FATROP does not stop on it: an exception inside its evaluations only derails the
+    iterations, so it is better left to finish). ``raised`` is that exception or None;
+    ``reraise()`` raises it (a ``KeyboardInterrupt`` as ``SolveInterrupted``). Outside the main
+    thread it does nothing: Python runs signal handlers in the main thread only, so no solve
+    there is interrupted."""
 
     _SIGNALS = tuple(s for s in (getattr(signal, "SIGINT", None), getattr(signal, "SIGTERM", None)) if s)
 
-    def __init__(self) -> None:
+    def __init__(self, stop: bool = True) -> None:
         self.raised: Optional[BaseException] = None
+        self.stop = stop
         self._saved: dict = {}
 
     def __enter__(self) -> "SignalGuard":
@@ -93,7 +98,8 @@ class SignalGuard:
             except BaseException as exc:
                 if self.raised is None:
                     self.raised = exc
-                raise
+                if self.stop:
+                    raise
 
         return wrapped
 

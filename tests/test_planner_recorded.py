@@ -1,0 +1,141 @@
+"""Planner problems recorded from real closed-loop episodes (tests/data/closed_loop_problems.npz,
+written by tests/data/make_closed_loop_problems.py with the planner of the commit that added it):
+the compiled kernel reproduces that planner's solutions, the evaluators agree, IPOPT and FATROP
+agree, and the solver is never rebuilt."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sumo_uasmpc.planning.uasmpc import UASMPC, UASMPCConfig
+from sumo_uasmpc.types import Horizon
+
+DATA = Path(__file__).parent / "data"
+sys.path.insert(0, str(DATA))
+from make_closed_loop_problems import unpack  # noqa: E402  (the fixture's own reader)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return dict(np.load(DATA / "closed_loop_problems.npz"))
+
+
+def make(data, **kw) -> UASMPC:
+    horizon = Horizon(float(data["ref_info"][0, 0]), data["ref_velocities"].shape[1])
+    return UASMPC(UASMPCConfig(horizon=horizon, max_cpu_time=10.0, **kw))
+
+
+def cold_plans(planner: UASMPC, data, indices=None) -> list:
+    out = []
+    for i in range(len(data["ego"])) if indices is None else indices:
+        planner.reset()
+        out.append(planner.plan(unpack(data, i), warm_start=False))
+    return out
+
+
+def test_fixture_covers_feasible_and_infeasible_steps(data):
+    sources = {str(s).split(":")[0] for s in data["source"]}
+    assert {"constant_velocity", "haicu"} <= {s.split("@")[0] for s in sources}
+    assert data["ref_success"].sum() >= 50 and (~data["ref_success"]).sum() >= 20
+    assert data["n_agents"].max() == 8
+
+
+def test_compiled_kernel_reproduces_the_recorded_solutions(data):
+    """The paper's hard problem, solved cold with the compiled two-edge kernel, gives the first
+    control, cost and iteration count of the planner of the recording (interpreted four-edge SX)
+    to 1e-9 on every step it solved within 50 iterations, and on >= 95 % of all it solved (a
+    path of 60-90 iterations is sensitive to rounding in the last digit)."""
+    planner = make(data, penalty=None, infeasible="fallback")
+    assert planner.kernel.compiled
+    plans = cold_plans(planner, data)
+    solved = np.flatnonzero(data["ref_success"])
+    same = 0
+    for i in solved:
+        plan = plans[i]
+        ok = (plan.status == "solved" and np.max(np.abs(plan.control - data["ref_u0"][i])) < 1e-9
+              and plan.cost_terms["total"] == pytest.approx(data["ref_cost"][i], rel=1e-9)
+              and plan.iterations == data["ref_iterations"][i])
+        same += ok
+        if data["ref_iterations"][i] <= 50:
+            assert ok, (i, plan.status, plan.control, data["ref_u0"][i])
+    assert same >= 0.95 * len(solved)
+    assert planner.build_count == 1
+
+
+def test_interpreted_evaluator_gives_the_same_plans(data):
+    """The fallback evaluator (no C compiler) solves the same soft problem to the same plans."""
+    subset = list(range(0, len(data["ego"]), 3))
+    compiled = cold_plans(make(data), data, subset)
+    plain = make(data, evaluator="interpreted")
+    assert not plain.kernel.compiled and plain.kernel.origin == "interpreted"
+    interpreted = cold_plans(plain, data, subset)
+    same = 0
+    for a, b in zip(compiled, interpreted):
+        if a.status == b.status and np.max(np.abs(a.control - b.control)) < 1e-9:
+            same += 1
+    assert same >= 0.95 * len(subset)
+
+
+def test_soft_rows_agree_with_the_hard_problem_where_it_is_feasible(data):
+    """Where the hard problem is solved, the soft one gives the same first control on >= 90 % of
+    the steps and on every step the hard one solved within 50 iterations (on the long paths the
+    soft problem may stop earlier at a local least-violation plan); where the hard problem is
+    infeasible, the soft one still returns a plan instead of a proof."""
+    hard = cold_plans(make(data, penalty=None, infeasible="fallback"), data)
+    soft = cold_plans(make(data), data)
+    both = [(h, s) for h, s in zip(hard, soft) if h.status == "solved"]
+    assert len(both) >= 55
+    agree = 0
+    for h, s in both:
+        ok = s.status == "solved" and np.max(np.abs(h.control - s.control)) < 1e-3
+        agree += ok
+        assert ok or h.iterations > 50
+    assert agree >= 0.9 * len(both)
+    infeasible = [s for h, s in zip(hard, soft) if h.status == "infeasible"]
+    assert infeasible and sum(s.status in ("solved", "violation") for s in infeasible) >= 0.8 * len(infeasible)
+
+
+def test_ipopt_and_fatrop_agree(data):
+    """On >= 90 % of the steps both solve, the first control agrees to 1e-3 m/s and the cost to
+    1e-4 (relative); where they differ, both plans keep out of every region."""
+    ipopt, fatrop = make(data), make(data, solver="fatrop")
+    pi, pf = cold_plans(ipopt, data), cold_plans(fatrop, data)
+    both = [(a, b) for a, b in zip(pi, pf) if a.status == b.status == "solved"]
+    assert len(both) >= 55
+    agree = 0
+    for a, b in both:
+        same = (np.max(np.abs(a.control - b.control)) < 1e-3
+                and abs(a.cost_terms["total"] - b.cost_terms["total"]) <= 1e-4 * max(1.0, abs(a.cost_terms["total"])))
+        agree += same
+        if not same:
+            assert a.violation <= ipopt.config.violation_tol and b.violation <= fatrop.config.violation_tol
+    assert agree >= 0.9 * len(both)
+    # and they classify steps alike: a violation for one is rarely a solved step for the other
+    mixed = sum({a.status, b.status} == {"solved", "violation"} for a, b in zip(pi, pf))
+    assert mixed <= 0.05 * len(pi)
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "fatrop"])
+def test_warm_started_episodes_never_rebuild(data, solver):
+    """The recorded episodes replayed in order: one build, warm starts that cut iterations."""
+    planner, cold_planner = make(data, solver=solver), make(data, solver=solver)
+    episodes: dict[str, list[tuple[int, int]]] = {}
+    for i, src in enumerate(data["source"]):
+        name, step = str(src).split(":")
+        episodes.setdefault(name, []).append((int(step), i))
+    warm = cold = 0
+    for items in episodes.values():
+        planner.reset()
+        window = sorted(items)[:20]  # the consecutive steps of the episode
+        for step, i in window:
+            plan = planner.plan(unpack(data, i))
+            if plan.status == "solved":
+                warm += plan.iterations
+                cold_planner.reset()
+                cold += cold_planner.plan(unpack(data, i), warm_start=False).iterations
+    assert planner.build_count == 1 and cold_planner.build_count == 1
+    assert warm < cold
