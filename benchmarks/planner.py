@@ -161,8 +161,10 @@ def run_cell(agents: int, modes: int, steps: int, policy: str, solves: int, warm
 
 
 def run_recorded(solver: str, path: Path = RECORDED) -> dict:
-    """Replay the recorded closed-loop problems (each episode's consecutive steps, warm-started
-    in order, after a reset per episode); solve time, iterations and Python share by status."""
+    """Replay the recorded closed-loop problems: ``warm`` = each episode's consecutive steps in
+    order, warm-started as in closed loop (the first step of each chain is left out, it starts
+    cold); ``cold`` = every problem after a reset. Solve time, iterations and Python share by
+    status, and the median cost of an infeasible ('violation') step over a feasible one."""
     sys.path.insert(0, str(path.parent))
     from make_closed_loop_problems import unpack  # the fixture's own reader
 
@@ -170,28 +172,34 @@ def run_recorded(solver: str, path: Path = RECORDED) -> dict:
     info = data["ref_info"]
     planner = UASMPC(UASMPCConfig(horizon=Horizon(float(info[0, 0]), data["ref_velocities"].shape[1]),
                                   solver=solver))
-    episodes: dict[str, list[int]] = {}
-    for i, src in enumerate(data["source"]):
+    chains: list[list[int]] = []
+    last: dict[str, int] = {}
+    for i, src in sorted(enumerate(data["source"]), key=lambda t: (str(t[1]).split(":")[0], int(str(t[1]).split(":")[1]))):
         name, step = str(src).split(":")
-        episodes.setdefault(name, []).append((int(step), i))
-    by_status: dict[str, tuple[list, list, list]] = {}
-    for name, items in episodes.items():
-        planner.reset()
-        prev_step = None
-        for step, i in sorted(items):
-            if prev_step is not None and step != prev_step + 1:
-                planner.reset()  # not consecutive: a new warm-start chain
-            prev_step = step
-            plan, ms, py = _timed_plan(planner, unpack(data, i), True)
-            lists = by_status.setdefault(plan.status, ([], [], []))
-            lists[0].append(ms)
-            lists[1].append(plan.iterations)
-            lists[2].append(py)
+        if last.get(name) != int(step) - 1:
+            chains.append([])
+        chains[-1].append(i)
+        last[name] = int(step)
     out = {"solver": solver, "problems": int(len(data["ego"]))}
-    for status, (t, it, py) in sorted(by_status.items()):
-        out[status] = _stats(t, it, py)
-    if "solved" in out and "violation" in out:
-        out["violation_over_solved"] = out["violation"]["median_ms"] / out["solved"]["median_ms"]
+    for mode in ("warm", "cold"):
+        by_status: dict[str, tuple[list, list, list]] = {}
+        for chain in chains:
+            planner.reset()
+            for n, i in enumerate(chain):
+                if mode == "cold":
+                    planner.reset()
+                plan, ms, py = _timed_plan(planner, unpack(data, i), mode == "warm")
+                if mode == "warm" and n == 0:
+                    continue
+                lists = by_status.setdefault(plan.status, ([], [], []))
+                for target, value in zip(lists, (ms, plan.iterations, py)):
+                    target.append(value)
+        res = {status: _stats(*lists) for status, lists in sorted(by_status.items())}
+        if "solved" in res and "violation" in res:
+            res["violation_over_solved"] = res["violation"]["median_ms"] / res["solved"]["median_ms"]
+            res["violation_over_solved_iterations"] = (res["violation"]["median_iterations"]
+                                                       / res["solved"]["median_iterations"])
+        out[mode] = res
     return out
 
 
@@ -237,6 +245,12 @@ def main(argv: list[str] | None = None) -> int:
                     f"{w['violations'] + c['violations']:>4} {w['fallbacks'] + c['fallbacks']:>3} {w['build_s']:>7.2f}",
                     flush=True,
                 )
+    rec = run_recorded(args.solver)["warm"]
+    if "solved" in rec and "violation" in rec:
+        print(f"infeasible-step cost, recorded closed-loop problems warm-started: violation "
+              f"{rec['violation']['median_ms']:.1f} ms ({rec['violation']['median_iterations']:.0f} it, "
+              f"n={rec['violation']['count']}) vs solved {rec['solved']['median_ms']:.1f} ms "
+              f"({rec['solved']['median_iterations']:.0f} it, n={rec['solved']['count']})")
     return 0
 
 

@@ -49,7 +49,8 @@ def test_compiled_kernel_reproduces_the_recorded_solutions(data):
     control, cost and iteration count of the planner of the recording (interpreted four-edge SX)
     to 1e-9 on every step it solved within 50 iterations, and on >= 95 % of all it solved (a
     path of 60-90 iterations is sensitive to rounding in the last digit)."""
-    planner = make(data, penalty=None, infeasible="fallback")
+    # the recording planner's problem and options: hard rows, monotone barrier for cold starts
+    planner = make(data, penalty=None, infeasible="fallback", mu_strategy_restart="monotone")
     assert planner.kernel.compiled
     plans = cold_plans(planner, data)
     solved = np.flatnonzero(data["ref_success"])
@@ -81,12 +82,14 @@ def test_interpreted_evaluator_gives_the_same_plans(data):
 
 
 def test_soft_rows_agree_with_the_hard_problem_where_it_is_feasible(data):
-    """Where the hard problem is solved, the soft one gives the same first control on >= 90 % of
-    the steps and on every step the hard one solved within 50 iterations (on the long paths the
-    soft problem may stop earlier at a local least-violation plan); where the hard problem is
-    infeasible, the soft one still returns a plan instead of a proof."""
-    hard = cold_plans(make(data, penalty=None, infeasible="fallback"), data)
-    soft = cold_plans(make(data), data)
+    """With the same solver options (a monotone barrier everywhere, so that both follow the same
+    path), wherever the hard problem is solved the soft one gives the same first control on
+    >= 90 % of the steps and on every step the hard one solved within 50 iterations (on the long
+    paths the soft problem may stop earlier at a local least-violation plan). Where the hard
+    problem is infeasible, the soft one still returns a plan instead of a proof, and with the
+    default options (adaptive barrier on restarts) it solves at least as many steps."""
+    hard = cold_plans(make(data, penalty=None, infeasible="fallback", mu_strategy_restart="monotone"), data)
+    soft = cold_plans(make(data, mu_strategy_restart="monotone"), data)
     both = [(h, s) for h, s in zip(hard, soft) if h.status == "solved"]
     assert len(both) >= 55
     agree = 0
@@ -97,6 +100,9 @@ def test_soft_rows_agree_with_the_hard_problem_where_it_is_feasible(data):
     assert agree >= 0.9 * len(both)
     infeasible = [s for h, s in zip(hard, soft) if h.status == "infeasible"]
     assert infeasible and sum(s.status in ("solved", "violation") for s in infeasible) >= 0.8 * len(infeasible)
+    default = cold_plans(make(data), data)
+    assert sum(p.status == "solved" for p in default) >= len(both)
+    assert sum(p.status in ("solved", "violation") for p in default) >= 0.95 * len(default)
 
 
 def test_ipopt_and_fatrop_agree(data):

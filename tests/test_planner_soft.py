@@ -37,20 +37,25 @@ def random_problem(seed: int) -> PlannerInput:
 @pytest.fixture(scope="module")
 def planners():
     kw = dict(horizon=H, a_max=3, modes=2, max_iter=500, max_cpu_time=10.0)
+    same = dict(tol=1e-8, mu_strategy_restart="monotone")  # the same solver path for hard and soft
     return {
-        "hard": UASMPC(UASMPCConfig(penalty=None, infeasible="fallback", tol=1e-8, **kw)),
+        "hard": UASMPC(UASMPCConfig(penalty=None, infeasible="fallback", **same, **kw)),
+        "soft": UASMPC(UASMPCConfig(**same, **kw)),
         "ipopt": UASMPC(UASMPCConfig(tol=1e-8, **kw)),
         "fatrop": UASMPC(UASMPCConfig(solver="fatrop", tol=1e-6, **kw)),
     }
 
 
 def test_soft_rows_reach_the_hard_optimum_on_feasible_problems(planners):
-    """25 random problems: wherever the hard problem is solved, the soft one (IPOPT and FATROP)
-    returns the same cost (rel. 1e-6) and first control, and the hard keep-out multipliers stay
-    far below rho, the condition of exactness."""
+    """25 random problems: wherever the hard problem is solved, the soft one with the same solver
+    options returns the same cost (rel. 1e-6) and first control, and the hard keep-out
+    multipliers stay far below rho, the condition of exactness. With the default options (IPOPT
+    with an adaptive barrier on cold starts) and with FATROP the soft problem reaches the same
+    optimum on >= 90 % of them and a cost at least as low on all (another local optimum)."""
     hard = planners["hard"]
-    rho = planners["ipopt"].config.penalty
+    rho = planners["soft"].config.penalty
     compared = active = 0
+    same = {"ipopt": 0, "fatrop": 0}
     for seed in range(25):
         inp = random_problem(seed)
         ph = hard.plan(inp, warm_start=False)
@@ -59,14 +64,19 @@ def test_soft_rows_reach_the_hard_optimum_on_feasible_problems(planners):
         lam = -NLPLayout.get(hard._prev_sol["warm"]["lam_g"], hard._backend.layout.g, "coll")
         assert lam.max() < rho / 100
         active += lam.max() > 1e-3
-        for name in ("ipopt", "fatrop"):
-            ps = planners[name].plan(inp, warm_start=False)
-            assert ps.status == "solved", (seed, name, ps.solver_message)
-            assert ps.violation <= planners[name].config.violation_tol
-            assert ps.cost_terms["total"] == pytest.approx(ph.cost_terms["total"], rel=1e-6, abs=1e-9), (seed, name)
-            assert np.allclose(ps.control, ph.control, atol=1e-4), (seed, name)
+        ps = planners["soft"].plan(inp, warm_start=False)
+        assert ps.status == "solved" and ps.violation <= planners["soft"].config.violation_tol, seed
+        assert ps.cost_terms["total"] == pytest.approx(ph.cost_terms["total"], rel=1e-6, abs=1e-9), seed
+        assert np.allclose(ps.control, ph.control, atol=1e-5), seed
+        for name in same:
+            p = planners[name].plan(inp, warm_start=False)
+            assert p.status == "solved" and p.violation <= planners[name].config.violation_tol, (seed, name)
+            rel = (p.cost_terms["total"] - ph.cost_terms["total"]) / max(1.0, ph.cost_terms["total"])
+            assert rel <= 1e-6, (seed, name, rel)
+            same[name] += abs(rel) <= 1e-6 and np.allclose(p.control, ph.control, atol=1e-4)
         compared += 1
     assert compared >= 20 and active >= 10  # feasible problems, most with active keep-out rows
+    assert min(same.values()) >= 0.9 * compared
 
 
 def lane_keeping(**kw) -> UASMPC:

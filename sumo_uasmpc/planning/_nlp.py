@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Optional
 
 import casadi as ca
 import numpy as np
@@ -81,17 +82,20 @@ class NLPLayout:
 
 @dataclass(frozen=True)
 class BuiltNLP:
-    """The two IPOPT instances of one NLP (IPOPT options are fixed per instance: one for warm
-    starts, one for cold starts), their layout, the constant bounds and the kernel used."""
+    """The IPOPT instances of one NLP (IPOPT's options are fixed per instance): ``solver`` for
+    warm starts near the previous solution, ``restart_solver`` for warm starts from a
+    least-violation plan (``mu_strategy_restart``), ``cold_solver`` for cold starts; their
+    layout, the constant bounds and the kernel used."""
 
     solver: ca.Function
+    restart_solver: ca.Function
     cold_solver: ca.Function
     layout: NLPLayout
     lbx: np.ndarray
     ubx: np.ndarray
     lbg: np.ndarray
     ubg: np.ndarray
-    kernel: Kernel
+    kernel: Optional[Kernel]  # None without neighbour slots
     build_time_s: float
 
 
@@ -211,9 +215,11 @@ def _bounds(lay: NLPLayout, cfg: UASMPCConfig) -> tuple[np.ndarray, ...]:
     return lbx, ubx, lbg, ubg
 
 
-def ipopt_options(cfg: UASMPCConfig, warm: bool) -> dict:
+def ipopt_options(cfg: UASMPCConfig, warm: bool, restart: bool = False) -> dict:
     """IPOPT options: MUMPS and NLP scaling off (measured faster on these problems), exact
-    Hessian; warm starts begin at the given multipliers with a small barrier parameter."""
+    Hessian; warm starts begin at the given multipliers with a small barrier parameter.
+    ``restart``: the barrier strategy of cold starts and of warm starts from a least-violation
+    plan (``cfg.mu_strategy_restart``)."""
     opts = {
         "print_level": 0,
         "sb": "yes",
@@ -227,7 +233,7 @@ def ipopt_options(cfg: UASMPCConfig, warm: bool) -> dict:
         "mumps_scaling": 0,
         "nlp_scaling_method": "none",
         "hessian_approximation": "exact",
-        "mu_strategy": cfg.mu_strategy,
+        "mu_strategy": cfg.mu_strategy_restart if restart else cfg.mu_strategy,
     }
     if warm:
         opts.update(
@@ -244,8 +250,8 @@ def ipopt_options(cfg: UASMPCConfig, warm: bool) -> dict:
 
 
 def build_nlp(cfg: UASMPCConfig) -> BuiltNLP:
-    """Build the NLP of ``cfg`` and its two IPOPT instances (warm / cold start); loads (or
-    compiles) the keep-out kernel. About 0.6 s at A = 8, Xi = 3, N = 10 with a cached kernel."""
+    """Build the NLP of ``cfg`` and its three IPOPT instances (warm, restart, cold); loads (or
+    compiles) the keep-out kernel. About 0.1 s at A = 8, Xi = 3, N = 10 with a cached kernel."""
     t0 = time.perf_counter()
     A, M, N = cfg.a_max, cfg.modes, cfg.horizon.steps
     lay = layout_for(cfg)
@@ -271,10 +277,12 @@ def build_nlp(cfg: UASMPCConfig) -> BuiltNLP:
     expand = kernel is None or not kernel.compiled
     nlp = {"x": X, "p": P, "f": f, "g": G}
 
-    def instance(name: str, warm: bool) -> ca.Function:
-        opts = {"ipopt": ipopt_options(cfg, warm), "print_time": False, "expand": expand,
+    def instance(name: str, warm: bool, restart: bool) -> ca.Function:
+        opts = {"ipopt": ipopt_options(cfg, warm, restart), "print_time": False, "expand": expand,
                 "error_on_fail": False, "calc_lam_p": False}
         return ca.nlpsol(name, "ipopt", nlp, opts)
 
-    warm, cold = instance("uasmpc_warm", True), instance("uasmpc_cold", False)
-    return BuiltNLP(warm, cold, lay, lbx, ubx, lbg, ubg, kernel, time.perf_counter() - t0)
+    warm = instance("uasmpc_warm", True, False)
+    restart = instance("uasmpc_restart", True, True)
+    cold = instance("uasmpc_cold", False, True)
+    return BuiltNLP(warm, restart, cold, lay, lbx, ubx, lbg, ubg, kernel, time.perf_counter() - t0)

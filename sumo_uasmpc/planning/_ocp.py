@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Optional
 
 import casadi as ca
 import numpy as np
@@ -80,7 +81,7 @@ class BuiltOCP:
     ubx: np.ndarray
     lbg: np.ndarray
     ubg: np.ndarray
-    kernel: Kernel
+    kernel: Optional[Kernel]  # None without neighbour slots
     build_time_s: float
 
 

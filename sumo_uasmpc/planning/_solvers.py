@@ -67,6 +67,8 @@ def _timed_call(solver, args: dict, stop_on_signal: bool = True):
             sol = solver(**args)
         except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN etc.)
             err = str(exc).strip().splitlines()[-1] if str(exc).strip() else "RuntimeError"
+        except KeyboardInterrupt as exc:  # should CasADi pass a Ctrl-C through, it is the same interrupt
+            guard.raised = guard.raised or exc
     seconds = time.perf_counter() - t0
     guard.reraise()
     return sol, err, seconds
@@ -173,14 +175,15 @@ class IpoptBackend:
 
     def solve(self, step: StepData, u: np.ndarray, slacks: Optional[np.ndarray], prev: Optional[dict]) -> SolveResult:
         """Solve from controls ``u`` (M, N, 2) and ``slacks`` (M, A, N); warm (with ``prev``'s
-        shifted multipliers) when ``prev`` holds them, else cold."""
+        shifted multipliers) when ``prev`` holds them, else cold. ``prev['violated']`` (the
+        previous step returned a least-violation plan) selects the restart instance."""
         built = self.built
         lbx, ubx = self._bounds(step)
         args = dict(x0=self.primal(u, slacks), p=self.pack(step), lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)
         solver = built.cold_solver
         if prev is not None and prev.get("lam_x") is not None:
             args["lam_x0"], args["lam_g0"] = self._duals(prev, step)
-            solver = built.solver
+            solver = built.restart_solver if prev.get("violated") else built.solver
         sol, err, seconds = _timed_call(solver, args)
         if sol is None:
             return SolveResult(None, "numerical_error", err, -1, seconds, None)

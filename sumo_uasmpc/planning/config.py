@@ -60,8 +60,11 @@ class UASMPCConfig:
       'interpreted' without a C compiler) or 'interpreted' (CasADi's SX virtual machine).
       max_iter, tol: iteration limit and tolerance of either solver; max_cpu_time [s]: IPOPT's
       time limit (FATROP has none: its iterations are bounded by max_iter).
-      mu_strategy, mu_init, mu_init_cold: IPOPT barrier strategy and initial barrier parameter of
-      warm starts (small: they begin close to the solution) and of cold starts.
+      mu_strategy: IPOPT's barrier strategy for warm starts near the previous solution;
+      mu_strategy_restart: for cold starts and for warm starts from a least-violation plan, whose
+      solutions are vertices of the control box ('adaptive' reaches them in fewer iterations);
+      mu_init, mu_init_cold: initial barrier parameter of warm starts (small: they begin close to
+      the solution) and of cold starts.
       ipopt_extra, fatrop_extra: further solver options as (name, value) pairs.
     """
 
@@ -88,6 +91,7 @@ class UASMPCConfig:
     max_cpu_time: float = 1.0
     tol: float = 1e-4
     mu_strategy: str = "monotone"
+    mu_strategy_restart: str = "adaptive"
     mu_init: float = 1e-3
     mu_init_cold: float = 0.1
     ipopt_extra: tuple[tuple[str, object], ...] = ()
@@ -135,6 +139,7 @@ class UASMPCConfig:
         if not self.tol > 0:
             raise ValueError(f"UASMPCConfig.tol must be > 0, got {self.tol}")
         _choice("mu_strategy", self.mu_strategy, ("monotone", "adaptive"))
+        _choice("mu_strategy_restart", self.mu_strategy_restart, ("monotone", "adaptive"))
         for name in ("mu_init", "mu_init_cold"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"UASMPCConfig.{name} must be > 0, got {getattr(self, name)}")

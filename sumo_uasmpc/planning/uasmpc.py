@@ -54,7 +54,6 @@ signal during a solve raises ``SolveInterrupted`` (a ``KeyboardInterrupt``) inst
 from __future__ import annotations
 
 import logging
-import time
 from dataclasses import dataclass
 from typing import Optional
 
@@ -180,6 +179,7 @@ class UASMPC:
 
     def _check(self, inp: PlannerInput) -> None:
         N, dt = self.config.horizon.steps, self.config.horizon.dt
+
         def close(a: float) -> bool:  # np.isclose(a, dt, rtol=1e-6, atol=1e-9), without its overhead
             return abs(a - dt) <= 1e-9 + 1e-6 * abs(dt)
 
@@ -248,7 +248,7 @@ class UASMPC:
         mu = mu_w.copy()
         mu[:, real] = (mu_w[:, real] - origin) @ rot
         cov = cov_w.copy()
-        cov[:, real] = cfg.alpha * np.einsum("ba,...bc,cd->...ad", rot, cov_w[:, real], rot)
+        cov[:, real] = cfg.alpha * (rot.T @ cov_w[:, real] @ rot)
         obs[real] = (obs[real] - origin) @ rot
         w = probs.mean(axis=0) if len(order) else np.eye(M)[0]
         w = w / w.sum()
@@ -299,7 +299,7 @@ class UASMPC:
         u_prev = np.einsum("ba,mkb->mka", prob.rot, prev["u_world"])  # world -> current planner frame
         u = np.concatenate([u_prev[:, 1:], u_prev[:, -1:]], axis=1)
         u[:, 0] = u[0, 0]  # the new shared first control: the most likely mode's
-        u = np.clip(u, cfg.v_min, cfg.v_max)
+        u = self._within_bounds(u, prob.v0)
         margins = self._margins(prob, u, signed=True)
         # only a badly infeasible shift is replaced (a cut-in, a new agent): small violations
         # (e.g. the repeated last control in car following) are what the multipliers fix quickly
@@ -309,6 +309,20 @@ class UASMPC:
             if self._worst(best_margins) > worst:
                 return best, None, best_margins
         return u, prev["warm"], margins
+
+    def _within_bounds(self, u: np.ndarray, v0: np.ndarray) -> np.ndarray:
+        """Controls u (M, N, 2) moved into the velocity box and the rate bound, step by step from
+        u_{-1} = v0 (the nearest such plan for each step given the previous one). A shifted plan
+        breaks the rate bound where the modes' next controls differ from the most likely mode's
+        new shared first one; starting the solver there costs IPOPT a restoration phase."""
+        cfg = self.config
+        lo, hi = np.asarray(cfg.accel_min) * cfg.horizon.dt, np.asarray(cfg.accel_max) * cfg.horizon.dt
+        out = np.empty_like(u)
+        prev = np.broadcast_to(v0, u[:, 0].shape)
+        for k in range(u.shape[1]):
+            prev = np.clip(np.clip(u[:, k], prev + lo, prev + hi), cfg.v_min, cfg.v_max)
+            out[:, k] = prev
+        return out
 
     def _cold_start(self, prob: _Problem) -> tuple[np.ndarray, None, np.ndarray]:
         best, margins = self._best_simple_guess(prob)
@@ -346,7 +360,8 @@ class UASMPC:
                 status = "violation"
             if status == "solved" or cfg.infeasible == "least_violation":
                 plan = self._make_plan(prob, res.controls, status, True, "none", res, message, violation)
-                self._prev_sol = {"u_world": plan.controls, "warm": res.warm}
+                warm = None if res.warm is None else {**res.warm, "violated": status == "violation"}
+                self._prev_sol = {"u_world": plan.controls, "warm": warm}
                 self._prev_plan, self._shifts = plan, 0
                 return plan
             message = f"{message}; keep-out violated by {violation:.3g}"
