@@ -44,10 +44,11 @@ import numpy as np
 from sumo_uasmpc.planning._kernel import NQ, Kernel, load_kernel
 from sumo_uasmpc.planning.config import UASMPCConfig
 
-__all__ = ["NLPLayout", "BuiltNLP", "build_nlp", "ipopt_options"]
+__all__ = ["NLPLayout", "BuiltNLP", "build_nlp", "ipopt_options", "blocks", "parameter_spec"]
 
 
-def _blocks(spec: list[tuple[str, tuple[int, ...]]]) -> dict[str, tuple[slice, tuple[int, ...]]]:
+def blocks(spec: list[tuple[str, tuple[int, ...]]]) -> dict[str, tuple[slice, tuple[int, ...]]]:
+    """``name -> (slice, shape)`` of consecutive row-major blocks of the given shapes."""
     out, i = {}, 0
     for name, shape in spec:
         n = int(np.prod(shape))
@@ -99,11 +100,17 @@ class BuiltNLP:
     build_time_s: float
 
 
+def parameter_spec(cfg: UASMPCConfig) -> list[tuple[str, tuple[int, ...]]]:
+    """The parameter blocks both formulations share (see the module docstring)."""
+    A, M, N = cfg.a_max, cfg.modes, cfg.horizon.steps
+    return [("rows", (M, A, N, NQ)), ("xref", (N, 2)), ("uref", (N, 2)), ("w", (M,)), ("v0", (2,))]
+
+
 def layout_for(cfg: UASMPCConfig) -> NLPLayout:
     """The parameter, decision and constraint blocks of ``cfg`` (see the module docstring)."""
     A, M, N = cfg.a_max, cfg.modes, cfg.horizon.steps
     feedback = cfg.policy == "feedback"
-    p = [("rows", (M, A, N, NQ)), ("xref", (N, 2)), ("uref", (N, 2)), ("w", (M,)), ("v0", (2,))]
+    p = parameter_spec(cfg)
     x = [("u0", (2,)), ("U", (M, N - 1, 2)), ("X", (M, N, 2))]
     g = [("acc0", (2,)), ("accU", (M, N - 1, 2)), ("dyn", (M, N, 2)), ("coll", (M, A, N))]
     if cfg.soft:
@@ -112,7 +119,7 @@ def layout_for(cfg: UASMPCConfig) -> NLPLayout:
         p.append(("o", (A, 2)))
         x += [("h0", (2,)), ("K0", (A, 2, 2)), ("H", (M, N - 1, 2)), ("KK", (M, N - 1, A, 2, 2))]
         g += [("feq0", (2,)), ("feqU", (M, N - 1, 2))]
-    return NLPLayout(p=_blocks(p), x=_blocks(x), g=_blocks(g))
+    return NLPLayout(p=blocks(p), x=blocks(x), g=blocks(g))
 
 
 def _entry(vec: ca.SX, blocks: dict, name: str, *idx: int) -> ca.SX:

@@ -38,6 +38,7 @@ import casadi as ca
 import numpy as np
 
 from sumo_uasmpc.planning._kernel import NQ, Kernel, load_kernel
+from sumo_uasmpc.planning._nlp import blocks, parameter_spec
 from sumo_uasmpc.planning.config import UASMPCConfig
 
 __all__ = ["OCPLayout", "BuiltOCP", "build_ocp", "fatrop_options"]
@@ -85,17 +86,6 @@ class BuiltOCP:
     build_time_s: float
 
 
-def _p_blocks(cfg: UASMPCConfig) -> dict:
-    A, M, N = cfg.a_max, cfg.modes, cfg.horizon.steps
-    spec = [("rows", (M, A, N, NQ)), ("xref", (N, 2)), ("uref", (N, 2)), ("w", (M,)), ("v0", (2,))]
-    out, i = {}, 0
-    for name, shape in spec:
-        size = int(np.prod(shape))
-        out[name] = (slice(i, i + size), shape)
-        i += size
-    return out
-
-
 def layout_for(cfg: UASMPCConfig) -> OCPLayout:
     """Stage sizes and index maps of ``cfg`` (see the module docstring)."""
     A, M, N = cfg.a_max, cfg.modes, cfg.horizon.steps
@@ -137,7 +127,7 @@ def layout_for(cfg: UASMPCConfig) -> OCPLayout:
             coll[j, :, k - 1] = ig + np.arange(A)
             ig += A
     return OCPLayout(tuple(nx), tuple(nu), tuple(ng), u, p, q, c, S if ns else np.zeros((M, A, 0), int),
-                     rate, coll, np.array(dyn, int), _p_blocks(cfg), ix, ig)
+                     rate, coll, np.array(dyn, int), blocks(parameter_spec(cfg)), ix, ig)
 
 
 def _smooth_part(lay: OCPLayout, cfg: UASMPCConfig) -> tuple[ca.Function, list[int]]:

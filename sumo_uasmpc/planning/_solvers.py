@@ -74,6 +74,17 @@ def _timed_call(solver, args: dict, stop_on_signal: bool = True):
     return sol, err, seconds
 
 
+def _pack(blocks: dict, step: StepData) -> np.ndarray:
+    """The parameter vector of a step (blocks of ``_nlp.parameter_spec``, plus the observed
+    neighbour positions ``o`` of the feedback policy)."""
+    pvec = np.zeros(NLPLayout.size(blocks))
+    for name, value in (("rows", step.rows), ("xref", step.xref), ("uref", step.uref), ("w", step.w),
+                        ("v0", step.v0), ("o", step.obs)):
+        if name in blocks:
+            NLPLayout.put(pvec, blocks, name, value)
+    return pvec
+
+
 def _shift(a: np.ndarray, axis: int) -> np.ndarray:
     """Drop the first entry along ``axis`` and repeat the last one (a one-step time shift)."""
     a = np.moveaxis(a, axis, 0)
@@ -106,13 +117,7 @@ class IpoptBackend:
         return self.built.kernel
 
     def pack(self, step: StepData) -> np.ndarray:
-        lay = self.layout
-        pvec = np.zeros(NLPLayout.size(lay.p))
-        for name in ("rows", "xref", "uref", "w", "v0"):
-            NLPLayout.put(pvec, lay.p, name, getattr(step, name))
-        if "o" in lay.p:
-            NLPLayout.put(pvec, lay.p, "o", step.obs)
-        return pvec
+        return _pack(self.layout.p, step)
 
     def primal(self, u: np.ndarray, slacks: Optional[np.ndarray]) -> np.ndarray:
         """Decision vector of controls u (M, N, 2) and scaled slacks (M, A, N) (feedback: h = u, K = 0)."""
@@ -214,12 +219,7 @@ class FatropBackend:
         return self.built.kernel
 
     def pack(self, step: StepData) -> np.ndarray:
-        blocks = self.layout.p_blocks
-        pvec = np.zeros(max(s.stop for s, _ in blocks.values()))
-        for name in ("rows", "xref", "uref", "w", "v0"):
-            sl, shape = blocks[name]
-            pvec[sl] = np.broadcast_to(getattr(step, name), shape).reshape(-1)
-        return pvec
+        return _pack(self.layout.p_blocks, step)
 
     def primal(self, u: np.ndarray, slacks: Optional[np.ndarray]) -> np.ndarray:
         """Stage-ordered decision vector of controls u (M, N, 2) (u_0 = u[0, 0]) and scaled slacks (M, A, N)."""

@@ -292,7 +292,6 @@ class UASMPC:
         """Starting controls (M, N, 2), the previous solve's warm data (None: cold start) and the
         start's signed margins (M, A, N): the previous solution shifted one step, else the best
         simple guess."""
-        cfg = self.config
         prev = self._prev_sol if warm else None
         if prev is None:
             return self._cold_start(prob)
