@@ -84,9 +84,9 @@ class NLPLayout:
 @dataclass(frozen=True)
 class BuiltNLP:
     """The IPOPT instances of one NLP (IPOPT's options are fixed per instance): ``solver`` for
-    warm starts near the previous solution, ``restart_solver`` for warm starts from a
-    least-violation plan (``mu_strategy_restart``), ``cold_solver`` for cold starts; their
-    layout, the constant bounds and the kernel used."""
+    warm starts from a feasible plan, ``restart_solver`` for warm starts from a least-violation
+    plan (``mu_strategy_restart``), ``cold_solver`` for cold starts; their layout, the constant
+    bounds and the kernel used."""
 
     solver: ca.Function
     restart_solver: ca.Function
@@ -225,8 +225,8 @@ def _bounds(lay: NLPLayout, cfg: UASMPCConfig) -> tuple[np.ndarray, ...]:
 def ipopt_options(cfg: UASMPCConfig, warm: bool, restart: bool = False) -> dict:
     """IPOPT options: MUMPS and NLP scaling off (measured faster on these problems), exact
     Hessian; warm starts begin at the given multipliers with a small barrier parameter.
-    ``restart``: the barrier strategy of cold starts and of warm starts from a least-violation
-    plan (``cfg.mu_strategy_restart``)."""
+    ``restart``: the barrier strategy of warm starts from a least-violation plan
+    (``cfg.mu_strategy_restart``)."""
     opts = {
         "print_level": 0,
         "sb": "yes",
@@ -291,5 +291,5 @@ def build_nlp(cfg: UASMPCConfig) -> BuiltNLP:
 
     warm = instance("uasmpc_warm", True, False)
     restart = instance("uasmpc_restart", True, True)
-    cold = instance("uasmpc_cold", False, True)
+    cold = instance("uasmpc_cold", False, False)
     return BuiltNLP(warm, restart, cold, lay, lbx, ubx, lbg, ubg, kernel, time.perf_counter() - t0)

@@ -60,9 +60,10 @@ class UASMPCConfig:
       'interpreted' without a C compiler) or 'interpreted' (CasADi's SX virtual machine).
       max_iter, tol: iteration limit and tolerance of either solver; max_cpu_time [s]: IPOPT's
       time limit (FATROP has none: its iterations are bounded by max_iter).
-      mu_strategy: IPOPT's barrier strategy for warm starts near the previous solution;
-      mu_strategy_restart: for cold starts and for warm starts from a least-violation plan, whose
-      solutions are vertices of the control box ('adaptive' reaches them in fewer iterations);
+      mu_strategy: IPOPT's barrier strategy of cold starts and of warm starts from a feasible
+      plan; mu_strategy_restart: of warm starts from a least-violation plan, whose successors'
+      solutions are often vertices of the control box ('adaptive' reaches them in fewer
+      iterations);
       mu_init, mu_init_cold: initial barrier parameter of warm starts (small: they begin close to
       the solution) and of cold starts.
       ipopt_extra, fatrop_extra: further solver options as (name, value) pairs.
