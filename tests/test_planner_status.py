@@ -189,3 +189,35 @@ def test_start_inside_a_region_is_reported_in_the_message():
     assert plan.status == "violation" and plan.fallback == "brake"
     assert plan.solver_message.startswith("Solve_Succeeded; keep-out violated by")
     assert plan.solver_message.endswith("start inside keep-out of agent 'b'")
+
+
+def test_warm_start_multipliers_shift_one_step_and_follow_their_agent():
+    """IPOPT's dual warm start: step k of the new plan takes step k + 1 of the old one (the last
+    repeated), a neighbour's keep-out multipliers move with it to its new slot, a new
+    neighbour starts at zero."""
+    from sumo_uasmpc.planning._nlp import NLPLayout
+    from sumo_uasmpc.planning._solvers import IpoptBackend, StepData
+
+    cfg = UASMPCConfig(horizon=Horizon(0.3, 6), a_max=3, modes=2)
+    backend = IpoptBackend(cfg)
+    lay = backend.layout
+    rng = np.random.default_rng(1)
+    prev = {"lam_x": rng.normal(size=NLPLayout.size(lay.x)), "lam_g": rng.normal(size=NLPLayout.size(lay.g)),
+            "slots": {"a": 0, "b": 1, "c": 2}}
+    step = StepData(None, None, None, None, None, None, None, {"b": 0, "c": 2, "d": 1})
+    lam_x, lam_g = backend._duals(prev, step)
+    old_coll, new_coll = NLPLayout.get(prev["lam_g"], lay.g, "coll"), NLPLayout.get(lam_g, lay.g, "coll")
+    assert np.array_equal(new_coll[:, 0, :-1], old_coll[:, 1, 1:])  # b: slot 1 -> 0, one step on
+    assert np.array_equal(new_coll[:, 0, -1], old_coll[:, 1, -1])  # the last step repeated
+    assert np.array_equal(new_coll[:, 2, :-1], old_coll[:, 2, 1:])  # c kept its slot
+    assert np.all(new_coll[:, 1] == 0)  # d is new
+    old_s, new_s = NLPLayout.get(prev["lam_x"], lay.x, "S"), NLPLayout.get(lam_x, lay.x, "S")
+    assert np.array_equal(new_s[:, 0, :-1], old_s[:, 1, 1:]) and np.all(new_s[:, 1] == 0)
+    old_u, new_u = NLPLayout.get(prev["lam_x"], lay.x, "U"), NLPLayout.get(lam_x, lay.x, "U")
+    assert np.array_equal(NLPLayout.get(lam_x, lay.x, "u0"), old_u[0, 0])  # new u_0 <- old u_1 of mode 0
+    assert np.array_equal(new_u[:, :-1], old_u[:, 1:]) and np.array_equal(new_u[:, -1], old_u[:, -1])
+    old_dyn, new_dyn = NLPLayout.get(prev["lam_g"], lay.g, "dyn"), NLPLayout.get(lam_g, lay.g, "dyn")
+    assert np.array_equal(new_dyn[:, :-1], old_dyn[:, 1:])
+    old_acc = NLPLayout.get(prev["lam_g"], lay.g, "accU")
+    assert np.array_equal(NLPLayout.get(lam_g, lay.g, "acc0"), old_acc[0, 0])
+    assert np.array_equal(NLPLayout.get(lam_g, lay.g, "accU")[:, :-1], old_acc[:, 1:])

@@ -85,23 +85,6 @@ def _pack(blocks: dict, step: StepData) -> np.ndarray:
     return pvec
 
 
-def _shift(a: np.ndarray, axis: int) -> np.ndarray:
-    """Drop the first entry along ``axis`` and repeat the last one (a one-step time shift)."""
-    a = np.moveaxis(a, axis, 0)
-    return np.moveaxis(np.concatenate([a[1:], a[-1:]], axis=0), 0, axis)
-
-
-def _follow_slots(old: np.ndarray, prev_slots: dict, slots: dict, axis: int) -> np.ndarray:
-    """Per-agent arrays (agent slot along ``axis``) moved to the agents' new slots; agents not
-    seen in the previous step get zeros."""
-    out = np.zeros_like(old)
-    src, dst = np.moveaxis(old, axis, 0), np.moveaxis(out, axis, 0)
-    for agent, slot in slots.items():
-        if agent in prev_slots:
-            dst[slot] = src[prev_slots[agent]]
-    return out
-
-
 class IpoptBackend:
     """IPOPT on the NLP of ``_nlp`` (two instances: warm and cold start)."""
 
@@ -111,6 +94,7 @@ class IpoptBackend:
         self.cfg = cfg
         self.built = build_nlp(cfg)
         self.layout: NLPLayout = self.built.layout
+        self._maps()
 
     @property
     def kernel(self):
@@ -139,28 +123,60 @@ class IpoptBackend:
         return np.concatenate([np.broadcast_to(u0, (U.shape[0], 1, 2)), U], axis=1)
 
     def _duals(self, prev: dict, step: StepData) -> tuple[np.ndarray, np.ndarray]:
-        """The previous multipliers shifted by one step; a neighbour's keep-out multipliers
-        follow it to its new slot."""
-        lay, M = self.layout, self.cfg.modes
-        lam_x = np.zeros(NLPLayout.size(lay.x))
-        full = _shift(self.controls(prev["lam_x"]), 1)
-        NLPLayout.put(lam_x, lay.x, "u0", full[0, 0])
-        NLPLayout.put(lam_x, lay.x, "U", full[:, 1:])
-        if "S" in lay.x:
-            old = NLPLayout.get(prev["lam_x"], lay.x, "S")
-            NLPLayout.put(lam_x, lay.x, "S", _shift(_follow_slots(old, prev["slots"], step.slots, 1), 2))
-        lam_g = np.zeros(NLPLayout.size(lay.g))
-        old = prev["lam_g"]
-        pairs = [("acc0", "accU")] + ([("feq0", "feqU")] if "feq0" in lay.g else [])
-        for first, rest in pairs:
-            r = NLPLayout.get(old, lay.g, rest)
-            f = _shift(np.concatenate([np.broadcast_to(NLPLayout.get(old, lay.g, first), (M, 1, 2)), r], axis=1), 1)
-            NLPLayout.put(lam_g, lay.g, first, f[0, 0])
-            NLPLayout.put(lam_g, lay.g, rest, f[:, 1:])
-        NLPLayout.put(lam_g, lay.g, "dyn", _shift(NLPLayout.get(old, lay.g, "dyn"), 1))
-        coll = _follow_slots(NLPLayout.get(old, lay.g, "coll"), prev["slots"], step.slots, 1)
-        NLPLayout.put(lam_g, lay.g, "coll", _shift(coll, 2))
+        """The previous multipliers shifted by one step (the last repeated); a neighbour's
+        keep-out multipliers follow it to its new slot (none for a new neighbour)."""
+        (dst_x, src_x), (dst_g, src_g) = self._shift_maps
+        lam_x, lam_g = np.zeros(NLPLayout.size(self.layout.x)), np.zeros(NLPLayout.size(self.layout.g))
+        lam_x[dst_x] = prev["lam_x"][src_x]
+        lam_g[dst_g] = prev["lam_g"][src_g]
+        # per-agent blocks: new slot <- old slot of the same agent
+        src_slot = np.full(self.cfg.a_max, -1)
+        for agent, slot in step.slots.items():
+            src_slot[slot] = prev["slots"].get(agent, -1)
+        for vec, old, (dst, src) in ((lam_x, prev["lam_x"], self._agent_map_x), (lam_g, prev["lam_g"], self._agent_map_g)):
+            if dst is None:
+                continue
+            keep = src_slot >= 0  # (A,)
+            vec[dst[:, keep]] = old[src[:, np.maximum(src_slot, 0)][:, keep]]
         return lam_x, lam_g
+
+    def _maps(self):
+        """Index maps of the one-step shift: static (dst, src) pairs for the controls and the
+        acc, dyn and policy rows, and per-agent (M, A, N) maps (dst by new slot, src by old slot)
+        for the slacks and the keep-out rows."""
+        lay, M, A, N = self.layout, self.cfg.modes, self.cfg.a_max, self.cfg.horizon.steps
+        kk = np.minimum(np.arange(N) + 1, N - 1)  # step k of the new plan was step k + 1
+
+        def idx(blocks, name):
+            sl, shape = blocks[name]
+            return sl.start + np.arange(int(np.prod(shape))).reshape(shape)
+
+        def first_rest(blocks, first, rest):
+            """u_0 / acc_0 shared, then per mode k = 1..N-1: new (k) <- old (k + 1), last repeated."""
+            f, r = idx(blocks, first), idx(blocks, rest)  # (2,), (M, N-1, 2)
+            full = np.concatenate([np.broadcast_to(f, (M, 1, 2)), r], axis=1)  # (M, N, 2)
+            shifted = full[:, kk]
+            return np.concatenate([f, r.ravel()]), np.concatenate([shifted[0, 0], shifted[:, 1:].ravel()])
+
+        dx, sx = first_rest(lay.x, "u0", "U")
+        pairs = [first_rest(lay.g, "acc0", "accU")]
+        if "feq0" in lay.g:
+            pairs.append(first_rest(lay.g, "feq0", "feqU"))
+        dyn = idx(lay.g, "dyn")
+        pairs.append((dyn.ravel(), dyn[:, kk].ravel()))
+        dg, sg = (np.concatenate(parts) for parts in zip(*pairs))
+        self._shift_maps = ((dx, sx), (dg, sg))
+
+        def per_agent(blocks, name):
+            if name not in blocks or A == 0:
+                return None, None
+            block = idx(blocks, name)  # (M, A, N)
+            dst = np.moveaxis(block, 1, 0).reshape(A, -1).T  # (M N, A): by new slot
+            src = np.moveaxis(block[:, :, kk], 1, 0).reshape(A, -1).T  # by old slot, shifted
+            return dst, src
+
+        self._agent_map_x = per_agent(lay.x, "S")
+        self._agent_map_g = per_agent(lay.g, "coll")
 
     def _bounds(self, step: StepData) -> tuple[np.ndarray, np.ndarray]:
         lbx, ubx = self.built.lbx, self.built.ubx

@@ -220,36 +220,36 @@ class UASMPC:
             order = []
         slots = self._assign_slots([inp.agents[n].agent_id for n in order])
 
-        mu_w = np.zeros((M, A, N, 2))  # world frame, rotated below in one go
-        mu_w[..., 0] = _FAR
-        cov_w = np.broadcast_to(np.eye(2), (M, A, N, 2, 2)).copy()
+        # the selected agents' top-M modes, gathered once, then put into their slots
+        mu = np.zeros((M, A, N, 2))
+        mu[..., 0] = _FAR
+        cov = np.broadcast_to(np.eye(2), (M, A, N, 2, 2)).copy()
         half = np.ones((A, 2))
         mask = np.zeros(A)
         obs = np.zeros((A, 2))
         ids: list = [None] * A
         probs = np.zeros((len(order), M))
-        for row, (n, slot) in enumerate(zip(order, slots)):
-            agent, pred = inp.agents[n], inp.predictions[n]
-            top = np.argsort(-pred.weights, kind="stable")[:M]  # most probable modes first
-            k = len(top)
-            take = top[np.where(np.arange(M) < k, np.arange(M), 0)]  # missing modes repeat the top one
-            mu_w[:, slot] = pred.means[take]
-            cov_w[:, slot] = pred.covs[take]
-            half[slot] = overlap_half_extents(
-                ego.length, ego.width, agent.length, agent.width, agent.heading - ego.heading
-            )
-            mask[slot] = 1.0
-            obs[slot] = agent.position
-            ids[slot] = agent.agent_id
-            wk = pred.weights[top]
-            probs[row, :k] = wk / wk.sum()
-        # planner frame: p_planner = rot' (p - origin); Sigma_planner = rot' Sigma rot, times alpha
-        real = mask > 0
-        mu = mu_w.copy()
-        mu[:, real] = (mu_w[:, real] - origin) @ rot
-        cov = cov_w.copy()
-        cov[:, real] = cfg.alpha * (rot.T @ cov_w[:, real] @ rot)
-        obs[real] = (obs[real] - origin) @ rot
+        if order:
+            means, covs = [], []
+            for row, (n, slot) in enumerate(zip(order, slots)):
+                agent, pred = inp.agents[n], inp.predictions[n]
+                top = np.argsort(-pred.weights, kind="stable")[:M]  # most probable modes first
+                k = len(top)
+                take = top if k == M else np.concatenate([top, np.repeat(top[:1], M - k)])  # missing: the top one
+                means.append(pred.means[take])
+                covs.append(pred.covs[take])
+                half[slot] = overlap_half_extents(ego.length, ego.width, agent.length, agent.width,
+                                                  agent.heading - ego.heading)
+                obs[slot] = agent.position
+                ids[slot] = agent.agent_id
+                wk = pred.weights[top]
+                probs[row, :k] = wk / wk.sum()
+            slot_idx = np.asarray(slots)
+            mask[slot_idx] = 1.0
+            # planner frame: p_planner = rot' (p - origin); Sigma_planner = rot' Sigma rot, times alpha
+            mu[:, slot_idx] = np.swapaxes((np.stack(means) - origin) @ rot, 0, 1)
+            cov[:, slot_idx] = np.swapaxes(cfg.alpha * (rot.T @ np.stack(covs) @ rot), 0, 1)
+            obs[slot_idx] = (obs[slot_idx] - origin) @ rot
         w = probs.mean(axis=0) if len(order) else np.eye(M)[0]
         w = w / w.sum()
         unused = w <= 1e-12
@@ -315,13 +315,17 @@ class UASMPC:
         breaks the rate bound where the modes' next controls differ from the most likely mode's
         new shared first one; starting the solver there costs IPOPT a restoration phase."""
         cfg = self.config
-        lo, hi = np.asarray(cfg.accel_min) * cfg.horizon.dt, np.asarray(cfg.accel_max) * cfg.horizon.dt
-        out = np.empty_like(u)
-        prev = np.broadcast_to(v0, u[:, 0].shape)
-        for k in range(u.shape[1]):
-            prev = np.clip(np.clip(u[:, k], prev + lo, prev + hi), cfg.v_min, cfg.v_max)
-            out[:, k] = prev
-        return out
+        dt = cfg.horizon.dt
+        out = u.tolist()  # a few dozen scalars: plain floats beat numpy calls on tiny arrays
+        for c in range(2):
+            lo, hi = cfg.accel_min[c] * dt, cfg.accel_max[c] * dt
+            vmin, vmax = cfg.v_min[c], cfg.v_max[c]
+            for mode in out:
+                prev = float(v0[c])
+                for step in mode:
+                    prev = min(max(min(max(step[c], prev + lo), prev + hi), vmin), vmax)
+                    step[c] = prev
+        return np.array(out)
 
     def _cold_start(self, prob: _Problem) -> tuple[np.ndarray, None, np.ndarray]:
         best, margins = self._best_simple_guess(prob)
@@ -337,16 +341,17 @@ class UASMPC:
         M, N, dt = cfg.modes, cfg.horizon.steps, cfg.horizon.dt
         speed = max(0.0, float(prob.v0[0]))
         brake = np.maximum(0.0, speed - cfg.brake_decel * dt * np.arange(1, N + 1))[:, None] * np.array([1.0, 0.0])
-        cands = [np.clip(prob.uref, cfg.v_min, cfg.v_max), np.broadcast_to(prob.v0, (N, 2)), brake]
+        cands = np.stack([np.clip(prob.uref, cfg.v_min, cfg.v_max), np.broadcast_to(prob.v0, (N, 2)), brake])
+        # the three candidates (the same for every mode) in one evaluation: (3, M, A, N)
+        pos = dt * np.cumsum(cands, axis=1)  # (3, N, 2)
+        margins = keepout_rows_np(pos[:, None, None], prob.step.rows, signed=True)
         best, best_worst = None, -np.inf
-        for c in cands:
-            c = np.broadcast_to(c, (M, N, 2)).copy()
-            m = self._margins(prob, c, signed=True)
+        for c, m in zip(cands, margins):
             worst = self._worst(m)
             if worst >= 0:
-                return c, m
+                return np.broadcast_to(c, (M, N, 2)).copy(), m
             if worst > best_worst:
-                best, best_worst = (c, m), worst
+                best, best_worst = (np.broadcast_to(c, (M, N, 2)).copy(), m), worst
         return best
 
     def _outcome(self, inp: PlannerInput, prob: _Problem, res: SolveResult) -> Plan:
