@@ -137,28 +137,48 @@ def _controls_and_positions(x: ca.SX, lay: NLPLayout, M: int, N: int) -> tuple[l
     return u, pos
 
 
-def _cost(u: list, pos: list, p: ca.SX, lay: NLPLayout, cfg: UASMPCConfig) -> ca.SX:
-    """Expected cost over modes: tracking (Q), control tracking (R1), smoothness (R2), with
-    u_{-1} = v0 (the paper's eq. cost_fn, smoothness indexed backwards; docs/planner.md)."""
-    Q, R1, R2 = (ca.DM(np.asarray(v, float)) for v in (cfg.Q, cfg.R1, cfg.R2))
+def _residuals(u: list, pos: list, p: ca.SX, lay: NLPLayout, cfg: UASMPCConfig) -> tuple[ca.SX, np.ndarray, np.ndarray]:
+    """The expected cost over modes as weighted squares: tracking (Q), control tracking (R1),
+    smoothness (R2), with u_{-1} = v0 (the paper's eq. cost_fn, smoothness indexed backwards;
+    docs/planner.md). Returns (r, d, mode): residuals r (n,) affine in (x, p), their constant
+    weights d (n,) and modes (n,), so that cost = sum_i p^{mode_i} d_i r_i^2."""
+    Q, R1, R2 = (np.asarray(v, float) for v in (cfg.Q, cfg.R1, cfg.R2))
     v0 = p[lay.p["v0"][0]]
-    w = p[lay.p["w"][0]]
-    tracking = control = smooth = 0
+    res, weights, modes = [], [], []
     for j in range(len(u)):
-        tj = cj = sj = 0
         prev = v0
         for k in range(len(u[j])):
-            dx = pos[j][k] - _entry(p, lay.p, "xref", k)
-            du = u[j][k] - _entry(p, lay.p, "uref", k)
-            dd = u[j][k] - prev
-            tj += ca.dot(Q * dx, dx)
-            cj += ca.dot(R1 * du, du)
-            sj += ca.dot(R2 * dd, dd)
+            for r, d in ((pos[j][k] - _entry(p, lay.p, "xref", k), Q), (u[j][k] - _entry(p, lay.p, "uref", k), R1),
+                         (u[j][k] - prev, R2)):
+                res.append(r)
+                weights.append(d)
+                modes += [j, j]
             prev = u[j][k]
-        tracking += w[j] * tj
-        control += w[j] * cj
-        smooth += w[j] * sj
-    return tracking + control + smooth
+    return ca.vertcat(*res), np.concatenate(weights), np.asarray(modes)
+
+
+def _affine(expr: ca.SX, z: ca.SX) -> tuple[ca.DM, ca.DM]:
+    """(L, l0) with ``expr = L z + l0`` for an SX expression affine in z (else ``evalf`` raises:
+    symbols would remain in the Jacobian)."""
+    return ca.evalf(ca.jacobian(expr, z)), ca.evalf(ca.substitute(expr, z, ca.DM.zeros(z.sparsity())))
+
+
+def smooth_part_mx(residuals, weights: np.ndarray, modes: np.ndarray, rows: ca.SX, xs: ca.SX, ps: ca.SX,
+                   X: ca.MX, P: ca.MX, w_block: slice) -> tuple[ca.MX, ca.MX]:
+    """The quadratic cost and the linear rows as sparse matrix expressions of (X, P): cost
+    ``sum_i w[mode_i] d_i (L z + l)_i^2`` and rows ``G z + g`` with z = (x, p). CasADi then
+    differentiates two sparse products instead of walking an SX graph of ~15,000 instructions
+    per Hessian (the Hessian of this part does not even depend on x)."""
+    z_sx, z = ca.vertcat(xs, ps), ca.vertcat(X, P)
+    L, l0 = _affine(residuals, z_sx)
+    r = ca.mtimes(L, z) + l0
+    w = P[w_block]
+    wd = ca.DM(weights) * ca.vec(w[[int(m) for m in modes]])
+    cost = ca.dot(wd, r * r)
+    if rows.numel() == 0:
+        return cost, ca.MX(0, 1)
+    G, g0 = _affine(rows, z_sx)
+    return cost, ca.mtimes(G, z) + g0
 
 
 def _linear_constraints(u: list, pos: list, x: ca.SX, p: ca.SX, lay: NLPLayout, cfg: UASMPCConfig) -> dict:
@@ -267,11 +287,19 @@ def build_nlp(cfg: UASMPCConfig) -> BuiltNLP:
     xs, ps = ca.SX.sym("x", NLPLayout.size(lay.x)), ca.SX.sym("p", NLPLayout.size(lay.p))
     u, pos = _controls_and_positions(xs, lay, M, N)
     lin = _linear_constraints(u, pos, xs, ps, lay, cfg)
-    smooth_part = ca.Function("uasmpc_smooth", [xs, ps], [_cost(u, pos, ps, lay, cfg), *lin.values()])
-
     X, P = ca.MX.sym("x", xs.numel()), ca.MX.sym("p", ps.numel())
-    f, *lin_mx = smooth_part(X, P)
-    g = dict(zip(lin, lin_mx))
+    residuals, weights, modes = _residuals(u, pos, ps, lay, cfg)
+    # the feedback policy's rows u = h + K mu are bilinear in (x, p): those stay an SX function
+    affine = {name: expr for name, expr in lin.items() if not name.startswith("feq")}
+    f, lin_mx = smooth_part_mx(residuals, weights, modes, ca.vertcat(*affine.values()), xs, ps, X, P, lay.p["w"][0])
+    g, offset = {}, 0
+    for name, expr in affine.items():
+        g[name] = lin_mx[offset : offset + expr.numel()]
+        offset += expr.numel()
+    if len(affine) < len(lin):
+        policy = {name: expr for name, expr in lin.items() if name not in affine}
+        outputs = ca.Function("uasmpc_policy_rows", [xs, ps], list(policy.values()))(X, P)
+        g.update(zip(policy, outputs if isinstance(outputs, (list, tuple)) else [outputs]))
     if A > 0:
         g["coll"] = _keepout_rows(X, P, lay, kernel, cfg)
         if cfg.soft:

@@ -38,7 +38,7 @@ import casadi as ca
 import numpy as np
 
 from sumo_uasmpc.planning._kernel import NQ, Kernel, load_kernel
-from sumo_uasmpc.planning._nlp import blocks, parameter_spec
+from sumo_uasmpc.planning._nlp import blocks, parameter_spec, smooth_part_mx
 from sumo_uasmpc.planning.config import UASMPCConfig
 
 __all__ = ["OCPLayout", "BuiltOCP", "build_ocp", "fatrop_options"]
@@ -130,26 +130,33 @@ def layout_for(cfg: UASMPCConfig) -> OCPLayout:
                      rate, coll, np.array(dyn, int), blocks(parameter_spec(cfg)), ix, ig)
 
 
-def _smooth_part(lay: OCPLayout, cfg: UASMPCConfig) -> tuple[ca.Function, list[int]]:
-    """SX function (x, p) -> (cost without the penalty, linear rows) and the g rows those
-    linear rows go to (the dynamics and the rate constraints)."""
+def _smooth_part(lay: OCPLayout, cfg: UASMPCConfig) -> tuple[ca.SX, np.ndarray, np.ndarray, ca.SX, list[int], ca.SX, ca.SX]:
+    """The cost as weighted squares (residuals r, weights d, modes: cost = sum_i p^{mode_i}
+    d_i r_i^2, as ``_nlp._residuals``), the linear rows (dynamics and rate constraints), the g
+    rows those go to, and the SX symbols (x, p) all are written in."""
     M, N, dt = cfg.modes, cfg.horizon.steps, cfg.horizon.dt
-    Q, R1, R2 = (ca.DM(np.asarray(v, float)) for v in (cfg.Q, cfg.R1, cfg.R2))
+    Q, R1, R2 = (np.asarray(v, float) for v in (cfg.Q, cfg.R1, cfg.R2))
     blocks = lay.p_blocks
     x = ca.SX.sym("x", lay.size_x)
     P = ca.SX.sym("p", max(s.stop for s, _ in blocks.values()))
     xref = ca.reshape(P[blocks["xref"][0]], 2, N)
     uref = ca.reshape(P[blocks["uref"][0]], 2, N)
-    w, v0 = P[blocks["w"][0]], P[blocks["v0"][0]]
+    v0 = P[blocks["v0"][0]]
 
     def at(idx: np.ndarray) -> ca.SX:
         return x[[int(i) for i in np.ravel(idx)]]
 
+    res, weights, modes = [], [], []
+
+    def square(r: ca.SX, d: np.ndarray, j: int) -> None:
+        res.append(r)
+        weights.append(d)
+        modes.extend([j, j])
+
     u0 = at(lay.u[0, 0])
-    du0, dd0 = u0 - uref[:, 0], u0 - v0
-    f = 0
     for j in range(M):  # the shared u_0 weighs in every mode, as in the NLP of _nlp
-        f += w[j] * (ca.dot(R1 * du0, du0) + ca.dot(R2 * dd0, dd0))
+        square(u0 - uref[:, 0], R1, j)
+        square(u0 - v0, R2, j)
     rows, where = [], []
     dyn = iter(lay.dyn.tolist())
 
@@ -162,12 +169,11 @@ def _smooth_part(lay: OCPLayout, cfg: UASMPCConfig) -> tuple[ca.Function, list[i
     for j in range(M):
         for k in range(1, N + 1):
             pk = at(lay.p[j, k - 1])
-            dx = pk - xref[:, k - 1]
-            f += w[j] * ca.dot(Q * dx, dx)
+            square(pk - xref[:, k - 1], Q, j)
             if k < N:
                 uk, qk = at(lay.u[j, k]), at(lay.q[j, k - 1])
-                du, dd = uk - uref[:, k], uk - qk
-                f += w[j] * (ca.dot(R1 * du, du) + ca.dot(R2 * dd, dd))
+                square(uk - uref[:, k], R1, j)
+                square(uk - qk, R2, j)
                 nxt = [at(lay.p[j, k]) - (pk + dt * uk)]
                 if k + 1 < N:
                     nxt.append(at(lay.q[j, k]) - uk)
@@ -178,15 +184,16 @@ def _smooth_part(lay: OCPLayout, cfg: UASMPCConfig) -> tuple[ca.Function, list[i
                 where.extend(int(i) for i in lay.rate[j, k - 1])
             elif j + 1 < M:
                 start_mode(j + 1, at(lay.c[j, k - 1]))
-    return ca.Function("uasmpc_stage_smooth", [x, P], [f, ca.vertcat(*rows)]), where
+    return ca.vertcat(*res), np.concatenate(weights), np.asarray(modes), ca.vertcat(*rows), where, x, P
 
 
 def _stage_problem(x: ca.MX, P: ca.MX, lay: OCPLayout, kernel: Kernel, cfg: UASMPCConfig) -> tuple[ca.MX, ca.MX]:
-    """Cost and constraint vector (in ``lay`` order) as MX expressions of x and P: one call of
-    the smooth SX part, one call of the keep-out kernel, one permutation into stage order."""
+    """Cost and constraint vector (in ``lay`` order) as MX expressions of x and P: the smooth
+    part as sparse matrix products, one call of the keep-out kernel, one permutation into stage
+    order."""
     A, M, N = cfg.a_max, cfg.modes, cfg.horizon.steps
-    smooth, where = _smooth_part(lay, cfg)
-    f, lin = smooth(x, P)
+    residuals, weights, modes, rows_sx, where, xs, ps = _smooth_part(lay, cfg)
+    f, lin = smooth_part_mx(residuals, weights, modes, rows_sx, xs, ps, x, P, lay.p_blocks["w"][0])
     parts = [lin]
     if A > 0:
         pos_idx = [int(i) for j in range(M) for _ in range(A) for k in range(N) for i in lay.p[j, k]]
