@@ -129,6 +129,10 @@ def test_infeasible_step_returns_the_least_violation_plan(gap):
         prob = planner._problem(inp)
         totals[name] = total_violation(planner, inp, plan.controls @ prob.rot)
         assert totals[name] <= min(grid) + 1e-6
+        # the documented caveat: fewest violated steps means driving through the stopped car's
+        # region (two steps inside it) rather than braking into it for the rest of the horizon
+        assert plan.positions[0, -1, 0] > gap and plan.control[0] > 10.0
+        assert int((plan_margins(planner, plan, inp) < -planner.config.violation_tol).sum()) == 2
     assert totals["fatrop"] == pytest.approx(totals["ipopt"], rel=1e-4)
     # rho is in the exact regime for the violation too: 100 x rho gives the same plan
     stiff = lane_keeping(penalty=100 * ipopt.config.penalty).plan(inp, warm_start=False)
