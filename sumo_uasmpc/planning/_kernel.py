@@ -146,10 +146,10 @@ def row_params(mu: np.ndarray, s3: np.ndarray, half: np.ndarray, mask: np.ndarra
     out[..., 0:2] = mu
     out[..., 2:5] = s3
     out[..., 5:7] = half
-    v1 = np.stack([s3[..., 0], s3[..., 1]], -1) * half[..., 0:1]
-    v2 = np.stack([s3[..., 1], s3[..., 2]], -1) * half[..., 1:2]
-    det_v = np.abs(v1[..., 0] * v2[..., 1] - v1[..., 1] * v2[..., 0])
-    n1sq, n2sq = np.sum(v1 * v1, -1), np.sum(v2 * v2, -1)
+    s11, s12, s22, r1, r2 = s3[..., 0], s3[..., 1], s3[..., 2], half[..., 0], half[..., 1]
+    # v1 = S [R_1, 0]' = R_1 (s11, s12), v2 = R_2 (s12, s22), written out (no temporaries of shape (..., 2))
+    det_v = np.abs(r1 * r2 * (s11 * s22 - s12 * s12))
+    n1sq, n2sq = r1 * r1 * (s11 * s11 + s12 * s12), r2 * r2 * (s12 * s12 + s22 * s22)
     out[..., 7] = 1.0 / n1sq
     out[..., 8] = 1.0 / n2sq
     out[..., 9] = det_v / np.sqrt(n1sq)
