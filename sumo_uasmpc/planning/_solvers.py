@@ -1,0 +1,279 @@
+"""The two solver back ends of UA-SMPC (IPOPT on ``_nlp``, FATROP on ``_ocp``).
+
+A back end turns one step's problem data (``StepData``) and initial controls into a solve and
+returns the planned controls with a status of the common vocabulary (``status``). Both start
+from the given controls (the previous plan shifted, or a simple guess); IPOPT also restarts from
+the previous step's multipliers, shifted by one step (FATROP takes no dual start).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from sumo_uasmpc.planning._nlp import NLPLayout, build_nlp
+from sumo_uasmpc.planning._ocp import build_ocp
+from sumo_uasmpc.planning.config import UASMPCConfig
+from sumo_uasmpc.planning.status import SignalGuard, fatrop_status, ipopt_status
+
+__all__ = ["StepData", "SolveResult", "IpoptBackend", "FatropBackend", "make_backend"]
+
+
+@dataclass(frozen=True)
+class StepData:
+    """One step's problem in the planner frame (what the back ends pack; A = a_max, M = Xi).
+
+    rows: (M, A, N, 13) keep-out row parameters (``_kernel.ROW_PARAMS``); xref: (N, 2)
+    reference positions at steps 1..N [m]; uref: (N, 2) reference velocities [m/s]; w: (M,)
+    mode weights; v0: (2,) current velocity u_{-1} [m/s]; obs: (A, 2) observed neighbour
+    positions [m]; mask: (A,) 1 for a real neighbour; slots: agent id -> slot of this step.
+    """
+
+    rows: np.ndarray
+    xref: np.ndarray
+    uref: np.ndarray
+    w: np.ndarray
+    v0: np.ndarray
+    obs: np.ndarray
+    mask: np.ndarray
+    slots: dict
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """controls: (M, N, 2) planner frame [m/s], or None when the solver raised; status: the
+    common vocabulary ('solved' means converged: the caller checks the keep-out margins);
+    message: the solver's own status; iterations; seconds: wall time of the solver call;
+    warm: what the next step's warm start needs (back-end specific), or None."""
+
+    controls: Optional[np.ndarray]
+    status: str
+    message: str
+    iterations: int
+    seconds: float
+    warm: Optional[dict]
+
+
+def _timed_call(solver, args: dict, stop_on_signal: bool = True):
+    """Call a CasADi solver under a ``SignalGuard``; re-raise what a signal handler raised
+    (``SolveInterrupted`` for Ctrl-C). Returns (solution or None, error message, seconds)."""
+    t0 = time.perf_counter()
+    sol, err = None, ""
+    with SignalGuard(stop=stop_on_signal) as guard:
+        try:
+            sol = solver(**args)
+        except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN etc.)
+            err = str(exc).strip().splitlines()[-1] if str(exc).strip() else "RuntimeError"
+        except KeyboardInterrupt as exc:  # should CasADi pass a Ctrl-C through, it is the same interrupt
+            guard.raised = guard.raised or exc
+    seconds = time.perf_counter() - t0
+    guard.reraise()
+    return sol, err, seconds
+
+
+def _pack(blocks: dict, step: StepData) -> np.ndarray:
+    """The parameter vector of a step (blocks of ``_nlp.parameter_spec``, plus the observed
+    neighbour positions ``o`` of the feedback policy)."""
+    pvec = np.zeros(NLPLayout.size(blocks))
+    for name, value in (("rows", step.rows), ("xref", step.xref), ("uref", step.uref), ("w", step.w),
+                        ("v0", step.v0), ("o", step.obs)):
+        if name in blocks:
+            NLPLayout.put(pvec, blocks, name, value)
+    return pvec
+
+
+class IpoptBackend:
+    """IPOPT on the NLP of ``_nlp`` (two instances: warm and cold start)."""
+
+    name = "ipopt"
+
+    def __init__(self, cfg: UASMPCConfig) -> None:
+        self.cfg = cfg
+        self.built = build_nlp(cfg)
+        self.layout: NLPLayout = self.built.layout
+        self._maps()
+
+    @property
+    def kernel(self):
+        return self.built.kernel
+
+    def pack(self, step: StepData) -> np.ndarray:
+        return _pack(self.layout.p, step)
+
+    def primal(self, u: np.ndarray, slacks: Optional[np.ndarray]) -> np.ndarray:
+        """Decision vector of controls u (M, N, 2) and scaled slacks (M, A, N) (feedback: h = u, K = 0)."""
+        lay, cfg = self.layout, self.cfg
+        xs = np.zeros(NLPLayout.size(lay.x))
+        NLPLayout.put(xs, lay.x, "u0", u[0, 0])
+        NLPLayout.put(xs, lay.x, "U", u[:, 1:])
+        NLPLayout.put(xs, lay.x, "X", cfg.horizon.dt * np.cumsum(u, axis=1))
+        if "S" in lay.x and slacks is not None:
+            NLPLayout.put(xs, lay.x, "S", slacks)
+        if "h0" in lay.x:
+            NLPLayout.put(xs, lay.x, "h0", u[0, 0])
+            NLPLayout.put(xs, lay.x, "H", u[:, 1:])
+        return xs
+
+    def controls(self, xs: np.ndarray) -> np.ndarray:
+        lay = self.layout
+        u0, U = NLPLayout.get(xs, lay.x, "u0"), NLPLayout.get(xs, lay.x, "U")
+        return np.concatenate([np.broadcast_to(u0, (U.shape[0], 1, 2)), U], axis=1)
+
+    def _duals(self, prev: dict, step: StepData) -> tuple[np.ndarray, np.ndarray]:
+        """The previous multipliers shifted by one step (the last repeated); a neighbour's
+        keep-out multipliers follow it to its new slot (none for a new neighbour)."""
+        (dst_x, src_x), (dst_g, src_g) = self._shift_maps
+        lam_x, lam_g = np.zeros(NLPLayout.size(self.layout.x)), np.zeros(NLPLayout.size(self.layout.g))
+        lam_x[dst_x] = prev["lam_x"][src_x]
+        lam_g[dst_g] = prev["lam_g"][src_g]
+        # per-agent blocks: new slot <- old slot of the same agent
+        src_slot = np.full(self.cfg.a_max, -1)
+        for agent, slot in step.slots.items():
+            src_slot[slot] = prev["slots"].get(agent, -1)
+        for vec, old, (dst, src) in ((lam_x, prev["lam_x"], self._agent_map_x), (lam_g, prev["lam_g"], self._agent_map_g)):
+            if dst is None:
+                continue
+            keep = src_slot >= 0  # (A,)
+            vec[dst[:, keep]] = old[src[:, np.maximum(src_slot, 0)][:, keep]]
+        return lam_x, lam_g
+
+    def _maps(self):
+        """Index maps of the one-step shift: static (dst, src) pairs for the controls and the
+        acc, dyn and policy rows, and per-agent (M, A, N) maps (dst by new slot, src by old slot)
+        for the slacks and the keep-out rows."""
+        lay, M, A, N = self.layout, self.cfg.modes, self.cfg.a_max, self.cfg.horizon.steps
+        kk = np.minimum(np.arange(N) + 1, N - 1)  # step k of the new plan was step k + 1
+
+        def idx(blocks, name):
+            sl, shape = blocks[name]
+            return sl.start + np.arange(int(np.prod(shape))).reshape(shape)
+
+        def first_rest(blocks, first, rest):
+            """u_0 / acc_0 shared, then per mode k = 1..N-1: new (k) <- old (k + 1), last repeated."""
+            f, r = idx(blocks, first), idx(blocks, rest)  # (2,), (M, N-1, 2)
+            full = np.concatenate([np.broadcast_to(f, (M, 1, 2)), r], axis=1)  # (M, N, 2)
+            shifted = full[:, kk]
+            return np.concatenate([f, r.ravel()]), np.concatenate([shifted[0, 0], shifted[:, 1:].ravel()])
+
+        dx, sx = first_rest(lay.x, "u0", "U")
+        pairs = [first_rest(lay.g, "acc0", "accU")]
+        if "feq0" in lay.g:
+            pairs.append(first_rest(lay.g, "feq0", "feqU"))
+        dyn = idx(lay.g, "dyn")
+        pairs.append((dyn.ravel(), dyn[:, kk].ravel()))
+        dg, sg = (np.concatenate(parts) for parts in zip(*pairs))
+        self._shift_maps = ((dx, sx), (dg, sg))
+
+        def per_agent(blocks, name):
+            if name not in blocks or A == 0:
+                return None, None
+            block = idx(blocks, name)  # (M, A, N)
+            dst = np.moveaxis(block, 1, 0).reshape(A, -1).T  # (M N, A): by new slot
+            src = np.moveaxis(block[:, :, kk], 1, 0).reshape(A, -1).T  # by old slot, shifted
+            return dst, src
+
+        self._agent_map_x = per_agent(lay.x, "S")
+        self._agent_map_g = per_agent(lay.g, "coll")
+
+    def _bounds(self, step: StepData) -> tuple[np.ndarray, np.ndarray]:
+        lbx, ubx = self.built.lbx, self.built.ubx
+        if "K0" not in self.layout.x:
+            return lbx, ubx
+        # gains of padding slots are fixed to 0 (IPOPT removes fixed variables)
+        lay, A = self.layout, self.cfg.a_max
+        lbx, ubx = lbx.copy(), ubx.copy()
+        keep0 = np.broadcast_to(step.mask[:, None, None], (A, 2, 2)).astype(bool)
+        keep = np.broadcast_to(step.mask[None, None, :, None, None], lay.x["KK"][1]).astype(bool)
+        for name, k in (("K0", keep0), ("KK", keep)):
+            lo, hi = NLPLayout.get(lbx, lay.x, name).copy(), NLPLayout.get(ubx, lay.x, name).copy()
+            lo[~k], hi[~k] = 0.0, 0.0
+            NLPLayout.put(lbx, lay.x, name, lo)
+            NLPLayout.put(ubx, lay.x, name, hi)
+        return lbx, ubx
+
+    def solve(self, step: StepData, u: np.ndarray, slacks: Optional[np.ndarray], prev: Optional[dict]) -> SolveResult:
+        """Solve from controls ``u`` (M, N, 2) and ``slacks`` (M, A, N); warm (with ``prev``'s
+        shifted multipliers) when ``prev`` holds them, else cold. ``prev['violated']`` (the
+        previous step returned a least-violation plan) selects the restart instance."""
+        built = self.built
+        lbx, ubx = self._bounds(step)
+        args = dict(x0=self.primal(u, slacks), p=self.pack(step), lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)
+        solver = built.cold_solver
+        if prev is not None and prev.get("lam_x") is not None:
+            args["lam_x0"], args["lam_g0"] = self._duals(prev, step)
+            solver = built.restart_solver if prev.get("violated") else built.solver
+        sol, err, seconds = _timed_call(solver, args)
+        if sol is None:
+            return SolveResult(None, "numerical_error", err, -1, seconds, None)
+        stats = solver.stats()
+        raw = str(stats.get("return_status", "unknown"))
+        xs = np.asarray(sol["x"]).ravel()
+        warm = {"lam_x": np.asarray(sol["lam_x"]).ravel(), "lam_g": np.asarray(sol["lam_g"]).ravel(),
+                "slots": dict(step.slots)}
+        return SolveResult(self.controls(xs), ipopt_status(raw), raw, int(stats.get("iter_count", -1)), seconds, warm)
+
+    def keepout_multipliers(self, lam_g: np.ndarray) -> np.ndarray:
+        """(M, A, N) multipliers of the keep-out rows (>= 0) from an IPOPT ``lam_g``."""
+        return -NLPLayout.get(lam_g, self.layout.g, "coll")
+
+
+class FatropBackend:
+    """FATROP on the stage-wise problem of ``_ocp`` (primal warm starts only)."""
+
+    name = "fatrop"
+
+    def __init__(self, cfg: UASMPCConfig) -> None:
+        self.cfg = cfg
+        self.built = build_ocp(cfg)
+        self.layout = self.built.layout
+
+    @property
+    def kernel(self):
+        return self.built.kernel
+
+    def pack(self, step: StepData) -> np.ndarray:
+        return _pack(self.layout.p_blocks, step)
+
+    def primal(self, u: np.ndarray, slacks: Optional[np.ndarray]) -> np.ndarray:
+        """Stage-ordered decision vector of controls u (M, N, 2) (u_0 = u[0, 0]) and scaled slacks (M, A, N)."""
+        lay = self.layout
+        xs = np.zeros(lay.size_x)
+        u = u.copy()
+        u[:, 0] = u[0, 0]
+        xs[lay.u] = u
+        xs[lay.p] = self.cfg.horizon.dt * np.cumsum(u, axis=1)
+        xs[lay.q] = u[:, :-1]
+        xs[lay.c] = u[0, 0]
+        if slacks is not None and lay.S.size:
+            xs[lay.S] = slacks
+        return xs
+
+    def controls(self, xs: np.ndarray) -> np.ndarray:
+        return xs[self.layout.u]
+
+    def solve(self, step: StepData, u: np.ndarray, slacks: Optional[np.ndarray], prev: Optional[dict]) -> SolveResult:
+        cfg, built, lay = self.cfg, self.built, self.layout
+        dt = cfg.horizon.dt
+        lbx, ubx = built.lbx.copy(), built.ubx.copy()
+        # u_0's rate bound against v0, folded into its velocity box (the same feasible set)
+        lbx[lay.u[0, 0]] = np.maximum(cfg.v_min, step.v0 + np.asarray(cfg.accel_min) * dt)
+        ubx[lay.u[0, 0]] = np.minimum(cfg.v_max, step.v0 + np.asarray(cfg.accel_max) * dt)
+        x0 = np.clip(self.primal(u, slacks), lbx, ubx)
+        args = dict(x0=x0, p=self.pack(step), lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)
+        sol, err, seconds = _timed_call(built.solver, args, stop_on_signal=False)
+        if sol is None:
+            return SolveResult(None, "numerical_error", err, -1, seconds, None)
+        stats = built.solver.stats()
+        flag = int(stats.get("fatrop", {}).get("return_flag", -1)) if stats.get("return_status") != -1 else -1
+        status, name = fatrop_status(flag)
+        xs = np.asarray(sol["x"]).ravel()
+        return SolveResult(self.controls(xs), status, f"fatrop: {name}", int(stats.get("iter_count", -1)), seconds,
+                           {"lam_x": None, "slots": dict(step.slots)})
+
+
+def make_backend(cfg: UASMPCConfig):
+    """The back end of ``cfg.solver``."""
+    return FatropBackend(cfg) if cfg.solver == "fatrop" else IpoptBackend(cfg)
