@@ -4,9 +4,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
+from typing import TYPE_CHECKING, Optional
 
 from sumo_uasmpc.cli import BadInput
+
+if TYPE_CHECKING:
+    from sumo_uasmpc.sumo.gui import GuiOptions
+
+#: [steps] default of --gui-screenshot-every (one screenshot per simulated second)
+GUI_SCREENSHOT_EVERY = 10
 
 #: Summary metrics printed after a run, in this order, with their display names.
 TABLE_ROWS = [
@@ -66,6 +74,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--density", type=float, help="[veh/h] generated traffic for --net")
     run.add_argument("--seed", type=int, help="random seed (SUMO, numpy, torch)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    gui = run.add_argument_group("live view in sumo-gui (needs an X display; headless: xvfb-run -a)")
+    gui.add_argument("--gui", action="store_true",
+                     help="run the episode in sumo-gui with forecasts, keep-out regions and the plan drawn")
+    gui.add_argument("--gui-delay", type=float, metavar="MS",
+                     help="[ms] at least MS per 0.1 s step, to watch at a human pace (100: real time)")
+    gui.add_argument("--gui-screenshots", type=Path, metavar="DIR", help="write sumo-gui screenshots (PNG) to DIR")
+    gui.add_argument("--gui-screenshot-every", type=int, metavar="K",
+                     help=f"one screenshot every K steps (default {GUI_SCREENSHOT_EVERY})")
     run.set_defaults(handler=_cmd_run)
 
 
@@ -95,17 +111,46 @@ def _run_overrides(args: argparse.Namespace) -> list[str]:
     return out
 
 
+def _gui_options(args: argparse.Namespace) -> Optional[GuiOptions]:
+    """The ``GuiOptions`` of ``--gui`` and its flags (None without ``--gui``); BadInput for
+    flags without ``--gui``, bad values, or no X display (before anything runs)."""
+    flags = {"--gui-delay": args.gui_delay, "--gui-screenshots": args.gui_screenshots,
+             "--gui-screenshot-every": args.gui_screenshot_every}
+    if not args.gui:
+        given = [name for name, value in flags.items() if value is not None]
+        if given:
+            raise BadInput(f"{given[0]}: only valid together with --gui")
+        return None
+    from sumo_uasmpc.sumo.gui import GuiOptions, display_problem
+
+    if args.gui_delay is not None and not (args.gui_delay >= 0 and math.isfinite(args.gui_delay)):
+        raise BadInput(f"--gui-delay: must be a number of milliseconds >= 0 (got {args.gui_delay})")
+    every = GUI_SCREENSHOT_EVERY if args.gui_screenshot_every is None else args.gui_screenshot_every
+    if every < 1:
+        raise BadInput(f"--gui-screenshot-every: must be >= 1 (got {every})")
+    if args.gui_screenshots is not None and args.gui_screenshots.exists() and not args.gui_screenshots.is_dir():
+        raise BadInput(f"--gui-screenshots: {args.gui_screenshots} exists and is not a folder")
+    problem = display_problem()
+    if problem is not None:
+        raise BadInput(problem)
+    return GuiOptions(delay_ms=args.gui_delay or 0.0, screenshots=args.gui_screenshots, screenshot_every=every)
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from sumo_uasmpc.config import load_config
     from sumo_uasmpc.sim.loop import run_episode
 
     cfg = load_config(args.config, _run_overrides(args))
+    gui = _gui_options(args)
     if args.quiet:
         cfg = cfg.model_copy(update={"logging": cfg.logging.model_copy(update={"progress": False})})
     name = cfg.scenario.name or (cfg.scenario.net.name.split(".")[0] if cfg.scenario.net else
                                  cfg.scenario.dir.name if cfg.scenario.dir else "run")
     out = args.out or Path("runs") / f"{name}-{cfg.config_hash()[:8]}"
-    result = run_episode(cfg, out)
+    result = run_episode(cfg, out, gui=gui)
     print(format_summary(result.summary))
     print(f"\nwrote {out}/ (steps.parquet, agents.parquet, summary.json, config.yaml)")
+    if gui is not None and gui.screenshots is not None:
+        shots = sorted(gui.screenshots.glob("step_*.png"))
+        print(f"wrote {len(shots)} screenshots to {gui.screenshots}/")
     return 0

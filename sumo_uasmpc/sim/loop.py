@@ -119,11 +119,13 @@ def run_episode(
     *,
     progress: Optional[bool] = None,
     on_step: Optional[Callable[[int, float], None]] = None,
+    gui=None,
 ) -> EpisodeResult:
     """Run one closed-loop episode and (if ``out_dir``) write its files.
 
     ``on_step(index, time)`` is called after every SUMO step (progress reporting, fault
-    injection in tests).
+    injection in tests). ``gui`` (``sumo.gui.GuiOptions``): run in sumo-gui with the planner's
+    layers drawn; closing its window ends the episode with ``termination = 'closed'``.
 
     Bad input (unknown scenario, edges, network) raises ``ConfigError``/``ScenarioError``
     before anything is written. A SUMO failure mid-episode ends the episode with
@@ -132,7 +134,7 @@ def run_episode(
     from sumo_uasmpc.metrics.closed_loop import EpisodeLog, ttc_series
     from sumo_uasmpc.sim.expert import expert_trajectory
     from sumo_uasmpc.sim.setup import drivable_geometry, lane_polygons, resolve_scenario
-    from sumo_uasmpc.sumo.bridge import EgoSpec, SumoBridge, SumoError
+    from sumo_uasmpc.sumo.bridge import EgoSpec, GuiClosed, SumoBridge, SumoError
 
     show = cfg.logging.progress if progress is None else progress
     with tempfile.TemporaryDirectory(prefix="sumo_uasmpc_") as work:
@@ -153,7 +155,7 @@ def run_episode(
         wall0 = time.perf_counter()
         # observe a few more agents than the planner takes: followers are left out of the plan
         bridge = SumoBridge(run, ego_spec, controlled=True, radius=cfg.scenario.radius,
-                            a_max=cfg.planner.a_max + OBSERVE_EXTRA)
+                            a_max=cfg.planner.a_max + OBSERVE_EXTRA, gui=gui)
         try:
             bridge.start()
             route = bridge.route_lane_shapes()
@@ -164,6 +166,8 @@ def run_episode(
                          on_step)
             termination = loop.drive(scenario.time_limit, show)
             teleports = bridge.teleports()
+        except GuiClosed:  # the user closed the sumo-gui window: a clean end, files are written
+            termination, teleports = "closed", bridge.teleports()
         except SumoError as exc:
             termination = f"error: {exc}"
             log.warning("episode ended by a SUMO error: %s", exc)
@@ -356,7 +360,9 @@ class _Loop:
         if plan is None:
             ref = self.reference(obs, s_now, stop, pending.speed_caps if pending is not None else ())
             plan = self.planner.plan(PlannerInput(obs.ego, agents, kept, ref))
-        return _Decision(plan, len(agents), gate, predictions, 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1))
+        decision = _Decision(plan, len(agents), gate, predictions, 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1))
+        self.bridge.show_plan(obs, agents, kept, plan, cfg.planner)  # sumo-gui only
+        return decision
 
     def reference(self, obs: Observation, s_now: float, stop: Optional[float], caps=()):
         ego_cfg, limit = self.cfg.ego, obs.speed_limit

@@ -2,7 +2,9 @@
 
 One ``SumoBridge`` runs one headless SUMO simulation in this process: it inserts the ego,
 observes its neighbours, moves the ego where the planner says (``inject``) and steps SUMO, whose
-drivers react to the ego like to any other vehicle.
+drivers react to the ego like to any other vehicle. Given ``gui=GuiOptions(...)`` it runs the same
+simulation in sumo-gui instead, driven through ``traci`` (the same API), and ``show_plan``
+draws the planner's layers there (``sumo.gui``, the only module with sumo-gui specifics).
 
 libsumo facts this module is built around (SUMO 1.28):
 
@@ -44,7 +46,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Optional
+from typing import TYPE_CHECKING, Any, Iterator, Optional
 
 import numpy as np
 
@@ -58,6 +60,9 @@ from sumo_uasmpc.sumo.angles import (
 from sumo_uasmpc.sumo.classes import class_of, one_hot
 from sumo_uasmpc.sumo.runtime import safety_arguments, sumo_binary
 from sumo_uasmpc.types import AgentState, EgoState, LinkAhead, Observation
+
+if TYPE_CHECKING:
+    from sumo_uasmpc.sumo.gui import GuiOptions, LiveView
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +82,10 @@ class SumoError(RuntimeError):
     def __init__(self, reason: str) -> None:
         super().__init__(reason)
         self.reason = reason
+
+
+class GuiClosed(SumoError):
+    """The user closed the sumo-gui window: the episode ends (termination ``closed``)."""
 
 
 def _libsumo() -> Any:
@@ -182,6 +191,8 @@ class SumoBridge:
     last ``history_steps + 1`` centre positions, ``history_stride`` simulation steps apart
     (history is recorded every step for every agent within ``radius``).
 
+    gui: run in sumo-gui through TraCI (``sumo.gui.GuiOptions``) instead of headless libsumo.
+
     Use as a context manager; ``__enter__`` does not start SUMO, ``__exit__`` always closes it.
     """
 
@@ -195,6 +206,7 @@ class SumoBridge:
         a_max: int = 16,
         history_steps: int = 20,
         history_stride: int = 1,
+        gui: Optional["GuiOptions"] = None,
     ) -> None:
         if not radius > 0:
             raise ValueError(f"radius must be > 0, got {radius}")
@@ -225,6 +237,11 @@ class SumoBridge:
         self._lane_cache: Optional[list[tuple[str, np.ndarray, float]]] = None
         self._last_speed_limit = float("nan")
         self._first_lane_index = 0
+        self._view: Optional["LiveView"] = None
+        if gui is not None:
+            from sumo_uasmpc.sumo.gui import LiveView
+
+            self._view = LiveView(gui)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -242,6 +259,8 @@ class SumoBridge:
         except SumoError:
             raise
         except Exception as exc:  # libsumo raises TraCIException, FatalTraCIError, RuntimeError
+            if self._view is not None and self._view.window_closed(exc):
+                raise GuiClosed(f"the sumo-gui window was closed at t={self._time:.2f} s") from exc
             raise SumoError(f"{what} failed at t={self._time:.2f} s: {exc}") from exc
 
     def start(self) -> None:
@@ -264,9 +283,15 @@ class SumoBridge:
         for path in (self.run.net_file, *self.run.route_files, *self.run.additional_files):
             if not Path(path).is_file():
                 raise SumoError(f"SUMO input file not found: {path}")
-        self._ls = _libsumo()
-        with self._call("starting SUMO"):
-            self._ls.start(self.run.command())
+        if self._view is None:
+            self._ls = _libsumo()
+            with self._call("starting SUMO"):
+                self._ls.start(self.run.command())
+        else:
+            try:
+                self._ls = self._view.launch(self.run.command())
+            except RuntimeError as exc:
+                raise SumoError(str(exc)) from exc
         _ACTIVE = self
         self._started = True
         try:
@@ -328,6 +353,8 @@ class SumoBridge:
             )
             self._first_lane_index = int(ls.vehicle.getLaneIndex(vid))
             self._last_speed_limit = float(ls.lane.getMaxSpeed(ls.vehicle.getLaneID(vid)))
+            if self._view is not None:
+                self._view.follow(ls, vid)
         # populate the neighbours of the insertion step without advancing time
         self._refresh_agents()
 
@@ -336,7 +363,10 @@ class SumoBridge:
         global _ACTIVE
         if self._started:
             try:
-                self._ls.close()
+                if self._view is not None:
+                    self._view.close(self._ls)
+                else:
+                    self._ls.close()
             except Exception as exc:  # a dead simulation may refuse to close; it is gone anyway
                 log.debug("libsumo.close(): %s", exc)
             self._started = False
@@ -388,6 +418,8 @@ class SumoBridge:
                 _collision_dict(c) for c in ls.simulation.getCollisions()
                 if vid in (c.collider, c.victim)
             ]
+            if self._view is not None:
+                self._view.stepped()
         if self._ego_in and not self._ego_arrived:
             self._refresh_agents()
 
@@ -585,6 +617,18 @@ class SumoBridge:
                 vid, "", -1, float(front[0]), float(front[1]), heading_to_sumo_angle(heading),
                 keepRoute=3,
             )
+
+    def show_plan(self, obs: Observation, agents: tuple[AgentState, ...], predictions: tuple,
+                  plan: Any, planner: Any) -> None:
+        """Draw one step's forecasts, keep-out regions and plan in sumo-gui (``sumo.gui``);
+        nothing headless. ``agents`` and ``predictions`` are the ones the planner planned
+        with, ``planner`` carries its ``p``, ``alpha`` and ``modes``. Takes effect at the next
+        ``step()``, which is what sumo-gui displays (and screenshots)."""
+        if self._view is None:
+            return
+        self._require()
+        with self._call("drawing in sumo-gui"):
+            self._view.draw(self._ls, obs, agents, predictions, plan, planner)
 
     # ------------------------------------------------------------------ road geometry
 
