@@ -334,7 +334,9 @@ class Plan:
     cost_terms: {'tracking', 'control', 'smoothness', 'total'} of the returned plan;
     violation: the returned plan's largest keep-out violation, max over agents, modes and steps
     of max(0, -margin) [Mahalanobis units] (0 for a plan that keeps out of every region);
-    solver_message: the solver's own status (e.g. ``Solve_Succeeded``) and notes.
+    solver_message: the solver's own status (e.g. ``Solve_Succeeded``) and notes;
+    reference_headings: (N,) [rad] heading of the reference at steps 1..N (the direction the
+    lateral weight and the 'path' keep-out frame use), or None.
     """
 
     control: np.ndarray
@@ -349,6 +351,7 @@ class Plan:
     cost_terms: dict = field(default_factory=dict)
     violation: float = 0.0
     solver_message: str = ""
+    reference_headings: Optional[np.ndarray] = None
 
     def __post_init__(self) -> None:
         if self.fallback not in ("none", "shifted", "brake"):

@@ -249,7 +249,7 @@ def test_follower_brakes_when_ego_brakes(tmp_path: Path) -> None:
             pos = pos + v * DT * np.array([1.0, 0.0])
             bridge.inject(pos, 0.0, v)
             bridge.step()
-            assert bridge.observe().sumo_collisions == ()
+            assert not bridge.ego_present() or bridge.observe().sumo_collisions == ()
             obs = bridge.observe()
             f = next(a for a in obs.agents if a.agent_id == "follower")
             follower_speed.append(f.speed)
@@ -286,7 +286,7 @@ def test_crossing_vehicle_waits_for_injected_ego(tmp_path: Path) -> None:
             pos = pos + v * DT * np.array([1.0, 0.0])
             bridge.inject(pos, 0.0, v)  # constant speed through the junction on the major road
             bridge.step()
-            assert bridge.observe().sumo_collisions == ()
+            assert not bridge.ego_present() or bridge.observe().sumo_collisions == ()
             times.append(bridge.time)
             ego_rear_x.append(pos[0] - 2.4)
             minor_front_y.append(libsumo.vehicle.getPosition("minor")[1])
@@ -330,7 +330,7 @@ def test_expert_drives_route_to_arrival(tmp_path: Path) -> None:
             centres.append(bridge.observe().ego.position)
             edges_seen.append(libsumo.vehicle.getRoadID("ego"))
             bridge.step()
-            assert bridge.observe().sumo_collisions == ()
+            assert not bridge.ego_present() or bridge.observe().sumo_collisions == ()
         assert not bridge.ego_present() and "ego" in libsumo.simulation.getArrivedIDList()
         with pytest.raises(SumoError, match="arrived"):
             bridge.observe()

@@ -50,7 +50,8 @@ def test_compiled_kernel_reproduces_the_recorded_solutions(data):
     to 1e-9 on every step it solved within 50 iterations, and on >= 95 % of all it solved (a
     path of 60-90 iterations is sensitive to rounding in the last digit)."""
     # the recording planner's problem and options: hard rows, monotone barrier for cold starts
-    planner = make(data, penalty=None, infeasible="fallback", mu_strategy_restart="monotone")
+    planner = make(data, penalty=None, infeasible="fallback", mu_strategy_restart="monotone",
+                   lateral_weight=1.0, keepout_frame="current")
     assert planner.kernel.compiled
     plans = cold_plans(planner, data)
     solved = np.flatnonzero(data["ref_success"])
@@ -87,7 +88,8 @@ def test_soft_rows_agree_with_the_hard_problem_where_it_is_feasible(data):
     >= 90 % of the steps and on every step the hard one solved within 50 iterations (on the long
     paths the soft problem may stop earlier at a local least-violation plan). Where the hard
     problem is infeasible, the soft one still returns a plan instead of a proof, and with the
-    default options (adaptive barrier on restarts) it solves at least as many steps."""
+    default options (adaptive barrier on restarts) it solves at least as many steps and returns
+    a plan on >= 90 % of them within 100 iterations, on all within 200."""
     hard = cold_plans(make(data, penalty=None, infeasible="fallback", mu_strategy_restart="monotone"), data)
     soft = cold_plans(make(data, mu_strategy_restart="monotone"), data)
     both = [(h, s) for h, s in zip(hard, soft) if h.status == "solved"]
@@ -102,7 +104,11 @@ def test_soft_rows_agree_with_the_hard_problem_where_it_is_feasible(data):
     assert infeasible and sum(s.status in ("solved", "violation") for s in infeasible) >= 0.8 * len(infeasible)
     default = cold_plans(make(data), data)
     assert sum(p.status == "solved" for p in default) >= len(both)
-    assert sum(p.status in ("solved", "violation") for p in default) >= 0.95 * len(default)
+    # cold starts of infeasible steps are the slowest solves: a few need more than the default
+    # 100 iterations to reach their least-violation plan (in closed loop they are warm-started)
+    assert sum(p.status in ("solved", "violation") for p in default) >= 0.9 * len(default)
+    longer = cold_plans(make(data, max_iter=200), data)
+    assert all(p.status in ("solved", "violation") for p in longer)
 
 
 def test_ipopt_and_fatrop_agree(data):

@@ -204,7 +204,7 @@ def test_warm_start_multipliers_shift_one_step_and_follow_their_agent():
     rng = np.random.default_rng(1)
     prev = {"lam_x": rng.normal(size=NLPLayout.size(lay.x)), "lam_g": rng.normal(size=NLPLayout.size(lay.g)),
             "slots": {"a": 0, "b": 1, "c": 2}}
-    step = StepData(None, None, None, None, None, None, None, {"b": 0, "c": 2, "d": 1})
+    step = StepData(None, None, None, None, None, None, None, {"b": 0, "c": 2, "d": 1}, None)
     lam_x, lam_g = backend._duals(prev, step)
     old_coll, new_coll = NLPLayout.get(prev["lam_g"], lay.g, "coll"), NLPLayout.get(lam_g, lay.g, "coll")
     assert np.array_equal(new_coll[:, 0, :-1], old_coll[:, 1, 1:])  # b: slot 1 -> 0, one step on

@@ -21,7 +21,7 @@ def test_keepout_polygon_is_the_closed_form_keepout_boundary():
     cov = np.array([[0.8, 0.3], [0.3, 0.4]])
     half, p = (3.2, 1.4), 0.9
     radius = chi2_radius(p)
-    poly = keepout_polygon(mean, cov, radius, half, ego_heading=0.0, n=400)
+    poly = keepout_polygon(mean, cov, radius, half, angle=0.0, n=400)
     margins = np.array([keepout_margin(x, mean, cov, half, p) for x in poly])
     assert np.all(np.abs(margins) < 2e-3 * radius), margins.min()
     outward = mean + 1.05 * (poly - mean)
@@ -29,7 +29,7 @@ def test_keepout_polygon_is_the_closed_form_keepout_boundary():
     assert all(keepout_margin(x, mean, cov, half, p) > 0 for x in outward)
     assert all(keepout_margin(x, mean, cov, half, p) < 0 for x in inward)
     # the rectangle turns with the ego: at 90 degrees the long side is along y
-    turned = keepout_polygon(mean, np.eye(2) * 1e-8, radius, (3.0, 1.0), ego_heading=np.pi / 2)
+    turned = keepout_polygon(mean, np.eye(2) * 1e-8, radius, (3.0, 1.0), angle=np.pi / 2)
     extent = turned.max(axis=0) - turned.min(axis=0)
     assert extent[1] == pytest.approx(6.0, abs=0.01) and extent[0] == pytest.approx(2.0, abs=0.01)
 

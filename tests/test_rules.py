@@ -76,7 +76,7 @@ def test_approach_caps_slow_down_gently_to_the_yield_speed_at_the_line():
     assert np.all(np.diff(v[s[1:] < 100.0]) <= 0.0)  # slowing down on the approach
 
 
-def _plan(positions: np.ndarray, status: str = "Solve_Succeeded", success: bool = True) -> Plan:
+def _plan(positions: np.ndarray, status: str = "solved", success: bool = True) -> Plan:
     controls = np.diff(positions, axis=1) / SHORT.dt
     return Plan(control=controls[0, 0], positions=positions, controls=controls,
                 mode_weights=np.full(len(positions), 1.0 / len(positions)), status=status, success=success,
@@ -96,8 +96,9 @@ def test_a_plan_is_clear_only_if_it_drives_into_the_junction_without_hesitating(
     # does not reach the junction within the horizon: not clear either
     slow = np.stack([92.0 + 0.2 * SHORT.dt * np.arange(11), np.zeros(11)], axis=1)[None]
     assert not rules.plan_is_clear(_plan(slow), ref, PATH, zone, 92.0, 4.8)
-    # a failed solve is never clear
-    assert not rules.plan_is_clear(_plan(straight, "Infeasible_Problem_Detected", False), ref, PATH, zone, 92.0, 4.8)
+    # a failed solve is never clear, nor is a least-violation plan
+    assert not rules.plan_is_clear(_plan(straight, "violation", True), ref, PATH, zone, 92.0, 4.8)
+    assert not rules.plan_is_clear(_plan(straight, "infeasible", False), ref, PATH, zone, 92.0, 4.8)
 
 
 def _crossing(arrival: float, speed: float = 10.0) -> tuple[AgentState, GMMPrediction]:

@@ -6,7 +6,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from sumo_uasmpc.planning._kernel import keepout_row_sx, row_params
+from sumo_uasmpc.planning._kernel import NQ, keepout_row_sx, row_params
 from sumo_uasmpc.planning._nlp import NLPLayout
 from sumo_uasmpc.planning.base import Planner
 from sumo_uasmpc.planning.collision import in_collision, keepout_margins, overlap_half_extents, signed_keepout_margins
@@ -55,12 +55,29 @@ def cv_prediction(a: AgentState, var0=0.02, growth=0.0, extra_modes=()) -> GMMPr
     return GMMPrediction(a.agent_id, w, means, covs.copy(), DT)
 
 
+def in_rectangle_frame(pos, mu, cov, angle):
+    """Positions relative to the means and covariances seen in the overlap rectangles' frames
+    (rotated by ``angle``): pos, mu (..., 2), cov (..., 2, 2), angle (...). The closed forms
+    of ``collision`` (axis-aligned rectangles) then apply with mean 0."""
+    c, s = np.cos(angle), np.sin(angle)
+    r = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (..., 2, 2) frame -> planner
+    d = np.einsum("...ba,...b->...a", r, np.asarray(pos) - mu)
+    return d, np.einsum("...ba,...bc,...cd->...ad", r, cov, r)
+
+
+def margins_of(prob, pos, i, p, fn=keepout_margins):
+    """Closed-form margins (M, N) of positions pos (M, N, 2) against agent slot i, in the
+    rectangles' own frames (an independent reference for the kernel's rotation)."""
+    d, cov = in_rectangle_frame(pos, prob.mu[:, i], prob.cov[:, i], prob.angle[:, i])
+    return fn(d, np.zeros(2), cov, prob.half[:, i], p)
+
+
 def plan_margins(planner: UASMPC, plan, inp: PlannerInput) -> np.ndarray:
     """Keep-out margins (numpy reference) of every planned point against every agent and the
     mode it is planned for (planner frame, alpha applied), shape (M, A, N)."""
     prob = planner._problem(inp)  # same frame conversion as plan(); recomputed independently below
     pos = (plan.positions[:, 1:] - inp.ego.position) @ rot(inp.ego.heading)
-    m = keepout_margins(pos[:, None], prob.mu, prob.cov, prob.half[None, :, None], planner.config.p)
+    m = np.stack([margins_of(prob, pos, i, planner.config.p) for i in range(len(prob.mask))], axis=1)
     return np.where(prob.mask[None, :, None] > 0, m, np.inf)
 
 
@@ -160,7 +177,7 @@ def test_no_neighbours_tracks_reference(small, heading, curvature):
     )
     # never worse than following the reference exactly (whose only cost is its own smoothness)
     prob = small._problem(PlannerInput(ego_at(origin, heading, 10.0), (), (), ref))
-    ref_cost = cost_terms(np.broadcast_to(prob.uref, (2, N, 2)), prob.xref, prob.uref, prob.v0, prob.w, small.config)
+    ref_cost = cost_terms(np.broadcast_to(prob.uref, (2, N, 2)), prob.xref, prob.uref, prob.v0, prob.w, small.config, prob.nref)
     assert plan.cost_terms["total"] <= ref_cost["total"] + 1e-6
     if curvature == 0:
         assert plan.cost_terms["total"] < 1e-3
@@ -249,8 +266,8 @@ def test_two_mode_prediction_is_safe_under_both_modes():
     assert plan.positions[1, -1, 0] < plan.positions[0, -1, 0] - 1.0
     # and the straight-mode plan would be unsafe in the cut-in mode (the modes really differ)
     prob = planner._problem(inp)
-    pos0 = plan.positions[0, 1:]
-    assert keepout_margins(pos0, prob.mu[1, 0], prob.cov[1, 0], prob.half[0], 0.95).min() < 0
+    pos0 = np.broadcast_to(plan.positions[0, 1:], prob.mu[:, 0].shape)  # the straight mode's plan, both modes
+    assert margins_of(prob, pos0, 0, 0.95)[1].min() < 0
 
 
 def test_infeasible_start_falls_back_without_raising(small_fallback):
@@ -382,7 +399,7 @@ def test_nlp_constraint_equals_closed_form():
             w = rng.dirichlet(np.ones(k))
             agents.append(a)
             preds.append(GMMPrediction(a.agent_id, w, means, covs, DT))
-        inp = PlannerInput(ego, tuple(agents), tuple(preds), straight_ref(ego.position, ego.heading, 10.0))
+        inp = PlannerInput(ego, tuple(agents), tuple(preds), straight_ref(ego.position, ego.heading, 10.0, curvature=0.08))
         prob = planner._problem(inp)
         pvec = planner._pack(prob)
         xs = np.zeros(NLPLayout.size(lay.x))  # slacks S = 0: the rows are the margins themselves
@@ -395,9 +412,10 @@ def test_nlp_constraint_equals_closed_form():
             if prob.mask[i] == 0:
                 assert np.allclose(coll[:, i], 1.0)
                 continue
-            ref = keepout_margins(pos, prob.mu[:, i], prob.cov[:, i], prob.half[i], 0.9)
-            sref = signed_keepout_margins(pos, prob.mu[:, i], prob.cov[:, i], prob.half[i], 0.9)
-            outside = ~in_collision(pos, prob.mu[:, i], prob.half[i])
+            ref = margins_of(prob, pos, i, 0.9)
+            sref = margins_of(prob, pos, i, 0.9, signed_keepout_margins)
+            d, _ = in_rectangle_frame(pos, prob.mu[:, i], prob.cov[:, i], prob.angle[:, i])
+            outside = ~in_collision(d, np.zeros(2), prob.half[:, i])
             assert np.allclose(coll[:, i][outside], ref[outside], atol=1e-6, rtol=0)
             assert np.allclose(coll[:, i], sref, atol=1e-6, rtol=0)
             assert np.all((coll[:, i] >= 0) == (ref >= 0))
@@ -407,7 +425,7 @@ def test_nlp_constraint_equals_closed_form():
 
 
 def test_signed_distance_has_escape_gradient_at_rectangle_centre():
-    x, q = ca.SX.sym("x", 2), ca.SX.sym("q", 13)
+    x, q = ca.SX.sym("x", 2), ca.SX.sym("q", NQ)
     grad = ca.Function("g", [x, q], [ca.gradient(keepout_row_sx(x, q), x)])
     s3 = np.array([3.0, 0.5, 2.0])  # (s11, s12, s22) of an SPD Sigma^-1/2
     params = row_params(np.zeros(2), s3, np.array([4.0, 2.0]), np.array(1.0), 2.45)

@@ -33,6 +33,7 @@ TABLE_ROWS = [
     ("min_distance_m", "min distance [m]"),
     ("solver_failures", "solver failures"),
     ("fallback_steps", "fallback steps"),
+    ("violation_steps", "least-violation steps"),
     ("plan_time_ms_median", "plan time median [ms]"),
     ("plan_time_ms_p95", "plan time p95 [ms]"),
     ("steps", "steps"),

@@ -106,6 +106,17 @@ class PlannerConfig(_Strict):
     horizon: 'short' (3 s at 0.3 s) or 'long' (8 s at 0.8 s); p: per-step chance level;
     alpha: covariance scale (Sigma -> alpha Sigma); policy: 'mode_controls' (fast default, same
     optimum) or 'feedback' (the paper's h + K gains); modes: Xi; a_max: padded neighbour count.
+    solver: 'ipopt' or 'fatrop' (both exact, ``planning.config.UASMPCConfig``); infeasible:
+    what a step with no feasible plan returns: 'least_violation' (the exact-penalty plan of
+    least keep-out violation, status 'violation') or 'fallback' (the previous plan shifted,
+    else braking); penalty: the exact penalty's weight; max_iter: the iteration limit, which
+    is what bounds a solve (a time limit would make results depend on the machine's load:
+    max_cpu_time is only a safety net).
+    lateral_weight: the tracking weight across the reference path is ``lateral_weight`` x q
+    (1: the paper's isotropic Q; 10 by default: with an isotropic Q the expected cost trades a
+    metre off the lane for a metre of progress, and the plan left the road to pass stopped cars
+    and cut turns, measured); keepout_frame: 'path' (default) or 'current' (the paper's overlap
+    rectangles; ``planning.keepout``).
     q, r1, r2: the cost weights Q, R1, R2 (diagonal, equal on both axes). The paper gives no
     values. R2 penalises the change of velocity per step, so with one number for both horizons
     the long horizon's 0.8 s steps would penalise the turning itself (v omega dt per step)
@@ -121,11 +132,22 @@ class PlannerConfig(_Strict):
     policy: Literal["mode_controls", "feedback"] = "mode_controls"
     modes: int = Field(default=3, ge=1, le=10)
     a_max: int = Field(default=8, ge=0, le=64)
-    max_cpu_time: float = Field(default=0.2, gt=0, le=10, description="[s] IPOPT time limit per solve")
+    solver: Literal["ipopt", "fatrop"] = "ipopt"
+    infeasible: Literal["least_violation", "fallback"] = "least_violation"
+    penalty: float = Field(default=1.0e5, gt=0, le=1e9, description="exact-penalty weight of the keep-out slacks")
+    max_iter: int = Field(default=100, ge=1, le=10000, description="solver iteration limit per solve")
+    max_cpu_time: float = Field(default=5.0, gt=0, le=60,
+                                description="[s] IPOPT time limit per solve (a safety net: max_iter decides)")
     q: float = Field(default=1.0, gt=0, le=1e4, description="tracking weight Q (both axes) [1/m^2]")
     r1: float = Field(default=0.5, gt=0, le=1e4, description="control-tracking weight R1 [s^2/m^2]")
     r2: float = Field(default=2.0, gt=0, le=1e4,
                       description="smoothness weight R2 at dt = 0.3 s [s^2/m^2]; scaled by (0.3 s / dt)^2")
+    lateral_weight: float = Field(default=10.0, ge=1, le=1e4,
+                                  description="tracking weight across the reference path, as a multiple of q "
+                                              "(1: the paper's isotropic cost)")
+    keepout_frame: Literal["path", "current"] = Field(
+        default="path", description="overlap rectangles follow the reference and predicted headings ('path') "
+                                    "or use the current headings for the whole horizon ('current', the paper)")
 
 
 #: [s] the planner step at which ``PlannerConfig.r2`` is given (the short horizon's dt).

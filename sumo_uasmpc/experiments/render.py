@@ -63,6 +63,10 @@ class RunLog:
     def modes(self) -> int:
         return int(self.config.get("planner", {}).get("modes", 3))
 
+    @property
+    def keepout_frame(self) -> str:
+        return str(self.config.get("planner", {}).get("keepout_frame", "path"))
+
 
 def _lanes(net_file: Optional[str]) -> tuple:
     if not net_file or not Path(net_file).is_file():
@@ -115,15 +119,16 @@ def ellipse_points(mean: np.ndarray, cov: np.ndarray, radius: float, n: int = 48
 
 
 def keepout_polygon(mean: np.ndarray, cov: np.ndarray, radius: float, half: tuple[float, float],
-                    ego_heading: float, n: int = 48) -> np.ndarray:
+                    angle: float, n: int = 48) -> np.ndarray:
     """(M, 2) [m] convex boundary of the keep-out region ``E (+) R`` around one predicted agent
     position: E the level-p ellipse (``radius = sqrt(chi2.ppf(p, 2))``), R the overlap rectangle
-    of half-extents ``half`` [m], axis-aligned in the ego frame (``ego_heading`` [rad]). Both
-    are convex, so the Minkowski sum is the convex hull of the pairwise vertex sums."""
+    of half-extents ``half`` [m] whose axes point at ``angle`` [rad] (``planning.keepout``:
+    the reference's heading at that step, or the ego's current one). Both are convex, so the
+    Minkowski sum is the convex hull of the pairwise vertex sums."""
     from scipy.spatial import ConvexHull
 
     ell = ellipse_points(mean, cov, radius, n)
-    c, s = math.cos(ego_heading), math.sin(ego_heading)
+    c, s = math.cos(angle), math.sin(angle)
     rot = np.array([[c, -s], [s, c]])
     corners = np.array([[sx * half[0], sy * half[1]] for sx in (-1, 1) for sy in (-1, 1)]) @ rot.T
     pts = (ell[:, None, :] + corners[None, :, :]).reshape(-1, 2)
@@ -142,7 +147,8 @@ def draw_scene(ax: Any, run: RunLog, step: int) -> list:
     from matplotlib.patches import Ellipse, Polygon as MplPolygon
 
     from sumo_uasmpc.metrics.geometry import footprint_corners
-    from sumo_uasmpc.planning.collision import chi2_radius, overlap_half_extents
+    from sumo_uasmpc.planning.collision import chi2_radius
+    from sumo_uasmpc.planning.keepout import overlap_geometry
 
     ego = run.steps.iloc[step]
     t = float(ego["t"])
@@ -154,6 +160,11 @@ def draw_scene(ax: Any, run: RunLog, step: int) -> list:
 
     preds = _rows_at(run.predictions, t)
     by_agent = {a.agent_id: a for a in agents.itertuples()}
+    plan = _rows_at(run.plans, t)
+    ego_heading = float(ego["heading"])
+    ref_headings = None
+    if not plan.empty and "reference_headings" in plan.columns and len(plan.iloc[0]["reference_headings"]):
+        ref_headings = np.asarray(plan.iloc[0]["reference_headings"], dtype=float)
     for row in preds.itertuples():
         k, n = int(row.modes), int(row.steps)
         w = np.asarray(row.weights, dtype=float)
@@ -161,6 +172,11 @@ def draw_scene(ax: Any, run: RunLog, step: int) -> list:
         covs = run.alpha * np.asarray(row.covs, dtype=float).reshape(k, n, 2, 2)
         agent = by_agent.get(row.agent_id)
         top = set(np.argsort(-w, kind="stable")[: run.modes].tolist())
+        if agent is not None:  # the planner's overlap rectangles (planning.keepout), world frame
+            frame = run.keepout_frame if ref_headings is not None and len(ref_headings) == n else "current"
+            half, rect_angle = overlap_geometry(frame, float(ego["length"]), float(ego["width"]), ego_heading,
+                                           ref_headings, agent.length, agent.width, agent.heading,
+                                           np.array([agent.x, agent.y]), means, float(row.dt))
         for j in range(k):
             start = np.array([[agent.x, agent.y]]) if agent is not None else means[j, :1]
             path = np.vstack([start, means[j]])
@@ -174,9 +190,7 @@ def draw_scene(ax: Any, run: RunLog, step: int) -> list:
                 ax.add_patch(e)
                 artists.append(e)
                 if j in top and agent is not None:
-                    half = overlap_half_extents(float(ego["length"]), float(ego["width"]), agent.length,
-                                                agent.width, agent.heading - float(ego["heading"]))
-                    poly = keepout_polygon(means[j, kk], covs[j, kk], radius, half, float(ego["heading"]))
+                    poly = keepout_polygon(means[j, kk], covs[j, kk], radius, half[j, kk], float(rect_angle[j, kk]))
                     patch = MplPolygon(poly, closed=True, fc=KEEPOUT_COLOR, ec="none", alpha=0.07, zorder=2)
                     ax.add_patch(patch)
                     artists.append(patch)
@@ -188,7 +202,6 @@ def draw_scene(ax: Any, run: RunLog, step: int) -> list:
         ax.add_patch(patch)
         artists.append(patch)
 
-    plan = _rows_at(run.plans, t)
     for row in plan.itertuples():
         pos = np.asarray(row.positions, dtype=float).reshape(int(row.modes), int(row.points), 2)
         for j in range(pos.shape[0]):

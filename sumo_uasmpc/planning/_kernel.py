@@ -5,7 +5,7 @@ one mode and one step (``keepout_row_sx``); a step's problem has ``n = Xi * A_ma
 The NLPs evaluate all rows with one call of a batched function whose derivatives are batched
 too, so that the solvers never walk a per-row graph:
 
-    rows(X (2, n), Q (13, n)) -> g (1, n)
+    rows(X (2, n), Q (15, n)) -> g (1, n)
     jac_rows                  -> dg/dX: row r depends on column r of X only (2 entries)
     adj1_rows                 -> lam' dg/dX, as (2, n)
     jac_adj1_rows             -> d(lam' dg/dX)/dX: n diagonal 2x2 blocks (the rows' Hessians)
@@ -25,9 +25,12 @@ file is rebuilt before it is ever opened), and its four functions must reproduce
 interpreted evaluation on a fixed probe. Without a working compiler the interpreted evaluator
 is used (the same expressions run by CasADi's SX virtual machine) and a warning is logged once.
 
-Row parameters q (13,), in this order (``ROW_PARAMS``): mu (2) [m]; s11, s12, s22 of
-S = (alpha Sigma)^{-1/2} [1/m]; R_1, R_2 [m]; 1/|v1|^2, 1/|v2|^2, |det V|/|v1|, |det V|/|v2|
-(``v1 = S [R_1, 0]'``, ``v2 = S [0, R_2]'``); mask (1 real neighbour, 0 padding); sqrt(beta).
+Row parameters q (15,), in this order (``ROW_PARAMS``): mu (2) [m] (planner frame); s11, s12,
+s22 of S = (alpha Sigma')^{-1/2} [1/m] with Sigma' the covariance in the rectangle's frame;
+R_1, R_2 [m]; 1/|v1|^2, 1/|v2|^2, |det V|/|v1|, |det V|/|v2| (``v1 = S [R_1, 0]'``,
+``v2 = S [0, R_2]'``); mask (1 real neighbour, 0 padding); sqrt(beta); cos, sin of the angle of
+the overlap rectangle's axes in the planner frame (1, 0: the planner frame itself, the
+paper's axis-aligned rectangle; see ``UASMPCConfig.keepout_frame``).
 """
 
 from __future__ import annotations
@@ -46,7 +49,7 @@ from typing import Optional
 import casadi as ca
 import numpy as np
 
-from sumo_uasmpc.planning.collision import inv_sqrt_2x2
+from sumo_uasmpc.planning.collision import inv_sqrt_2x2, rotate_inv_sqrt
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +57,7 @@ __all__ = ["ROW_PARAMS", "keepout_row_sx", "keepout_rows_np", "row_function", "r
 
 ROW_PARAMS = (
     "mu_x", "mu_y", "s11", "s12", "s22", "R1", "R2",
-    "inv_v1_sq", "inv_v2_sq", "det_over_v1", "det_over_v2", "mask", "radius",
+    "inv_v1_sq", "inv_v2_sq", "det_over_v1", "det_over_v2", "mask", "radius", "cos", "sin",
 )
 NQ = len(ROW_PARAMS)
 _SQRT_EPS = 1e-12  # inside sqrt(.) so that derivatives stay finite at distance 0 (shift < 1e-6)
@@ -64,7 +67,7 @@ _warned_no_compiler = False
 
 
 def keepout_row_sx(x: ca.SX, q: ca.SX) -> ca.SX:
-    """Masked signed keep-out margin of position ``x`` (2,) [m] for row parameters ``q`` (13,).
+    """Masked signed keep-out margin of position ``x`` (2,) [m] for row parameters ``q`` (15,).
 
     Returns ``mask * (sd - sqrt(beta)) + (1 - mask)``: a padding row is the constant 1 >= 0.
     ``sd`` is the signed Euclidean distance from ``z = S (x - mu)`` to the parallelogram
@@ -76,8 +79,9 @@ def keepout_row_sx(x: ca.SX, q: ca.SX) -> ca.SX:
     the distance to the boundary, which keeps a gradient out of the region. Equal to
     ``collision.signed_keepout_margins`` (four edges) up to rounding.
     """
-    mu0, mu1, s11, s12, s22, r1, r2, inv_v1, inv_v2, dv1, dv2, mask, radius = (q[i] for i in range(NQ))
-    d0, d1 = x[0] - mu0, x[1] - mu1
+    mu0, mu1, s11, s12, s22, r1, r2, inv_v1, inv_v2, dv1, dv2, mask, radius, cr, sr = (q[i] for i in range(NQ))
+    e0, e1 = x[0] - mu0, x[1] - mu1
+    d0, d1 = cr * e0 + sr * e1, -sr * e0 + cr * e1  # x - mu in the rectangle's frame
     z = ca.vertcat(s11 * d0 + s12 * d1, s12 * d0 + s22 * d1)
     v1 = ca.vertcat(s11, s12) * r1
     v2 = ca.vertcat(s12, s22) * r2
@@ -103,14 +107,15 @@ def keepout_row_sx(x: ca.SX, q: ca.SX) -> ca.SX:
 
 
 def keepout_rows_np(x: np.ndarray, q: np.ndarray, signed: bool = False) -> np.ndarray:
-    """``keepout_row_sx`` in numpy, vectorised: x (..., 2) [m], q (..., 13) (broadcast) ->
+    """``keepout_row_sx`` in numpy, vectorised: x (..., 2) [m], q (..., 15) (broadcast) ->
     (...,) margins; padding rows (mask 0) give +inf. ``signed=False`` gives the paper's margin
     (``collision.keepout_margins``: -sqrt(beta) inside the overlap rectangle), ``signed=True``
     the signed one (``collision.signed_keepout_margins``). Without the 1e-12 under the square
     root, so exactly the closed form up to rounding. Used by the planner to check plans and
     initial guesses against one step's precomputed rows (two edges instead of four, no
     factorisation: a few microseconds per hundred rows)."""
-    d0, d1 = x[..., 0] - q[..., 0], x[..., 1] - q[..., 1]
+    e0, e1 = x[..., 0] - q[..., 0], x[..., 1] - q[..., 1]
+    d0, d1 = q[..., 13] * e0 + q[..., 14] * e1, -q[..., 14] * e0 + q[..., 13] * e1  # rectangle frame
     s11, s12, s22, r1, r2 = q[..., 2], q[..., 3], q[..., 4], q[..., 5], q[..., 6]
     z0, z1 = s11 * d0 + s12 * d1, s12 * d0 + s22 * d1
     v1x, v1y, v2x, v2y = s11 * r1, s12 * r1, s12 * r2, s22 * r2
@@ -133,17 +138,24 @@ def keepout_rows_np(x: np.ndarray, q: np.ndarray, signed: bool = False) -> np.nd
 
 
 def row_function() -> ca.Function:
-    """``Function('keepout_row', [x (2), q (13)], [g])`` of ``keepout_row_sx``."""
+    """``Function('keepout_row', [x (2), q (15)], [g])`` of ``keepout_row_sx``."""
     x, q = ca.SX.sym("x", 2), ca.SX.sym("q", NQ)
     return ca.Function("keepout_row", [x, q], [keepout_row_sx(x, q)])
 
 
-def row_params(mu: np.ndarray, s3: np.ndarray, half: np.ndarray, mask: np.ndarray, radius: float) -> np.ndarray:
-    """Row parameters (..., 13) from mu (..., 2) [m], s3 (..., 3) = (s11, s12, s22) [1/m],
-    half (..., 2) = (R_1, R_2) [m], mask (...,) and radius = sqrt(beta) (broadcast)."""
-    shape = np.broadcast_shapes(mu.shape[:-1], s3.shape[:-1], half.shape[:-1], np.shape(mask))
+def row_params(mu: np.ndarray, s3: np.ndarray, half: np.ndarray, mask: np.ndarray, radius: float,
+               frame: Optional[np.ndarray] = None) -> np.ndarray:
+    """Row parameters (..., 15) from mu (..., 2) [m], s3 (..., 3) = (s11, s12, s22) [1/m] of
+    (alpha Sigma)^{-1/2} in the planner frame, half (..., 2) = (R_1, R_2) [m] of the rectangle
+    in its own frame, mask (...,), radius = sqrt(beta), and frame (..., 2) = (cos, sin) of the
+    rectangle's axes in the planner frame (default (1, 0)); broadcast. The inverse square root
+    is rotated into the rectangle's frame here."""
+    frame = np.array([1.0, 0.0]) if frame is None else np.asarray(frame, float)
+    shape = np.broadcast_shapes(mu.shape[:-1], s3.shape[:-1], half.shape[:-1], np.shape(mask), frame.shape[:-1])
     out = np.empty(shape + (NQ,))
     out[..., 0:2] = mu
+    out[..., 13:15] = frame
+    s3 = rotate_inv_sqrt(s3, out[..., 13], out[..., 14])
     out[..., 2:5] = s3
     out[..., 5:7] = half
     s11, s12, s22, r1, r2 = s3[..., 0], s3[..., 1], s3[..., 2], half[..., 0], half[..., 1]
@@ -225,7 +237,7 @@ def batched_functions(n: int, name: str) -> tuple[ca.Function, ...]:
 class Kernel:
     """The keep-out rows of one problem size.
 
-    rows: ``Function(X (2, n), Q (13, n)) -> g (1, n)``; compiled: True for the C kernel (an
+    rows: ``Function(X (2, n), Q (15, n)) -> g (1, n)``; compiled: True for the C kernel (an
     ``external`` with batched derivatives; build the NLP without ``expand``), False for the
     interpreted evaluator (a map of the SX row; build the NLP with ``expand=True``);
     origin: 'built' (compiled now), 'cache' (loaded from the cache) or 'interpreted';

@@ -7,10 +7,11 @@ position, x along the ego heading, y to its left), metres and m/s.
 
 Parameter vector (blocks stored row-major, see ``NLPLayout``)::
 
-    rows  (M, A, N, 13)  keep-out row parameters (``_kernel.ROW_PARAMS``) of agent i, mode j,
+    rows  (M, A, N, 15)  keep-out row parameters (``_kernel.ROW_PARAMS``) of agent i, mode j,
                          step k = 1..N: predicted mean, (alpha Sigma)^{-1/2}, overlap half-extents ...
     xref  (N, 2)         reference positions at steps 1..N [m]
     uref  (N, 2)         reference velocities at steps 0..N-1 [m/s]
+    nref  (N, 2)         unit normals of the reference at steps 1..N (lateral weight)
     w     (M,)           mode weights p^j of the expected cost
     v0    (2,)           current ego velocity u_{-1} [m/s]
     o     (A, 2)         observed neighbour positions [m] (policy 'feedback' only)
@@ -103,7 +104,7 @@ class BuiltNLP:
 def parameter_spec(cfg: UASMPCConfig) -> list[tuple[str, tuple[int, ...]]]:
     """The parameter blocks both formulations share (see the module docstring)."""
     A, M, N = cfg.a_max, cfg.modes, cfg.horizon.steps
-    return [("rows", (M, A, N, NQ)), ("xref", (N, 2)), ("uref", (N, 2)), ("w", (M,)), ("v0", (2,))]
+    return [("rows", (M, A, N, NQ)), ("xref", (N, 2)), ("uref", (N, 2)), ("nref", (N, 2)), ("w", (M,)), ("v0", (2,))]
 
 
 def layout_for(cfg: UASMPCConfig) -> NLPLayout:
@@ -179,6 +180,22 @@ def smooth_part_mx(residuals, weights: np.ndarray, modes: np.ndarray, rows: ca.S
         return cost, ca.MX(0, 1)
     G, g0 = _affine(rows, z_sx)
     return cost, ca.mtimes(G, z) + g0
+
+
+def lateral_part_mx(positions: ca.MX, P: ca.MX, blocks: dict, cfg: UASMPCConfig) -> ca.MX:
+    """The lateral weight's extra cost ``(lambda - 1) Q[1] sum_j w_j sum_k (n_k'(x_k^j -
+    xref_k))^2`` as one call of a small SX function; ``positions`` (2, M N) [m], column
+    j N + k holding x_{k+1}^j. Bilinear in (x, p) (n_k is a parameter), so it is not part of
+    the affine residuals of ``smooth_part_mx``; its Hessian in x is still constant per step."""
+    M, N = cfg.modes, cfg.horizon.steps
+    x = ca.SX.sym("x", 2, M * N)
+    xref, nref, w = ca.SX.sym("xref", 2, N), ca.SX.sym("nref", 2, N), ca.SX.sym("w", M)
+    lat = ca.sum1((x - ca.repmat(xref, 1, M)) * ca.repmat(nref, 1, M))  # (1, M N)
+    weights = ca.vec(ca.repmat(w.T, N, 1)).T  # w_j at column j N + k
+    cost = (cfg.lateral_weight - 1.0) * cfg.Q[1] * ca.dot(weights, lat * lat)
+    fn = ca.Function("uasmpc_lateral", [x, xref, nref, w], [cost])
+    return fn(positions, ca.reshape(P[blocks["xref"][0]], 2, N), ca.reshape(P[blocks["nref"][0]], 2, N),
+              P[blocks["w"][0]])
 
 
 def _linear_constraints(u: list, pos: list, x: ca.SX, p: ca.SX, lay: NLPLayout, cfg: UASMPCConfig) -> dict:
@@ -300,6 +317,8 @@ def build_nlp(cfg: UASMPCConfig) -> BuiltNLP:
         policy = {name: expr for name, expr in lin.items() if name not in affine}
         outputs = ca.Function("uasmpc_policy_rows", [xs, ps], list(policy.values()))(X, P)
         g.update(zip(policy, outputs if isinstance(outputs, (list, tuple)) else [outputs]))
+    if cfg.lateral_weight != 1.0:
+        f = f + lateral_part_mx(ca.reshape(X[lay.x["X"][0]], 2, M * N), P, lay.p, cfg)
     if A > 0:
         g["coll"] = _keepout_rows(X, P, lay, kernel, cfg)
         if cfg.soft:

@@ -25,7 +25,7 @@ the penalty on S: the cost and feasible set of ``_nlp``.
 
 x and g are stage-ordered (per stage: state, then controls; g: the dynamics into the next stage,
 then the stage's path rows). The parameter vector has the blocks of ``_nlp`` with ``rows``
-ordered (M, A, N, 13) as there.
+ordered (M, A, N, 15) as there.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ import casadi as ca
 import numpy as np
 
 from sumo_uasmpc.planning._kernel import NQ, Kernel, load_kernel
-from sumo_uasmpc.planning._nlp import blocks, parameter_spec, smooth_part_mx
+from sumo_uasmpc.planning._nlp import blocks, lateral_part_mx, parameter_spec, smooth_part_mx
 from sumo_uasmpc.planning.config import UASMPCConfig
 
 __all__ = ["OCPLayout", "BuiltOCP", "build_ocp", "fatrop_options"]
@@ -194,6 +194,8 @@ def _stage_problem(x: ca.MX, P: ca.MX, lay: OCPLayout, kernel: Kernel, cfg: UASM
     A, M, N = cfg.a_max, cfg.modes, cfg.horizon.steps
     residuals, weights, modes, rows_sx, where, xs, ps = _smooth_part(lay, cfg)
     f, lin = smooth_part_mx(residuals, weights, modes, rows_sx, xs, ps, x, P, lay.p_blocks["w"][0])
+    if cfg.lateral_weight != 1.0:
+        f = f + lateral_part_mx(ca.reshape(x[[int(i) for i in lay.p.ravel()]], 2, M * N), P, lay.p_blocks, cfg)
     parts = [lin]
     if A > 0:
         pos_idx = [int(i) for j in range(M) for _ in range(A) for k in range(N) for i in lay.p[j, k]]

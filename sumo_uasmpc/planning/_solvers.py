@@ -26,10 +26,11 @@ __all__ = ["StepData", "SolveResult", "IpoptBackend", "FatropBackend", "make_bac
 class StepData:
     """One step's problem in the planner frame (what the back ends pack; A = a_max, M = Xi).
 
-    rows: (M, A, N, 13) keep-out row parameters (``_kernel.ROW_PARAMS``); xref: (N, 2)
+    rows: (M, A, N, 15) keep-out row parameters (``_kernel.ROW_PARAMS``); xref: (N, 2)
     reference positions at steps 1..N [m]; uref: (N, 2) reference velocities [m/s]; w: (M,)
     mode weights; v0: (2,) current velocity u_{-1} [m/s]; obs: (A, 2) observed neighbour
-    positions [m]; mask: (A,) 1 for a real neighbour; slots: agent id -> slot of this step.
+    positions [m]; mask: (A,) 1 for a real neighbour; slots: agent id -> slot of this step;
+    nref: (N, 2) unit normals of the reference at steps 1..N (the lateral weight's direction).
     """
 
     rows: np.ndarray
@@ -40,6 +41,7 @@ class StepData:
     obs: np.ndarray
     mask: np.ndarray
     slots: dict
+    nref: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -78,8 +80,8 @@ def _pack(blocks: dict, step: StepData) -> np.ndarray:
     """The parameter vector of a step (blocks of ``_nlp.parameter_spec``, plus the observed
     neighbour positions ``o`` of the feedback policy)."""
     pvec = np.zeros(NLPLayout.size(blocks))
-    for name, value in (("rows", step.rows), ("xref", step.xref), ("uref", step.uref), ("w", step.w),
-                        ("v0", step.v0), ("o", step.obs)):
+    for name, value in (("rows", step.rows), ("xref", step.xref), ("uref", step.uref), ("nref", step.nref),
+                        ("w", step.w), ("v0", step.v0), ("o", step.obs)):
         if name in blocks:
             NLPLayout.put(pvec, blocks, name, value)
     return pvec

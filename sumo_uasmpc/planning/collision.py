@@ -35,6 +35,8 @@ __all__ = [
     "chi2_radius",
     "inv_sqrt_2x2",
     "overlap_half_extents",
+    "overlap_half_extents_array",
+    "rotate_inv_sqrt",
     "keepout_margin",
     "keepout_margins",
     "signed_keepout_margins",
@@ -91,6 +93,24 @@ def overlap_half_extents(
     r1 = 0.5 * ego_len + 0.5 * (c * agent_len + s * agent_wid)
     r2 = 0.5 * ego_wid + 0.5 * (s * agent_len + c * agent_wid)
     return float(r1), float(r2)
+
+
+def overlap_half_extents_array(ego_len: float, ego_wid: float, agent_len, agent_wid, rel_heading) -> np.ndarray:
+    """``overlap_half_extents`` vectorised over agents and steps: agent_len, agent_wid,
+    rel_heading broadcast to a shape S; returns (*S, 2) [m]."""
+    c, s = np.abs(np.cos(rel_heading)), np.abs(np.sin(rel_heading))
+    L, W = np.asarray(agent_len, float), np.asarray(agent_wid, float)
+    return np.stack(np.broadcast_arrays(0.5 * ego_len + 0.5 * (c * L + s * W),
+                                        0.5 * ego_wid + 0.5 * (s * L + c * W)), axis=-1)
+
+
+def rotate_inv_sqrt(s3: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
+    """(s11, s12, s22) of R' S R for S given as s3 (..., 3) and R the rotation by the angle
+    whose (cos, sin) are given (broadcast): the inverse square root of R' Sigma R, i.e. of the
+    covariance seen in a frame rotated by that angle."""
+    a, b, d = s3[..., 0], s3[..., 1], s3[..., 2]
+    cc, ss, cs = cos * cos, sin * sin, cos * sin
+    return np.stack([a * cc + 2 * b * cs + d * ss, (d - a) * cs + b * (cc - ss), a * ss - 2 * b * cs + d * cc], -1)
 
 
 def _segment_dist(w: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -10,9 +10,10 @@ import numpy as np
 
 from sumo_uasmpc.types import Horizon
 
-__all__ = ["UASMPCConfig", "SOLVERS", "INFEASIBLE_POLICIES", "EVALUATORS"]
+__all__ = ["UASMPCConfig", "SOLVERS", "INFEASIBLE_POLICIES", "EVALUATORS", "KEEPOUT_FRAMES"]
 
 SOLVERS = ("ipopt", "fatrop")
+KEEPOUT_FRAMES = ("path", "current")
 INFEASIBLE_POLICIES = ("least_violation", "fallback")
 EVALUATORS = ("compiled", "interpreted")
 
@@ -42,6 +43,12 @@ class UASMPCConfig:
       policy: 'mode_controls' (default, fast) or 'feedback' (the paper's h + K gains; IPOPT only).
       Q, R1, R2: diagonal weights of tracking (on m^2), control tracking and smoothness (on
       (m/s)^2), all > 0 as in the paper.
+      lateral_weight: lambda >= 1, the tracking weight across the reference path is lambda Q[1]
+      (an extra (lambda - 1) Q[1] (n_k'(x_k - xref_k))^2 per step and mode, n_k the path's
+      normal at step k); 1 is the paper's cost.
+      keepout_frame: 'path' (the overlap rectangle of step k follows the reference's and the
+      agent's predicted headings at step k) or 'current' (the paper's: current headings for
+      every step); see ``planning.keepout``.
       v_min, v_max: velocity bounds [m/s]; accel_min, accel_max: bounds on the velocity change
       per step expressed as an acceleration [m/s^2] (multiplied by dt in the NLP).
     Infeasible steps:
@@ -78,6 +85,8 @@ class UASMPCConfig:
     Q: tuple[float, float] = (1.0, 1.0)
     R1: tuple[float, float] = (0.5, 0.5)
     R2: tuple[float, float] = (2.0, 2.0)
+    lateral_weight: float = 10.0
+    keepout_frame: str = "path"
     v_min: tuple[float, float] = (0.0, -8.0)
     v_max: tuple[float, float] = (25.0, 8.0)
     accel_min: tuple[float, float] = (-6.0, -4.0)
@@ -114,6 +123,9 @@ class UASMPCConfig:
         _choice("policy", self.policy, ("mode_controls", "feedback"))
         for name in ("Q", "R1", "R2"):
             object.__setattr__(self, name, _pair(name, getattr(self, name), positive=True))
+        if not (math.isfinite(self.lateral_weight) and self.lateral_weight >= 1.0):
+            raise ValueError(f"UASMPCConfig.lateral_weight must be a finite number >= 1, got {self.lateral_weight}")
+        _choice("keepout_frame", self.keepout_frame, KEEPOUT_FRAMES)
         for name in ("v_min", "v_max", "accel_min", "accel_max"):
             object.__setattr__(self, name, _pair(name, getattr(self, name)))
         if np.any(np.asarray(self.v_min) > np.asarray(self.v_max)):

@@ -223,7 +223,7 @@ def plan_is_clear(plan: Plan, reference: ReferenceTrajectory, path: RoutePath, z
     the ego then approaches as if it had to stop); and in every mode each planned step at
     which the footprint overlaps the junction keeps at least
     ``CLEAR_SPEED_RATIO`` of the reference speed of that step."""
-    if not plan.success or plan.fallback != "none" or getattr(plan, "violation", 0.0) > 0.0:
+    if plan.status != "solved" or plan.fallback != "none":
         return False
     need = CLEAR_SPEED_RATIO * np.hypot(*reference.velocities.T)  # (N,) [m/s]
     likely = int(np.argmax(plan.mode_weights))

@@ -3,16 +3,19 @@
 Problem solved every step (planner frame: centred on the current ego position, x along the
 ego heading, y to its left; positions [m], controls = velocities [m/s])::
 
-    min   sum_j p^j sum_{k=0}^{N-1} [ dx_{k+1}' Q dx_{k+1} + du_k' R1 du_k
-                                     + (u_k - u_{k-1})' R2 (u_k - u_{k-1}) ]  +  rho sum s
+    min   sum_j p^j sum_{k=0}^{N-1} [ dx_{k+1}' Q dx_{k+1} + (lambda - 1) Q_2 (n_{k+1}' dx_{k+1})^2
+                                     + du_k' R1 du_k + (u_k - u_{k-1})' R2 (u_k - u_{k-1}) ]
+          +  rho sum s
     s.t.  x_{k+1}^j = x_k^j + dt u_k^j,  x_0 = 0                  (single integrator)
           v_min <= u_k^j <= v_max                                  (component-wise)
           accel_min dt <= u_k^j - u_{k-1}^j <= accel_max dt        (per-step velocity change)
           dist_2(S (x_{k}^j - mu_{k}^{i,j}), S R^i) - sqrt(beta) + s_{k}^{i,j} >= 0,  s >= 0
           u_0^j = u_0 shared by all modes
 
-with dx = x - x_ref, du = u - u_ref (u_ref from finite differences of the reference),
-S = (alpha Sigma)^{-1/2}, beta = chi2.ppf(p, 2) = -2 log(1 - p). The slacks s make the problem
+with dx = x - x_ref, du = u - u_ref (u_ref from finite differences of the reference), n_k the
+reference's unit normal at step k, lambda = ``lateral_weight`` (1: the paper's cost),
+S = (alpha Sigma)^{-1/2} with Sigma seen in the overlap rectangle's frame, mu in that frame
+too, beta = chi2.ppf(p, 2) = -2 log(1 - p). The slacks s make the problem
 an exact penalty of the paper's: whenever the hard problem has a local optimum whose keep-out
 multipliers are all below rho, that point (with s = 0) is an optimum of this one, and when no
 feasible plan exists the solver returns the plan of least (l1) violation instead of spending its
@@ -31,7 +34,14 @@ Decisions taken where the paper is silent (all documented in docs/planner.md):
   outside, see there). Equal to ``collision.keepout_margin`` outside; the same feasible set.
 * **Padding** to A_max neighbour slots with a mask (rows become the constant 1 >= 0); more
   agents than A_max: the nearest are used; a neighbour keeps its slot from step to step.
-* **Overlap rectangle**: ``collision.overlap_half_extents`` with the agent's current heading.
+* **Overlap rectangle** (``keepout``): ``keepout_frame='path'`` (default) aligns the rectangle
+  of step k with the reference's heading at step k and sizes it with the agent's predicted
+  heading (mean motion); ``'current'`` is the paper's, from both current headings, axis-aligned
+  in the planner frame for every step.
+* **Lateral weight**: ``lateral_weight`` multiplies the tracking weight across the reference
+  (the normal n_k) for every step; 1 is the paper's cost. With Q isotropic (the default) the
+  tracking term is then Q_1 along the path and lambda Q_2 across it: turns are followed
+  instead of cut (docs/closed_loop.md).
 
 Policies (``UASMPCConfig.policy``): ``'mode_controls'`` (default: u_0 and u_k^j are the decisions)
 and ``'feedback'`` (the paper's h + K gains, lifted; IPOPT only). With deterministic predictions
@@ -61,8 +71,9 @@ import numpy as np
 
 from sumo_uasmpc.planning._kernel import keepout_rows_np, row_params
 from sumo_uasmpc.planning._solvers import SolveResult, StepData, make_backend
-from sumo_uasmpc.planning.collision import chi2_radius, inv_sqrt_2x2, overlap_half_extents
+from sumo_uasmpc.planning.collision import chi2_radius, inv_sqrt_2x2
 from sumo_uasmpc.planning.config import UASMPCConfig
+from sumo_uasmpc.planning.keepout import overlap_geometry, reference_headings
 from sumo_uasmpc.planning.status import SolveInterrupted
 from sumo_uasmpc.types import Plan, PlannerInput
 
@@ -75,21 +86,26 @@ _RESTART_MARGIN = -1.0  # a shifted plan violating a region by more than this is
 
 
 def cost_terms(
-    u: np.ndarray, xref: np.ndarray, uref: np.ndarray, v0: np.ndarray, w: np.ndarray, cfg: UASMPCConfig
+    u: np.ndarray, xref: np.ndarray, uref: np.ndarray, v0: np.ndarray, w: np.ndarray, cfg: UASMPCConfig,
+    nref: np.ndarray,
 ) -> dict[str, float]:
     """The expected cost split into its terms, numpy (same formula as the NLP, without the
     penalty).
 
     u: (M, N, 2) planner-frame controls [m/s]; xref: (N, 2) reference positions at steps 1..N
     [m]; uref: (N, 2) reference velocities [m/s]; v0: (2,) current ego velocity (u_{-1});
-    w: (M,) mode weights. Returns {'tracking', 'control', 'smoothness', 'total'}.
+    w: (M,) mode weights; nref: (N, 2) unit normals of the reference at steps 1..N (the
+    lateral weight's direction). Returns {'tracking', 'control', 'smoothness', 'total'};
+    'tracking' includes the extra lateral term (lateral_weight - 1) Q[1] (n_k'(x_k - xref_k))^2.
     """
     dt = cfg.horizon.dt
     pos = dt * np.cumsum(u, axis=1)
     dx, du = pos - xref, u - uref
     dd = np.diff(np.concatenate([np.broadcast_to(v0, (u.shape[0], 1, 2)), u], axis=1), axis=1)
+    lateral = np.einsum("mkc,kc->mk", dx, nref)
     terms = {
-        "tracking": float(w @ np.einsum("mkc,c,mkc->m", dx, np.asarray(cfg.Q), dx)),
+        "tracking": float(w @ (np.einsum("mkc,c,mkc->m", dx, np.asarray(cfg.Q), dx)
+                               + (cfg.lateral_weight - 1.0) * cfg.Q[1] * np.sum(lateral * lateral, axis=1))),
         "control": float(w @ np.einsum("mkc,c,mkc->m", du, np.asarray(cfg.R1), du)),
         "smoothness": float(w @ np.einsum("mkc,c,mkc->m", dd, np.asarray(cfg.R2), dd)),
     }
@@ -106,12 +122,15 @@ class _Problem:
     origin: np.ndarray  # (2,) ego position, world [m]
     mu: np.ndarray  # (M, A, N, 2) [m]
     cov: np.ndarray  # (M, A, N, 2, 2) [m^2]
-    half: np.ndarray  # (A, 2) [m]
+    half: np.ndarray  # (M, A, N, 2) overlap rectangles' half-extents [m]
+    angle: np.ndarray  # (M, A, N) their axes' angle [rad]
     mask: np.ndarray  # (A,)
     obs: np.ndarray  # (A, 2) observed neighbour positions [m]
     ids: tuple  # (A,) agent ids or None
     xref: np.ndarray  # (N, 2) [m]
     uref: np.ndarray  # (N, 2) [m/s]
+    nref: np.ndarray  # (N, 2) unit normals (left) of the reference at steps 1..N
+    ref_heading: np.ndarray  # (N,) the reference's heading at steps 1..N, world frame [rad]
     w: np.ndarray  # (M,)
     v0: np.ndarray  # (2,) [m/s]
     step: StepData  # the same, as the back ends take it
@@ -224,7 +243,8 @@ class UASMPC:
         mu = np.zeros((M, A, N, 2))
         mu[..., 0] = _FAR
         cov = np.broadcast_to(np.eye(2), (M, A, N, 2, 2)).copy()
-        half = np.ones((A, 2))
+        dims = np.ones((A, 2))  # agent (length, width) [m]
+        head = np.zeros(A)  # agent heading, planner frame [rad]
         mask = np.zeros(A)
         obs = np.zeros((A, 2))
         ids: list = [None] * A
@@ -238,8 +258,8 @@ class UASMPC:
                 take = top if k == M else np.concatenate([top, np.repeat(top[:1], M - k)])  # missing: the top one
                 means.append(pred.means[take])
                 covs.append(pred.covs[take])
-                half[slot] = overlap_half_extents(ego.length, ego.width, agent.length, agent.width,
-                                                  agent.heading - ego.heading)
+                dims[slot] = agent.length, agent.width
+                head[slot] = agent.heading - ego.heading
                 obs[slot] = agent.position
                 ids[slot] = agent.agent_id
                 wk = pred.weights[top]
@@ -262,12 +282,19 @@ class UASMPC:
         xref = (ref.positions[1:] - origin) @ rot
         uref = ref.velocities @ rot
         v0 = np.clip(ego.velocity @ rot, cfg.v_min, cfg.v_max)
+        # the reference's heading at steps 1..N, planner frame: the lateral cost's normals and
+        # (keepout_frame 'path') the overlap rectangles' axes
+        path_heading = reference_headings(ref.positions, ref.path, ego.heading) - ego.heading  # (N,)
+        nref = np.stack([-np.sin(path_heading), np.cos(path_heading)], axis=-1)
+        half, angle = overlap_geometry(cfg.keepout_frame, ego.length, ego.width, 0.0, path_heading,
+                                       dims[:, 0], dims[:, 1], head, obs, mu, cfg.horizon.dt)
         inv_sqrt = inv_sqrt_2x2(cov)
         s3 = np.stack([inv_sqrt[..., 0, 0], inv_sqrt[..., 0, 1], inv_sqrt[..., 1, 1]], axis=-1)
-        rows = row_params(mu, s3, np.broadcast_to(half[None, :, None], (M, A, N, 2)),
-                          np.broadcast_to(mask[None, :, None], (M, A, N)), self._radius)
-        step = StepData(rows, xref, uref, w, v0, obs, mask, dict(self._slots))
-        return _Problem(rot, origin, mu, cov, half, mask, obs, tuple(ids), xref, uref, w, v0, step)
+        rows = row_params(mu, s3, half, np.broadcast_to(mask[None, :, None], (M, A, N)), self._radius,
+                          np.stack([np.cos(angle), np.sin(angle)], axis=-1))
+        step = StepData(rows, xref, uref, w, v0, obs, mask, dict(self._slots), nref)
+        return _Problem(rot, origin, mu, cov, half, angle, mask, obs, tuple(ids), xref, uref, nref,
+                        path_heading + ego.heading, w, v0, step)
 
     def _pack(self, prob: _Problem) -> np.ndarray:
         """The solver's parameter vector of a step."""
@@ -389,9 +416,10 @@ class UASMPC:
             fallback=fallback,
             iterations=res.iterations,
             solve_time_ms=1e3 * res.seconds,
-            cost_terms=cost_terms(u, prob.xref, prob.uref, prob.v0, prob.w, cfg),
+            cost_terms=cost_terms(u, prob.xref, prob.uref, prob.v0, prob.w, cfg, prob.nref),
             violation=float(violation),
             solver_message=message,
+            reference_headings=prob.ref_heading.copy(),
         )
 
     def _fallback(self, inp: PlannerInput, prob: _Problem, status: str, message: str, res: SolveResult) -> Plan:

@@ -87,7 +87,10 @@ def _make_planner(cfg: RunConfig, horizon: Horizon):
     pc = cfg.planner
     q, r1, r2 = planner_weights(pc, horizon.dt)
     return UASMPC(UASMPCConfig(horizon=horizon, a_max=pc.a_max, modes=pc.modes, p=pc.p, alpha=pc.alpha,
-                               policy=pc.policy, max_cpu_time=pc.max_cpu_time, Q=(q, q), R1=(r1, r1), R2=(r2, r2)))
+                               policy=pc.policy, solver=pc.solver, infeasible=pc.infeasible, penalty=pc.penalty,
+                               max_iter=pc.max_iter, max_cpu_time=pc.max_cpu_time,
+                               lateral_weight=pc.lateral_weight, keepout_frame=pc.keepout_frame,
+                               Q=(q, q), R1=(r1, r1), R2=(r2, r2)))
 
 
 def _make_predictor(cfg: RunConfig, horizon: Horizon):
@@ -400,6 +403,7 @@ class _Loop:
                 observe_ms=ms[0], predict_ms=decision.predict_ms if decision else nan,
                 plan_ms=decision.plan_ms if decision else nan, sumo_ms=ms[2] if decision else nan,
                 solver_status=plan.status if plan else "final_state",
+                solver_message=plan.solver_message if plan else "",
                 solver_iterations=plan.iterations if plan else 0,
                 solver_success=plan.success if plan else True,
                 fallback=plan.fallback if plan else "none",
@@ -452,7 +456,8 @@ def _summary(cfg: RunConfig, steps: pd.DataFrame, episode_log, termination: str,
         arrived=termination == "arrived",
         solver_failures=int((~planned["solver_success"].astype(bool)).sum()) if n else 0,
         fallback_steps=int((planned["fallback"] != "none").sum()) if n else 0,
-        violation_steps=int((planned["violation"] > 0).sum()) if n else 0,
+        violation_steps=int((planned["solver_status"] == "violation").sum()) if n else 0,
+        max_violation=float(planned["violation"].max()) if len(planned) else 0.0,
         gate_hold_steps=int((planned["gate"] == "hold").sum()) if n else 0,
         gate_approach_steps=int((planned["gate"] == "approach").sum()) if n else 0,
         plan_time_ms_median=float(np.median(plan_ms)),

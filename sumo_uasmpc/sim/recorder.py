@@ -34,7 +34,8 @@ class StepRecord:
     and route_d [m] signed lateral offset (left positive) of the centre from the route
     centreline; lane_id / speed_limit [m/s] of the ego's lane; observe_ms (observation, route
     projection) / predict_ms / plan_ms (rules, reference and solves) / sumo_ms (tracking,
-    injection, SUMO step) [ms] wall times; solver_status (``Plan.status``), solver_iterations,
+    injection, SUMO step) [ms] wall times; solver_status (``Plan.status``), solver_message (the
+    solver's own words), solver_iterations,
     solver_success, fallback ('none' | 'shifted' | 'brake'), violation (the plan's largest
     keep-out violation, Mahalanobis units, 0 when feasible); gate: the junction gate at this
     step ('none': no give-way junction pending, 'approach': approaching it, able to stop,
@@ -67,6 +68,7 @@ class StepRecord:
     plan_ms: float
     sumo_ms: float
     solver_status: str
+    solver_message: str
     solver_iterations: int
     solver_success: bool
     fallback: str
@@ -111,7 +113,8 @@ class EpisodeRecorder:
             if plan is not None:
                 self._plans.append(
                     (record.t, plan.positions.ravel().tolist(), plan.positions.shape[0],
-                     plan.positions.shape[1], plan.fallback)
+                     plan.positions.shape[1], plan.fallback,
+                     [] if plan.reference_headings is None else plan.reference_headings.tolist())
                 )
 
     def steps_frame(self) -> pd.DataFrame:
@@ -127,6 +130,6 @@ class EpisodeRecorder:
         return pd.DataFrame(self._preds, columns=cols)
 
     def plans_frame(self) -> pd.DataFrame:
-        cols = ["t", "positions", "modes", "points", "fallback"]
+        cols = ["t", "positions", "modes", "points", "fallback", "reference_headings"]
         return pd.DataFrame(self._plans, columns=cols)
 

@@ -9,7 +9,7 @@ package, whose API is libsumo's; everything else in the bridge stays as it is. P
   the planner's top ``planner.modes`` modes, its ellipses at level p drawn for ``alpha Sigma``
   (green, as in the offline renderer ``experiments.render``);
 * the keep-out regions of those modes, ellipse (+) overlap rectangle, from the renderer's
-  ``keepout_polygon`` with ``planning.collision`` (translucent red);
+  ``keepout_polygon`` with the planner's rectangles (``planning.keepout``; translucent red);
 * the ego's planned trajectory, one line per mode (blue; the most likely mode wider);
 * the ego itself in orange with a highlight ring, the view tracking it.
 
@@ -339,7 +339,8 @@ class LiveView:
         around and ``predictions`` (GMMPrediction) theirs, ``plan`` the Plan, ``planner`` has
         the planner's ``p``, ``alpha`` and ``modes`` (e.g. ``config.PlannerConfig``)."""
         from sumo_uasmpc.experiments.render import ellipse_points, keepout_polygon
-        from sumo_uasmpc.planning.collision import chi2_radius, overlap_half_extents
+        from sumo_uasmpc.planning.collision import chi2_radius
+        from sumo_uasmpc.planning.keepout import overlap_geometry
 
         pools = self._pools
         radius = chi2_radius(planner.p)
@@ -350,15 +351,18 @@ class LiveView:
                 path = np.vstack([agent.position[None, :], pred.means[j]])
                 pools["mean"].put(ls, path, w0 + (w1 - w0) * float(pred.weights[j]))
             top = pred.top_modes(planner.modes)
-            half = overlap_half_extents(ego.length, ego.width, agent.length, agent.width,
-                                        agent.heading - ego.heading)
+            # the planner's overlap rectangles (planning.keepout), in the world frame
+            ref_h = plan.reference_headings
+            frame = planner.keepout_frame if ref_h is not None and len(ref_h) == top.steps else "current"
+            half, angle = overlap_geometry(frame, ego.length, ego.width, ego.heading, ref_h, agent.length,
+                                           agent.width, agent.heading, agent.position, top.means, top.dt)
             covs = planner.alpha * top.covs
             for j in range(top.num_modes):
                 for k in range(top.steps):
                     ell = ellipse_points(top.means[j, k], covs[j, k], radius)
                     pools["ellipse"].put(ls, np.vstack([ell, ell[:1]]), ELLIPSE_WIDTH)
-                    pools["keepout"].put(ls, keepout_polygon(top.means[j, k], covs[j, k], radius, half,
-                                                             ego.heading), 0.0)
+                    pools["keepout"].put(ls, keepout_polygon(top.means[j, k], covs[j, k], radius, half[j, k],
+                                                             float(angle[j, k])), 0.0)
         best = int(np.argmax(plan.mode_weights))
         for j in range(plan.positions.shape[0]):  # the most likely mode last: drawn on top
             if j != best:

@@ -1,0 +1,91 @@
+"""Where the overlap rectangles of the keep-out regions point, step by step.
+
+The paper sizes the overlap rectangle R^i (ego footprint (+) agent footprint, bounded by a
+rectangle) once per solve, with both current headings, and aligns it with the ego's current
+heading for every step of the horizon. Over a 3 s horizon in a turn the ego and the agents
+rotate by up to 90 degrees, and that rectangle then points the wrong way: it is too long across
+the lane the ego turns into (a pedestrian waiting at the kerb blocks a right turn) and too short
+along it. ``UASMPCConfig.keepout_frame='path'`` therefore aligns the rectangle of step k with
+the ego's *reference* heading at step k and sizes it with the agent's *predicted* heading at
+step k (the direction of its predicted mean motion); ``'current'`` is the paper's rectangle.
+In both cases the rectangle is the bounding box, in the ego's frame of that step, of the
+Minkowski sum of the two footprints (``collision.overlap_half_extents``).
+
+All functions work in any frame as long as every input is in the same one (the planner uses
+its own frame, the renderers the world frame). Angles [rad], positions [m].
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+
+from sumo_uasmpc.planning.collision import overlap_half_extents_array
+from sumo_uasmpc.planning.config import KEEPOUT_FRAMES
+
+__all__ = ["KEEPOUT_FRAMES", "reference_headings", "motion_headings", "overlap_geometry"]
+
+_STILL_STEP = 1e-3  # [m] reference displacements below this carry the previous heading
+_STILL_SPEED = 0.5  # [m/s] predicted mean speeds below this carry the previous heading
+
+
+def _carry(angles: np.ndarray, moving: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """angles (..., N) where ``moving``, else the last moving step's angle (``start`` (...)
+    before the first one)."""
+    out = np.empty_like(angles)
+    prev = np.asarray(start, float).copy()
+    for k in range(angles.shape[-1]):
+        prev = np.where(moving[..., k], angles[..., k], prev)
+        out[..., k] = prev
+    return out
+
+
+def reference_headings(positions: np.ndarray, path: Optional[np.ndarray], fallback: float) -> np.ndarray:
+    """(N,) heading of the reference at steps 1..N: the direction of ``positions[k] -
+    positions[k-1]`` (positions (N + 1, 2)). Where the reference stands still (a stop line)
+    the previous heading is carried; before any motion, the direction of the route ``path``
+    (P, 2) at its start, else ``fallback`` (the ego's heading)."""
+    d = np.diff(np.asarray(positions, float), axis=0)
+    start = float(fallback)
+    if path is not None and len(path) >= 2:
+        far = path[min(len(path) - 1, 10)] - path[0]  # ~1 m of route (0.1 m spacing)
+        if np.hypot(*far) > _STILL_STEP:
+            start = float(np.arctan2(far[1], far[0]))
+    return _carry(np.arctan2(d[:, 1], d[:, 0]), np.hypot(d[:, 0], d[:, 1]) > _STILL_STEP, np.array(start))
+
+
+def motion_headings(start: np.ndarray, means: np.ndarray, heading: np.ndarray, dt: float) -> np.ndarray:
+    """(..., N) predicted headings from mean motion: the direction of ``means[..., k, :] -
+    means[..., k-1, :]`` (means (..., N, 2), step 0 from ``start`` (..., 2)); slower than
+    0.5 m/s the previous heading is carried, starting from the current ``heading`` (...)."""
+    pts = np.concatenate([np.asarray(start, float)[..., None, :], np.asarray(means, float)], axis=-2)
+    d = np.diff(pts, axis=-2)
+    moving = np.hypot(d[..., 0], d[..., 1]) > _STILL_SPEED * dt
+    return _carry(np.arctan2(d[..., 1], d[..., 0]), moving, np.broadcast_to(heading, moving.shape[:-1]))
+
+
+def overlap_geometry(frame: str, ego_length: float, ego_width: float, ego_heading: float,
+                     ref_headings: np.ndarray, agent_length, agent_width, agent_heading,
+                     agent_position: np.ndarray, means: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Half-extents (..., N, 2) [m] of the overlap rectangles and the angle (..., N) [rad] of
+    their axes, for agents whose mode means are ``means`` (..., N, 2) with leading shape S
+    (e.g. (M, A)); ``agent_length``, ``agent_width``, ``agent_heading`` broadcast to S (or to
+    its trailing dimensions), ``agent_position`` to S + (2,). ``ref_headings`` (N,): the ego
+    reference's headings (``reference_headings``), used by ``frame='path'``; ``'current'``
+    uses ``ego_heading`` and ``agent_heading`` for every step (the paper)."""
+    means = np.asarray(means, float)
+    shape = means.shape[:-1]  # S + (N,)
+    lead = shape[:-1]
+    a_len, a_wid = (np.broadcast_to(np.asarray(v, float), lead)[..., None] for v in (agent_length, agent_width))
+    a_head = np.broadcast_to(np.asarray(agent_heading, float), lead)
+    if frame == "current":
+        angle = np.full(shape, float(ego_heading))
+        rel = np.broadcast_to((a_head - ego_heading)[..., None], shape)
+    elif frame == "path":
+        angle = np.broadcast_to(np.asarray(ref_headings, float), shape)
+        start = np.broadcast_to(np.asarray(agent_position, float), lead + (2,))
+        rel = motion_headings(start, means, a_head, dt) - angle
+    else:
+        raise ValueError(f"keep-out frame must be one of {'|'.join(KEEPOUT_FRAMES)}, got {frame!r}")
+    return overlap_half_extents_array(ego_length, ego_width, a_len, a_wid, rel), np.array(angle)
