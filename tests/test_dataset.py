@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_dataset_traffic_keeps_departures_and_mixes_all_vehicle_classes(tmp_path):
-    src = ROOT / "routes" / "four_way_priority.rou.xml"
+    src = ROOT / "networks" / "four_way_priority" / "traffic.rou.xml"
     out = tmp_path / "ds.rou.xml"
     counts = write_dataset_traffic(src, out, seed=3, has_crossings=False)
     before = ET.parse(src).getroot()

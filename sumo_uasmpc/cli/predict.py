@@ -15,7 +15,6 @@ modules (libsumo, torch) are imported inside the handlers only.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import re
 from pathlib import Path
@@ -58,13 +57,13 @@ def _float_list(text: str, what: str) -> list[float]:
 def _cmd_dataset(args: argparse.Namespace) -> int:
     from sumo_uasmpc.cli import BadInput
     from sumo_uasmpc.datasets.recording import DatasetConfig, Source, build_dataset
-    from sumo_uasmpc.scenarios.defaults import DEFAULT_SCENARIOS
+    from sumo_uasmpc.scenarios import default_scenario_names, load_suite
+
+    DEFAULT_SCENARIOS = default_scenario_names()
 
     if bool(args.suite) == bool(args.scenarios):
         raise BadInput("dataset: give exactly one of --suite FILE or --scenarios NAME[,NAME...]")
     if args.suite:
-        from sumo_uasmpc.scenarios.suite import load_suite
-
         names = sorted({f"suite:{e.spec.layout}:{e.spec.maneuver}" for e in load_suite(args.suite)})
     else:
         names = [n.strip() for n in args.scenarios.split(",") if n.strip()]
@@ -97,15 +96,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     cfg = load_train_config(args.config, {"data": args.data, "out": args.out})
     import numpy as np
-    import torch
 
     from sumo_uasmpc.cli import BadInput
     from sumo_uasmpc.prediction.cvae import ModelConfig
     from sumo_uasmpc.datasets.recording import load_manifest, load_split
     from sumo_uasmpc.prediction.features import FeatureConfig
+    from sumo_uasmpc.prediction import torch_runtime
     from sumo_uasmpc.prediction.training import TrainConfig, train
 
-    torch.set_num_threads(cfg.threads)
+    torch_runtime.set_threads(cfg.threads)
     try:
         manifest = load_manifest(cfg.data)
         train_data = load_split(cfg.data, "train", cfg.horizon)
@@ -128,31 +127,18 @@ def _cmd_train(args: argparse.Namespace) -> int:
     print(f"training {cfg.predictor} ({cfg.horizon}) on {len(train_data)} samples, "
           f"validating on {len(val_data)}; budget {tcfg.max_seconds:.0f} s")
     result = train(tcfg, train_data, val_data, cfg.out, progress=not args.quiet)
-    _annotate_checkpoint(cfg.out, {
+    torch_runtime.annotate_checkpoint(cfg.out, {
         "predictor": cfg.predictor, "horizon": cfg.horizon, "config_file": str(args.config),
         "data": str(cfg.data), "data_split": manifest["split"], **sizes,
         "train_samples": len(train_data), "val_samples": len(val_data),
         "train_seconds": round(result["train_seconds"], 1), "best_epoch": result["best_epoch"],
         "epochs_run": len(result["history"]), "stopped_early": result["stopped_early"],
         "initial_val_nll": result["initial_val"]["nll"], "history": result["history"],
-        "threads": cfg.threads, "torch": torch.__version__,
+        "threads": cfg.threads, "torch": torch_runtime.version(),
     })
     print(f"best val NLL {result['best_val']:.3f} (epoch {result['best_epoch']}, initial "
           f"{result['initial_val']['nll']:.3f}); {result['train_seconds']:.0f} s; wrote {cfg.out}")
     return 0
-
-
-def _annotate_checkpoint(path: Path, info: dict) -> None:
-    """Add a plain-data ``training`` record to a checkpoint (atomic rewrite)."""
-    import os
-
-    import torch
-
-    data = torch.load(path, map_location="cpu", weights_only=True)
-    data["training"] = json.loads(json.dumps(info))  # plain JSON types only (weights_only loading)
-    tmp = Path(path).with_name(Path(path).name + ".tmp")
-    torch.save(data, tmp)
-    os.replace(tmp, path)
 
 
 # ------------------------------------------------------------------------------------ evaluate
@@ -185,9 +171,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise BadInput(f"--data: {exc}") from None
     batch = complete_futures(batch, args.max_samples, args.seed)
     if any(n != "constant_velocity" for n in names):
-        import torch
+        from sumo_uasmpc.prediction import torch_runtime
 
-        torch.set_num_threads(args.threads)
+        torch_runtime.set_threads(args.threads)
     try:
         results = evaluate_predictors(names, batch, checkpoints, args.ece_samples, args.seed, not args.quiet)
     except (FileNotFoundError, ValueError) as exc:

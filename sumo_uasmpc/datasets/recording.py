@@ -228,26 +228,26 @@ def write_dataset_traffic(in_routes: Path, out: Path, seed: int, has_crossings: 
 
 def _scenario_for(source: Source, work: Path):
     """(Scenario with the dataset traffic, per-class vehicle counts) of ``source``, files in ``work``."""
-    from sumo_uasmpc.scenarios import defaults as scn
+    from sumo_uasmpc import scenarios as scn
+    from sumo_uasmpc.scenarios.layouts import LAYOUTS, build_layout
 
     work.mkdir(parents=True, exist_ok=True)
     if source.scenario.startswith("suite:"):
-        from sumo_uasmpc.scenarios import layouts, suite
-
         parts = source.scenario.split(":")
         layout = parts[1]
-        if layout not in layouts.LAYOUTS:
+        if layout not in LAYOUTS:
             raise scn.ScenarioError("<dataset>", "scenarios", f"unknown suite layout {layout!r}; "
-                                    f"choose one of {sorted(layouts.LAYOUTS)}")
-        maneuver = parts[2] if len(parts) > 2 else layouts.LAYOUTS[layout][2][0]
-        spec = suite.ScenarioSpec(layout, maneuver, float(source.density), int(source.seed))
-        base = suite.generate_scenario(spec, work / "scenario", overwrite=True)
-        built = layouts.build_layout(layout)
-        crossings, motorway = bool(built.crossings), bool(built.motorway)
+                                    f"choose one of {sorted(LAYOUTS)}")
+        maneuver = parts[2] if len(parts) > 2 else LAYOUTS[layout].maneuvers[0]
+        spec = scn.ScenarioSpec(layout, maneuver, float(source.density), int(source.seed))
+        base = scn.generate_scenario(spec, work / "scenario", overwrite=True)
+        built = build_layout(layout)
+        crossings, motorway = bool(built.crossings), LAYOUTS[layout].family == "motorway"
         routes_in = base.route_files[0]
     else:
-        base = scn.default_scenario(source.scenario)
-        routes_in = scn.write_default_traffic(source.scenario, work / "default.rou.xml", source.density, source.seed)
+        folder = scn.default_scenario_dir(source.scenario)
+        base = scn.load_scenario_dir(folder)
+        routes_in = scn.write_traffic(folder, work / "default.rou.xml", float(source.density), int(source.seed))
         crossings = motorway = False
     routes = work / "dataset.rou.xml"
     counts = write_dataset_traffic(routes_in, routes, source.seed, crossings, motorway)

@@ -1,12 +1,15 @@
 """torch settings the closed loop and the workers need, kept where torch is allowed (prediction/).
 
-Both functions are no-ops unless torch is importable and (for ``seed``) already imported, so
-a constant-velocity run never loads torch.
+torch is imported inside each function, so importing this module never loads it, and
+``seed`` is a no-op unless torch is already imported (a constant-velocity run never loads it).
 """
 
 from __future__ import annotations
 
+import json
+import os
 import sys
+from pathlib import Path
 
 
 def one_thread() -> None:
@@ -23,3 +26,30 @@ def seed(value: int) -> None:
     torch = sys.modules.get("torch")
     if torch is not None:
         torch.manual_seed(value)
+
+
+def set_threads(n: int) -> None:
+    """torch's intra-op thread count (training and evaluation choose it in their configs)."""
+    import torch
+
+    torch.set_num_threads(int(n))
+
+
+def version() -> str:
+    """The torch version string, recorded in checkpoints."""
+    import torch
+
+    return str(torch.__version__)
+
+
+def annotate_checkpoint(path: Path | str, info: dict) -> None:
+    """Add a plain-data ``training`` record to checkpoint ``path`` (atomic rewrite: a temporary
+    file beside it, then ``os.replace``)."""
+    import torch
+
+    path = Path(path)
+    data = torch.load(path, map_location="cpu", weights_only=True)
+    data["training"] = json.loads(json.dumps(info))  # plain JSON types only (weights_only loading)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(data, tmp)
+    os.replace(tmp, path)
