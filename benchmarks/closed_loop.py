@@ -1,10 +1,14 @@
 """Per-step time split of the closed loop on a scenario (default: configs/default.yaml).
 
-    python benchmarks/closed_loop.py [CONFIG] [--set key=value ...] [--json]
+    python benchmarks/closed_loop.py [CONFIG] [--set key=value ...] [--dense [LAYOUT-MANEUVER]] [--json]
 
 Prints median and p95 [ms] of each part of a step (observation, prediction, planning with the
 reference, SUMO inject + step), their sum, the mean whole step from the episode's wall time
 (which also includes logging), the neighbour counts and the real-time factor (0.1 s steps).
+``--dense`` runs the same config on a standard-suite layout generated at high density instead
+(default ``arterial-left``: two lanes each way and turn lanes, the most neighbours of the suite;
+DESIGN.md's speed targets are stated for at least 6 planned neighbours on average, which the
+output reports as ``planned_mean``).
 Not a test: wall time on a shared 2-core machine is noisy; run it on a quiet machine.
 """
 
@@ -14,6 +18,7 @@ import argparse
 import json
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -31,10 +36,26 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("config", nargs="?", type=Path, default=ROOT / "configs" / "default.yaml")
     parser.add_argument("--set", dest="overrides", action="append", default=[])
+    parser.add_argument("--dense", nargs="?", const="arterial-left", default=None, metavar="LAYOUT-MANEUVER",
+                        help="a suite layout at high density (default arterial-left)")
+    parser.add_argument("--seed", type=int, default=0, help="traffic seed of the --dense scenario")
     parser.add_argument("--json", action="store_true", help="one JSON line")
     args = parser.parse_args()
 
-    cfg = load_config(args.config, args.overrides + ["logging.progress=false"])
+    overrides = args.overrides + ["logging.progress=false"]
+    with tempfile.TemporaryDirectory(prefix="bench_cl_") as tmp:
+        if args.dense:
+            from sumo_uasmpc.scenarios import ScenarioSpec, generate_scenario
+
+            layout, _, maneuver = args.dense.partition("-")
+            folder = Path(tmp) / f"{layout}-{maneuver}-high"
+            generate_scenario(ScenarioSpec(layout, maneuver, "high", args.seed), folder)
+            overrides.append(f"scenario.dir={folder}")
+        cfg = load_config(args.config, overrides)
+        _report(cfg, args)
+
+
+def _report(cfg, args) -> None:
     # run once so the expert is cached and its time is not in the figures
     result = run_episode(cfg)
     steps = result.steps.iloc[:-1]  # the last row is the final state, without a plan
@@ -50,6 +71,8 @@ def main() -> None:
         "termination": result.termination,
         "agents_median": float(steps["n_agents"].median()),
         "agents_max": int(steps["n_agents"].max()),
+        "planned_mean": float(steps["n_planned"].mean()),
+        "scenario": cfg.scenario.dir.name if cfg.scenario.dir else (cfg.scenario.name or "net"),
         "step_mean_ms_incl_logging": mean_step,
         "real_time_factor": result.summary["real_time_factor"],
         **{f"{k}_median_ms": v[0] for k, v in row.items()},
@@ -62,8 +85,8 @@ def main() -> None:
     if args.json:
         print(json.dumps(out))
         return
-    print(f"{len(steps)} steps ({result.termination}), neighbours median {out['agents_median']:.0f}"
-          f" max {out['agents_max']}")
+    print(f"{out['scenario']}: {len(steps)} steps ({result.termination}), neighbours median "
+          f"{out['agents_median']:.0f} max {out['agents_max']}, planned mean {out['planned_mean']:.1f}")
     print(f"{'part':<10}{'median ms':>12}{'p95 ms':>10}")
     for k, (med, p95) in row.items():
         print(f"{k:<10}{med:>12.2f}{p95:>10.2f}")

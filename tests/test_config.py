@@ -75,3 +75,21 @@ def test_override_syntax_errors():
         parse_overrides(["planner.p"])
     with pytest.raises(ConfigError):
         load_config(None, ["planner..p=1"])
+
+
+def test_a_registered_predictor_can_be_named_in_a_config_and_is_built_by_the_loop():
+    from sumo_uasmpc.prediction.constant_velocity import ConstantVelocityPredictor
+    from sumo_uasmpc.prediction.registry import PREDICTORS, register_predictor
+    from sumo_uasmpc.sim.loop import _make_predictor
+    from sumo_uasmpc.types import Horizon
+
+    default = ROOT / "configs" / "default.yaml"
+    with pytest.raises(ConfigError, match=r"predictor.name: unknown predictor 'cv_wide'; registered: .*haicu"):
+        load_config(default, ["predictor.name=cv_wide"])
+    register_predictor("cv_wide", lambda: ConstantVelocityPredictor(0.5))
+    try:
+        cfg = load_config(default, ["predictor.name=cv_wide"])
+        predictor = _make_predictor(cfg, Horizon.named("short"))
+        assert isinstance(predictor, ConstantVelocityPredictor) and predictor.sigma2 == 0.5
+    finally:
+        PREDICTORS.pop("cv_wide", None)

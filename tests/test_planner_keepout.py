@@ -14,7 +14,7 @@ from sumo_uasmpc.metrics.geometry import footprint
 from sumo_uasmpc.planning.collision import chi2_radius, overlap_half_extents
 from sumo_uasmpc.planning.keepout import motion_headings, overlap_geometry, reference_headings
 from sumo_uasmpc.planning.uasmpc import UASMPC, UASMPCConfig
-from sumo_uasmpc.types import AgentState, GMMPrediction, Horizon, PlannerInput, ReferenceTrajectory
+from sumo_uasmpc.types import Horizon, PlannerInput, ReferenceTrajectory
 from test_uasmpc import agent, cv_prediction, ego_at, margins_of, straight_ref
 
 DT, N = 0.3, 10

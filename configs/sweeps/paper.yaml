@@ -1,6 +1,7 @@
 # The paper's experiment (Tables III-V) on the standard scenario suite: every scenario of the
-# suite (layouts x manoeuvres x three densities, a fixed seed each) x three predictors x two
-# horizons x the eight covariance scales alpha. 24 scenarios give 24 x 3 x 2 x 8 = 1152 runs.
+# suite (6 layouts x their manoeuvres x three densities, a fixed seed each: 48 scenarios) x
+# three predictors x two horizons x the eight covariance scales alpha = 48 x 3 x 2 x 8 = 2304
+# runs (`python benchmarks/sweep.py --paper-sample` projects their wall time on a machine).
 #
 #   sumo-uasmpc generate --suite configs/suites/standard.yaml --out scenarios/standard
 #   sumo-uasmpc sweep configs/sweeps/paper.yaml --out sweeps/paper                # this machine
@@ -15,7 +16,7 @@
 name: paper
 base: ../default.yaml
 set:
-  logging.predictions: false     # keep forecasts out of the 1152 step logs (render needs them)
+  logging.predictions: false     # keep forecasts out of the 2304 step logs (render needs them)
 scenarios:
   - scenarios/standard/*         # folders written by `sumo-uasmpc generate --suite`
 grid:

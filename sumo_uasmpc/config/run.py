@@ -16,8 +16,9 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Optional
 
 import yaml
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BeforeValidator, Field, ValidationError, field_validator, model_validator
 
+from sumo_uasmpc.config.base import Strict, first_problem
 from sumo_uasmpc.config.yamlfile import read_mapping
 
 #: The repository root: default scenarios, networks and configs are found relative to it.
@@ -41,11 +42,7 @@ def _edge_id(value: Any) -> Any:
 EdgeId = Annotated[str, BeforeValidator(_edge_id)]
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class ScenarioConfig(_Strict):
+class ScenarioConfig(Strict):
     """Which network, traffic and ego route to run.
 
     Either ``name`` (a default scenario shipped in ``networks/`` and ``routes/``; with
@@ -91,16 +88,28 @@ class ScenarioConfig(_Strict):
         return self
 
 
-class PredictorConfig(_Strict):
-    """Which predictor forecasts the neighbours. ``sigma2`` [m^2] is the constant-velocity
-    model's fixed per-step variance (the paper's 0.02)."""
+class PredictorConfig(Strict):
+    """Which predictor forecasts the neighbours: ``name`` is any name registered in
+    ``prediction.registry`` (the shipped 'constant_velocity', 'trajectron', 'haicu', or one
+    added with ``register_predictor``); ``sigma2`` [m^2] is the constant-velocity model's fixed
+    per-step variance (the paper's 0.02); ``checkpoint`` a learned model's file (None: the
+    shipped default of the horizon)."""
 
-    name: Literal["constant_velocity", "trajectron", "haicu"] = "constant_velocity"
-    sigma2: float = Field(default=0.02, gt=0)
+    name: str = "constant_velocity"
+    sigma2: float = Field(default=0.02, gt=0, le=1e4)
     checkpoint: Optional[Path] = None
 
+    @field_validator("name")
+    @classmethod
+    def _registered(cls, value: str) -> str:
+        from sumo_uasmpc.prediction.registry import PREDICTORS  # numpy only: no torch
 
-class PlannerConfig(_Strict):
+        if value not in PREDICTORS:
+            raise ValueError(f"unknown predictor {value!r}; registered: {', '.join(sorted(PREDICTORS))}")
+        return value
+
+
+class PlannerConfig(Strict):
     """UA-SMPC settings (see ``sumo_uasmpc.planning.uasmpc``).
 
     horizon: 'short' (3 s at 0.3 s) or 'long' (8 s at 0.8 s); p: per-step chance level;
@@ -159,7 +168,7 @@ def planner_weights(planner: "PlannerConfig", dt: float) -> tuple[float, float, 
     return planner.q, planner.r1, planner.r2 * (R2_REFERENCE_DT / dt) ** 2
 
 
-class EgoConfig(_Strict):
+class EgoConfig(Strict):
     """The ego vehicle (``sim.vehicle``: a tracking controller driving a kinematic bicycle).
 
     Footprint [m]; wheelbase and rear_axle_to_center [m]; max_steering_angle [rad] (road
@@ -195,7 +204,7 @@ class EgoConfig(_Strict):
         return self
 
 
-class PerceptionConfig(_Strict):
+class PerceptionConfig(Strict):
     """The simulated detector that turns each agent's true class into class probabilities
     (``sumo_uasmpc.sim.perception.PerceptionModel``): noise 0 gives one-hot vectors; correlation is
     the per-step AR(1) coefficient of its errors; bias_scale the per-agent bias. Seeded with
@@ -206,7 +215,7 @@ class PerceptionConfig(_Strict):
     bias_scale: float = Field(default=0.5, ge=0)
 
 
-class LoggingConfig(_Strict):
+class LoggingConfig(Strict):
     """What the per-step log keeps. ``predictions`` stores each step's GMM means/covariances and
     the planned trajectory (needed by ``render``; costs disk)."""
 
@@ -214,7 +223,7 @@ class LoggingConfig(_Strict):
     progress: bool = True
 
 
-class RunConfig(_Strict):
+class RunConfig(Strict):
     """One closed-loop episode: scenario x predictor x planner x seed."""
 
     seed: int = Field(default=0, ge=0)
@@ -264,23 +273,12 @@ def parse_overrides(items: list[str]) -> list[tuple[str, Any]]:
     return out
 
 
-def _format_loc(loc: tuple) -> str:
-    return ".".join(str(p) for p in loc)
-
-
 def validate_config(data: dict[str, Any], source: str) -> RunConfig:
     """Validate a config dict; raise ``ConfigError`` naming ``source`` and the first bad field."""
     try:
         return RunConfig.model_validate(data)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        field = _format_loc(err["loc"])
-        msg = err["msg"]
-        if err["type"] == "extra_forbidden":
-            msg = "unknown key"
-        elif "input" in err and not isinstance(err["input"], dict):
-            msg = f"{msg} (got {err['input']!r})"
-        raise ConfigError(source, field, msg) from None
+        raise ConfigError(source, *first_problem(exc)) from None
 
 
 def load_config(path: Optional[Path], overrides: list[str] | None = None) -> RunConfig:

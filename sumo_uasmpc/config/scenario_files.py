@@ -25,8 +25,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Any, Literal, Mapping, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictStr, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, Field, StrictBool, StrictStr, ValidationError, field_validator, model_validator
 
+from sumo_uasmpc.config.base import Strict
+from sumo_uasmpc.config.base import first_problem
 from sumo_uasmpc.config.yamlfile import read_mapping
 from sumo_uasmpc.scenarios.errors import FieldError, ScenarioError
 from sumo_uasmpc.scenarios.layouts import LAYOUTS, MANEUVERS, layout_params
@@ -55,39 +57,10 @@ Count = Annotated[int, Field(strict=True, ge=0)]
 Real = Annotated[float, Field(strict=True, allow_inf_nan=False)]  # ints allowed, bools and strings not
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-def _path(loc: tuple) -> str:
-    """A pydantic location as a field path: ``('scenarios', 3, 'seed')`` -> ``scenarios[3].seed``."""
-    out = ""
-    for part in loc:
-        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
-    return out
-
-
-def _first_problem(exc: ValidationError) -> tuple[str, str]:
-    """(field path, message) of the first problem of a pydantic ``ValidationError``: the path is
-    extended by a ``FieldError``'s own field when a cross-field check raised one; a key the
-    model does not have is an 'unknown key'."""
-    err = exc.errors()[0]
-    field = _path(tuple(err["loc"]))
-    cause = (err.get("ctx") or {}).get("error")
-    if isinstance(cause, FieldError):
-        return (f"{field}.{cause.field}" if field else cause.field), cause.message
-    if err["type"] == "extra_forbidden":
-        return field, "unknown key"
-    msg = str(err["msg"]).removeprefix("Value error, ")
-    if "input" in err and not isinstance(err["input"], dict) and err["type"] != "value_error":
-        msg = f"{msg} (got {err['input']!r})"
-    return field, msg
-
-
 def validation_error(exc: ValidationError, file: object) -> ScenarioError:
     """The first problem of a pydantic ``ValidationError`` as one ``ScenarioError`` line naming
     ``file`` and the field."""
-    field, message = _first_problem(exc)
+    field, message = first_problem(exc)
     return ScenarioError(file, field or "<file>", message)
 
 
@@ -97,7 +70,7 @@ def default_scenario_name(layout: str, maneuver: str, density: object, seed: int
     return f"{layout}-{maneuver}-{d}-s{seed}"
 
 
-class ScenarioFields(_Strict):
+class ScenarioFields(Strict):
     """What to generate: layout, ego manoeuvre, density (a level name of the layout's family or
     a number [veh/h/lane]), traffic seed, optional geometry overrides (lanes; speed [m/s];
     approach_length [m]) and time limit [s] after the ego's departure."""
@@ -158,7 +131,7 @@ class SuiteScenario(ScenarioFields):
         return self.name or default_scenario_name(self.layout, self.maneuver, self.density, self.seed)
 
 
-class SuiteFile(_Strict):
+class SuiteFile(Strict):
     """A suite file (see the module docstring); folder names are unique."""
 
     name: Optional[StrictStr] = None
@@ -176,7 +149,7 @@ class SuiteFile(_Strict):
         return self
 
 
-class Geometry(_Strict):
+class Geometry(Strict):
     """The geometry a scenario was built with (the layout's default or the overrides)."""
 
     lanes: Annotated[int, Field(strict=True, ge=1)]
@@ -186,7 +159,7 @@ class Geometry(_Strict):
     pedestrian_crossings: StrictBool
 
 
-class DensityInfo(_Strict):
+class DensityInfo(Strict):
     """The stated background density: the level it came from (or None) and its value."""
 
     level: Optional[StrictStr]
@@ -194,12 +167,12 @@ class DensityInfo(_Strict):
     unit: Literal[DENSITY_UNIT]  # type: ignore[valid-type]
 
 
-class PedestrianInfo(_Strict):
+class PedestrianInfo(Strict):
     value: Real = Field(ge=0)
     unit: Literal[PEDESTRIAN_UNIT]  # type: ignore[valid-type]
 
 
-class EgoInfo(_Strict):
+class EgoInfo(Strict):
     """The ego's route (edge ids), departure [s] and time limit [s] after it."""
 
     route: list[StrictStr] = Field(min_length=1)
@@ -207,7 +180,7 @@ class EgoInfo(_Strict):
     time_limit_s: Real = Field(gt=0)
 
 
-class TrafficInfo(_Strict):
+class TrafficInfo(Strict):
     """What the route file holds: departure window [s], vehicle counts, persons."""
 
     window_s: tuple[Real, Real]
@@ -217,7 +190,7 @@ class TrafficInfo(_Strict):
     vehicles_by_source: dict[str, Count]
 
 
-class FilesInfo(_Strict):
+class FilesInfo(Strict):
     """File names inside the folder: the network, the route files, the netconvert sources."""
 
     net: StrictStr
@@ -225,7 +198,7 @@ class FilesInfo(_Strict):
     sources: list[StrictStr]
 
 
-class ScenarioFile(_Strict):
+class ScenarioFile(Strict):
     """``scenario.yaml``: what a generated folder is, enough to regenerate its traffic."""
 
     format: Literal[SCENARIO_FORMAT]  # type: ignore[valid-type]
@@ -250,7 +223,7 @@ class ScenarioFile(_Strict):
         try:
             ScenarioFields.model_validate(self.spec_fields())
         except ValidationError as exc:
-            field, message = _first_problem(exc)
+            field, message = first_problem(exc)
             raise FieldError(where.get(field, field), message) from None
         if self.density.level is not None and self.density_value() != (self.density.value, self.density.level):
             raise FieldError("density.value", f"{self.density.value} is not the value of level {self.density.level!r}")

@@ -23,19 +23,17 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import Field, ValidationError
 
 from sumo_uasmpc.config import ConfigError
+from sumo_uasmpc.config.base import Strict
+from sumo_uasmpc.config.base import first_problem
 from sumo_uasmpc.config.yamlfile import read_mapping
 
 __all__ = ["ModelSection", "TrainFileConfig", "TrainSection", "load_train_config"]
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class ModelSection(_Strict):
+class ModelSection(Strict):
     """Architecture overrides (``cvae.ModelConfig``; the shapes and dt come from the data)."""
 
     latent_k: int = Field(default=6, ge=1, le=32)
@@ -48,7 +46,7 @@ class ModelSection(_Strict):
     log_sigma_max: float = 2.0
 
 
-class TrainSection(_Strict):
+class TrainSection(Strict):
     """Optimisation settings (``training.TrainConfig``)."""
 
     epochs: int = Field(default=20, ge=1)
@@ -65,7 +63,7 @@ class TrainSection(_Strict):
     max_seconds: float = Field(default=0.0, ge=0, description="[s] wall-time budget, 0 = none")
 
 
-class TrainFileConfig(_Strict):
+class TrainFileConfig(Strict):
     """A whole training config file (see the module docstring)."""
 
     predictor: Literal["trajectron", "haicu"]
@@ -77,13 +75,6 @@ class TrainFileConfig(_Strict):
     threads: int = Field(default=1, ge=1, le=64)
     model: ModelSection = ModelSection()
     train: TrainSection = TrainSection()
-
-
-def _loc(loc: tuple) -> str:
-    out = ""
-    for part in loc:
-        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
-    return out
 
 
 def load_train_config(path: Path, overrides: Optional[dict[str, Any]] = None) -> TrainFileConfig:
@@ -98,8 +89,4 @@ def load_train_config(path: Path, overrides: Optional[dict[str, Any]] = None) ->
     try:
         return TrainFileConfig.model_validate(data)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
-        if err["type"] != "extra_forbidden" and "input" in err and not isinstance(err["input"], dict):
-            msg = f"{msg} (got {err['input']!r})"
-        raise ConfigError(source, _loc(err["loc"]), msg) from None
+        raise ConfigError(source, *first_problem(exc)) from None

@@ -30,6 +30,9 @@ def _haicu(checkpoint: Optional[Path] = None, device: str = "cpu") -> Predictor:
     return LearnedPredictor(checkpoint, name="haicu", device=device)
 
 
+#: The shipped learned predictors: their checkpoint defaults to the one of the run's horizon.
+LEARNED_PREDICTORS: tuple[str, ...] = ("trajectron", "haicu")
+
 PREDICTORS: dict[str, Callable[..., Predictor]] = {
     "constant_velocity": ConstantVelocityPredictor,
     "trajectron": _trajectron,

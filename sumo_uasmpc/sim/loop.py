@@ -97,11 +97,13 @@ def _make_predictor(cfg: RunConfig, horizon: Horizon):
     """The configured predictor; a learned predictor's checkpoint must exist (ConfigError
     naming the field otherwise, before anything starts)."""
     from sumo_uasmpc.config import ConfigError
-    from sumo_uasmpc.prediction.registry import make_predictor
+    from sumo_uasmpc.prediction.registry import LEARNED_PREDICTORS, make_predictor
 
     pc = cfg.predictor
     if pc.name == "constant_velocity":
         return make_predictor(pc.name, sigma2=pc.sigma2)
+    if pc.name not in LEARNED_PREDICTORS:  # registered by the user: it takes what it declares
+        return make_predictor(pc.name, **({"checkpoint": Path(pc.checkpoint)} if pc.checkpoint else {}))
     from sumo_uasmpc.prediction.learned import default_checkpoint
 
     checkpoint = pc.checkpoint or default_checkpoint(pc.name, horizon)
