@@ -335,8 +335,9 @@ class Plan:
     violation: the returned plan's largest keep-out violation, max over agents, modes and steps
     of max(0, -margin) [Mahalanobis units] (0 for a plan that keeps out of every region);
     solver_message: the solver's own status (e.g. ``Solve_Succeeded``) and notes;
-    reference_headings: (N,) [rad] heading of the reference at steps 1..N (the direction the
-    lateral weight and the 'path' keep-out frame use), or None.
+    reference_headings: (N,) [rad] the ego heading the 'path' keep-out rectangles of steps
+    1..N are aligned with (the reference's heading plus the ego's current heading error,
+    settling as it moves: ``planning.keepout.ego_headings``), or None.
     """
 
     control: np.ndarray

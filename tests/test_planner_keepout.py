@@ -12,7 +12,7 @@ import pytest
 
 from sumo_uasmpc.metrics.geometry import footprint
 from sumo_uasmpc.planning.collision import chi2_radius, overlap_half_extents
-from sumo_uasmpc.planning.keepout import motion_headings, overlap_geometry, reference_headings
+from sumo_uasmpc.planning.keepout import ego_headings, motion_headings, overlap_geometry, reference_headings
 from sumo_uasmpc.planning.uasmpc import UASMPC, UASMPCConfig
 from sumo_uasmpc.types import Horizon, PlannerInput, ReferenceTrajectory
 from test_uasmpc import agent, cv_prediction, ego_at, margins_of, straight_ref
@@ -61,13 +61,29 @@ def test_current_frame_is_the_papers_rectangle():
         assert np.allclose(half[:, i], overlap_half_extents(5.0, 2.0, lengths[i], widths[i], heads[i] - 0.7))
 
 
+def test_ego_headings_settle_onto_the_reference_as_the_ego_moves():
+    pos = turn()
+    ref_h = reference_headings(pos, None, 0.0)
+    assert np.allclose(ego_headings(ref_h, pos, ref_h[0]), ref_h)  # no error: the reference's
+    h = ego_headings(ref_h, pos, ref_h[0] + 0.4)
+    err = h - ref_h
+    s = np.cumsum(np.hypot(*np.diff(pos, axis=0).T))  # distance along the reference (chords) to step k
+    assert np.allclose(err, 0.4 * np.exp(-s / 5.0)) and np.all(np.diff(err) < 0)
+    # standing still (a reference at a stop line) the ego keeps its heading error
+    still = np.repeat(pos[:1], N + 1, axis=0)
+    assert np.allclose(ego_headings(np.zeros(N), still, -0.5), -0.5)
+    # the error is wrapped: a heading of 3.1 against a reference of -3.1 is 0.08 off (clockwise), not 6.2
+    assert np.allclose(ego_headings(np.full(N, -3.1), still, 3.1) + 3.1, 6.2 - 2 * np.pi)
+
+
 @pytest.mark.parametrize("frame", ["path", "current"])
 def test_points_outside_the_keepout_never_overlap_the_agent(frame):
     """Tiny covariances: the keep-out region is the overlap rectangle. An ego centre outside it
-    at step k, the ego heading the reference's there and the agent's its predicted motion,
-    must not overlap the agent's footprint. The path frame guarantees this at every step of a
-    turn; the paper's rectangle, frozen at the current headings, misses overlaps once the two
-    have turned (counted, and expected)."""
+    at step k, the ego at its expected heading there (the reference's plus its current heading
+    error, settling: ``ego_headings``) and the agent at its predicted motion's, must not
+    overlap the agent's footprint. The path frame guarantees this at every step of a turn; the paper's rectangle,
+    frozen at the current headings, misses overlaps once the two have turned (counted, and
+    expected)."""
     rng = np.random.default_rng(3)
     misses = checked = 0
     pos = turn(radius=10.0, speed=8.0)  # ~1.4 rad over the horizon
@@ -81,7 +97,10 @@ def test_points_outside_the_keepout_never_overlap_the_agent(frame):
         means = a_start + DT * (np.arange(1, N + 1)[:, None] - k) * speed * np.array([np.cos(a_heading), np.sin(a_heading)])
         means = means[None, None]  # (M, A, N, 2) with M = A = 1
         a_start_prev = means[0, 0, 0] - DT * speed * np.array([np.cos(a_heading), np.sin(a_heading)])
-        half, angle = overlap_geometry(frame, 4.5, 1.8, 0.0, ref_h, 4.5, 1.8, a_heading, a_start_prev, means, DT)
+        err = float(rng.uniform(-0.3, 0.3))  # the ego's heading now, off the reference's
+        expected = ego_headings(ref_h, pos, ref_h[0] + err)  # its heading at each step
+        half, angle = overlap_geometry(frame, 4.5, 1.8, ref_h[0] + err, expected, 4.5, 1.8, a_heading, a_start_prev,
+                                       means, DT)
         ego_c = pos[k + 1] + rng.normal(0, 2.5, 2)
         prob = SimpleNamespace(mu=means, cov=np.broadcast_to(1e-8 * np.eye(2), (1, 1, N, 2, 2)), half=half,
                                angle=angle)  # the part of the planner's problem margins_of reads
@@ -89,7 +108,7 @@ def test_points_outside_the_keepout_never_overlap_the_agent(frame):
         if m <= 1e-6:
             continue  # inside the keep-out: nothing is claimed
         checked += 1
-        ego_fp = footprint(ego_c[0], ego_c[1], ref_h[k], 4.5, 1.8)
+        ego_fp = footprint(ego_c[0], ego_c[1], expected[k], 4.5, 1.8)
         agent_fp = footprint(means[0, 0, k, 0], means[0, 0, k, 1], a_heading, 4.5, 1.8)
         misses += ego_fp.intersects(agent_fp)
     assert checked > 150

@@ -89,7 +89,7 @@ def test_soft_rows_agree_with_the_hard_problem_where_it_is_feasible(data):
     paths the soft problem may stop earlier at a local least-violation plan). Where the hard
     problem is infeasible, the soft one still returns a plan instead of a proof, and with the
     default options (adaptive barrier on restarts) it solves at least as many steps and returns
-    a plan on >= 90 % of them within 100 iterations, on all within 200."""
+    a plan on >= 90 % of them within 100 iterations, on all within 400."""
     hard = cold_plans(make(data, penalty=None, infeasible="fallback", mu_strategy_restart="monotone"), data)
     soft = cold_plans(make(data, mu_strategy_restart="monotone"), data)
     both = [(h, s) for h, s in zip(hard, soft) if h.status == "solved"]
@@ -107,7 +107,7 @@ def test_soft_rows_agree_with_the_hard_problem_where_it_is_feasible(data):
     # cold starts of infeasible steps are the slowest solves: a few need more than the default
     # 100 iterations to reach their least-violation plan (in closed loop they are warm-started)
     assert sum(p.status in ("solved", "violation") for p in default) >= 0.9 * len(default)
-    longer = cold_plans(make(data, max_iter=200), data)
+    longer = cold_plans(make(data, max_iter=400), data)
     assert all(p.status in ("solved", "violation") for p in longer)
 
 

@@ -24,7 +24,7 @@ import numpy as np
 from sumo_uasmpc.planning.collision import overlap_half_extents_array
 from sumo_uasmpc.planning.config import KEEPOUT_FRAMES
 
-__all__ = ["KEEPOUT_FRAMES", "reference_headings", "motion_headings", "overlap_geometry"]
+__all__ = ["KEEPOUT_FRAMES", "reference_headings", "motion_headings", "ego_headings", "overlap_geometry"]
 
 _STILL_STEP = 1e-3  # [m] reference displacements below this carry the previous heading
 _STILL_SPEED = 0.5  # [m/s] predicted mean speeds below this carry the previous heading
@@ -65,6 +65,27 @@ def motion_headings(start: np.ndarray, means: np.ndarray, heading: np.ndarray, d
     return _carry(np.arctan2(d[..., 1], d[..., 0]), moving, np.broadcast_to(heading, moving.shape[:-1]))
 
 
+#: [m] distance over which the ego's heading error is assumed to settle onto the reference's
+#: (the tracker's 1 s preview at about 5 m/s: ``sim/vehicle.py``)
+EGO_HEADING_SETTLE = 5.0
+
+
+def ego_headings(ref_headings: np.ndarray, ref_positions: np.ndarray, ego_heading: float,
+                 settle: float = EGO_HEADING_SETTLE) -> np.ndarray:
+    """(N,) headings [rad] the ego is expected to have at steps 1..N: the reference's
+    ``ref_headings`` (N,) plus the ego's current heading error e = ego_heading - ref_headings[0]
+    (wrapped), decaying as exp(-s_k / settle) with s_k [m] the distance along the reference
+    ``ref_positions`` (N + 1, 2) to step k. A car reaches the reference's heading only while
+    it moves, over its tracker's preview: standing still it keeps its heading, and the box at
+    the reference's heading alone missed a pedestrian that a slow right turn then touched."""
+    ref = np.asarray(ref_headings, float)
+    if len(ref) == 0:
+        return ref.copy()
+    err = (float(ego_heading) - ref[0] + np.pi) % (2 * np.pi) - np.pi
+    seg = np.hypot(*np.diff(np.asarray(ref_positions, float), axis=0).T)
+    return ref + err * np.exp(-np.cumsum(seg) / settle)
+
+
 def overlap_geometry(frame: str, ego_length: float, ego_width: float, ego_heading: float,
                      ref_headings: np.ndarray, agent_length, agent_width, agent_heading,
                      agent_position: np.ndarray, means: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -73,7 +94,8 @@ def overlap_geometry(frame: str, ego_length: float, ego_width: float, ego_headin
     (e.g. (M, A)); ``agent_length``, ``agent_width``, ``agent_heading`` broadcast to S (or to
     its trailing dimensions), ``agent_position`` to S + (2,). ``ref_headings`` (N,): the ego
     reference's headings (``reference_headings``), used by ``frame='path'``; ``'current'``
-    uses ``ego_heading`` and ``agent_heading`` for every step (the paper)."""
+    uses ``ego_heading`` and ``agent_heading`` for every step (the paper). For 'path' the
+    planner passes the ego's expected headings (``ego_headings``) as ``ref_headings``."""
     means = np.asarray(means, float)
     shape = means.shape[:-1]  # S + (N,)
     lead = shape[:-1]
@@ -83,7 +105,8 @@ def overlap_geometry(frame: str, ego_length: float, ego_width: float, ego_headin
         angle = np.full(shape, float(ego_heading))
         rel = np.broadcast_to((a_head - ego_heading)[..., None], shape)
     elif frame == "path":
-        angle = np.broadcast_to(np.asarray(ref_headings, float), shape)
+        ref = np.asarray(ref_headings, float)
+        angle = np.broadcast_to(ref, shape)
         start = np.broadcast_to(np.asarray(agent_position, float), lead + (2,))
         rel = motion_headings(start, means, a_head, dt) - angle
     else:

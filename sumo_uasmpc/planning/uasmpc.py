@@ -73,7 +73,7 @@ from sumo_uasmpc.planning._kernel import keepout_rows_np, row_params
 from sumo_uasmpc.planning._solvers import SolveResult, StepData, make_backend
 from sumo_uasmpc.planning.collision import chi2_radius, inv_sqrt_2x2
 from sumo_uasmpc.planning.config import UASMPCConfig
-from sumo_uasmpc.planning.keepout import overlap_geometry, reference_headings
+from sumo_uasmpc.planning.keepout import ego_headings, overlap_geometry, reference_headings
 from sumo_uasmpc.planning.status import SolveInterrupted
 from sumo_uasmpc.types import Plan, PlannerInput
 
@@ -130,7 +130,7 @@ class _Problem:
     xref: np.ndarray  # (N, 2) [m]
     uref: np.ndarray  # (N, 2) [m/s]
     nref: np.ndarray  # (N, 2) unit normals (left) of the reference at steps 1..N
-    ref_heading: np.ndarray  # (N,) the reference's heading at steps 1..N, world frame [rad]
+    ref_heading: np.ndarray  # (N,) the rectangles' ego headings at steps 1..N (keepout.ego_headings), world [rad]
     w: np.ndarray  # (M,)
     v0: np.ndarray  # (2,) [m/s]
     step: StepData  # the same, as the back ends take it
@@ -284,9 +284,12 @@ class UASMPC:
         v0 = np.clip(ego.velocity @ rot, cfg.v_min, cfg.v_max)
         # the reference's heading at steps 1..N, planner frame: the lateral cost's normals and
         # (keepout_frame 'path') the overlap rectangles' axes
-        path_heading = reference_headings(ref.positions, ref.path, ego.heading) - ego.heading  # (N,)
+        path_world = reference_headings(ref.positions, ref.path, ego.heading)  # (N,)
+        path_heading = path_world - ego.heading
         nref = np.stack([-np.sin(path_heading), np.cos(path_heading)], axis=-1)
-        half, angle = overlap_geometry(cfg.keepout_frame, ego.length, ego.width, 0.0, path_heading,
+        # the rectangles follow the ego's expected heading: the reference's, reached as it moves
+        box_world = ego_headings(path_world, ref.positions, ego.heading)
+        half, angle = overlap_geometry(cfg.keepout_frame, ego.length, ego.width, 0.0, box_world - ego.heading,
                                        dims[:, 0], dims[:, 1], head, obs, mu, cfg.horizon.dt)
         inv_sqrt = inv_sqrt_2x2(cov)
         s3 = np.stack([inv_sqrt[..., 0, 0], inv_sqrt[..., 0, 1], inv_sqrt[..., 1, 1]], axis=-1)
@@ -294,7 +297,7 @@ class UASMPC:
                           np.stack([np.cos(angle), np.sin(angle)], axis=-1))
         step = StepData(rows, xref, uref, w, v0, obs, mask, dict(self._slots), nref)
         return _Problem(rot, origin, mu, cov, half, angle, mask, obs, tuple(ids), xref, uref, nref,
-                        path_heading + ego.heading, w, v0, step)
+                        box_world, w, v0, step)
 
     def _pack(self, prob: _Problem) -> np.ndarray:
         """The solver's parameter vector of a step."""
