@@ -103,13 +103,15 @@ def test_report_numbers_equal_a_pandas_aggregation(tmp_path, capsys):
     # per-density sensitivity and density tables, one alpha plot per metric, the trade-off plot
     ok = df[df["status"] == "ok"]
     sel = ok[(ok.predictor == "haicu") & (ok.horizon == "long") & (ok.density == 400.0)]
-    csv = pd.read_csv(report / "tables" / "alpha_haicu_long_density_400.csv")
+    # without suite folder names the density class is the numeric density
+    csv = pd.read_csv(report / "tables" / "alpha_haicu_long_density_400_veh_h_lane.csv")
     d = sel.groupby("alpha")["min_ttc_s"].agg(["mean", "sem"])
     ttc = csv[csv.metric == "min_ttc_s"].set_index("alpha")
     assert np.allclose(ttc["mean"], d["mean"]) and np.allclose(ttc["sem"], d["sem"])
     dens = pd.read_csv(report / "tables" / "density_trajectron_short.csv")
     d = ok[(ok.predictor == "trajectron") & (ok.horizon == "short")].groupby("density")["ego_progress"].mean()
-    assert np.allclose(dens[dens.metric == "ego_progress"].set_index("density")["mean"], d)
+    d.index = [f"{x:g} veh/h/lane" for x in d.index]
+    assert np.allclose(dens[dens.metric == "ego_progress"].set_index("density")["mean"].loc[d.index], d)
     names = {p.name for p in report.glob("*.png")}
     assert names == {f"alpha_{c}.png" for c in COLS} | {"tradeoff_progress_ttc.png"}
     assert "## Failed runs" in md and "boom" in md
@@ -145,3 +147,41 @@ def test_smoke_sweep_end_to_end_with_two_workers(tmp_path, capsys):
     assert df["worker"].nunique() == 8  # one fresh process per run
     assert main(["report", str(out)]) == 0
     _check_against_pandas(df, out / "report")
+
+
+def test_statistics_section_pairs_runs_and_keeps_ttc_censored(tmp_path):
+    """Suite-named scenarios, two alphas and two predictors on the same (scenario, seed) pairs:
+    the paired alpha differences equal a hand computation, densities are (family, level)
+    classes, failed runs are counted, and the TTC table never averages the 10 s sentinel."""
+    rows, rng = [], np.random.default_rng(3)
+    scenarios = ["four_way_priority-left-low", "roundabout-right-low", "t_junction-left-high",
+                 "highway_merge-merge-high", "arterial-straight-high"]
+    for k, scen in enumerate(scenarios):
+        for pred in ("constant_velocity", "haicu"):
+            for alpha in (1.0, 3.0):
+                score = 0.5 + 0.1 * k + (0.05 if alpha == 3.0 else 0.0) + rng.normal(0, 0.01)
+                ttc = 10.0 if k % 2 else 1.0 + 0.1 * k
+                rows.append(dict(run_id=f"{len(rows):016x}", status="ok", error="", predictor=pred, horizon="short",
+                                 alpha=alpha, density=200.0, seed=0, **{"scenario.dir": f"/s/{scen}"},
+                                 ego_progress=0.9, mean_abs_jerk=0.2, min_ttc_s=ttc, closed_loop_score=score,
+                                 at_fault_collisions=0.0))
+    rows[-1].update(status="failed", error="boom", closed_loop_score=np.nan)  # haicu, alpha 3, last scenario
+    df = pd.DataFrame(rows)
+    df.to_parquet(tmp_path / "results.parquet", index=False)
+    assert main(["report", str(tmp_path)]) == 0
+    tables = tmp_path / "report" / "tables"
+    paired = pd.read_csv(tables / "stats_paired_alpha_closed_loop_score.csv")
+    ok = df[df.status == "ok"]
+    for pred, n in (("constant_velocity", 5), ("haicu", 4)):
+        wide = ok[ok.predictor == pred].pivot(index="scenario.dir", columns="alpha", values="closed_loop_score").dropna()
+        row = paired[paired.predictor == pred].iloc[0]
+        assert row["n"] == n == len(wide) and row["mean"] == pytest.approx((wide[3.0] - wide[1.0]).mean())
+        assert row["ci_low"] <= row["mean"] <= row["ci_high"]
+    assert int(paired[paired.predictor == "haicu"].iloc[0]["n_failed"]) == 1
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "## Statistics" in md and "motorway high" in md and "urban low" in md
+    ttc = pd.read_csv(tables / "stats_ttc.csv")
+    finite = ok[ok.min_ttc_s < 10.0].groupby(["predictor", "alpha"]).min_ttc_s.mean()
+    assert len(ttc) == 4
+    for _, r in ttc.iterrows():
+        assert r["mean_finite_s"] == pytest.approx(finite[(r["predictor"], r["alpha"])]) and r["mean_finite_s"] < 3.0

@@ -15,8 +15,12 @@ Contents:
 * Closed-loop table (the paper's Table III shape): rows progress, jerk, TTC, closed-loop score;
   columns predictor within horizon; the best value of each row within a horizon in bold.
 * Sensitivity tables (Tables IV and V shape): per predictor (and horizon, when the sweep has
-  several), columns alpha; again per density when the sweep has several densities.
-* Density tables: per predictor (and horizon), columns density.
+  several), columns alpha; again per density class when the sweep has several: (urban |
+  motorway) x (low | medium | high) from the scenario folder names (``density_classes``).
+* Density tables: per predictor (and horizon), columns density class.
+* Statistics (``report_statistics``): runs per cell, paired differences against alpha = 1 and
+  against constant velocity with bootstrap intervals, eta^2 of the score per factor, the score
+  by density family and level, TTC with its censoring explicit.
 * Plots: each metric against alpha per predictor with error bars, one panel per density (rows:
   horizons); the progress-safety trade-off (progress against TTC, one point per predictor,
   horizon and alpha).
@@ -38,6 +42,8 @@ from typing import Optional, Sequence
 import numpy as np
 import pandas as pd
 
+from sumo_uasmpc.experiments.report_statistics import markdown_to_html, statistics_section, write_tables
+from sumo_uasmpc.experiments.statistics import LEVELS, family_density
 from sumo_uasmpc.files import atomic_write
 
 log = logging.getLogger(__name__)
@@ -97,8 +103,26 @@ class ReportPaths:
     tables: tuple[Path, ...]
 
 
+def density_classes(ok: pd.DataFrame) -> pd.Series:
+    """Each run's density as a class label: '<urban|motorway> <low|medium|high>' from its
+    scenario folder name (``statistics.family_density``: 200 veh/h/lane in town and on a
+    motorway are different traffic), else its numeric density 'N veh/h/lane', else 'n/a'."""
+    def label(row) -> str:
+        family, level = family_density(row.get("scenario.dir"))
+        if level != "custom":
+            return f"{family} {level}"
+        d = row.get("density")
+        return "n/a" if d is None or (isinstance(d, float) and math.isnan(d)) else f"{float(d):g} veh/h/lane"
+    return pd.Series([label(r) for _, r in ok.iterrows()], index=ok.index, dtype=object)
+
+
+_DENSITY_RANK = {f"{f} {lv}": i for i, (f, lv) in enumerate((f, lv) for f in ("urban", "motorway") for lv in LEVELS)}
+
+
 def _order(values: Sequence, key: str) -> list:
     vals = list(dict.fromkeys(values))
+    if key == "density":
+        return sorted(vals, key=lambda v: (_DENSITY_RANK.get(v, len(_DENSITY_RANK)), str(v)))
     if key == "predictor":
         rank = {k: i for i, k in enumerate(PREDICTOR_NAMES)}
         return sorted(vals, key=lambda v: (rank.get(v, len(rank)), str(v)))
@@ -137,7 +161,7 @@ def _col_name(key: str, value) -> str:
     if key == "alpha":
         return f"α={_fmt_alpha(float(value))}"
     if key == "density":
-        return "density n/a" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:g}"
+        return f"density {value}"
     return str(value)
 
 
@@ -223,9 +247,10 @@ def _html_table(table: Table) -> str:
 def build_tables(ok: pd.DataFrame) -> list[Table]:
     """All report tables of the ok runs (see the module docstring)."""
     tables: list[Table] = []
+    ok = ok.assign(density=density_classes(ok))
     horizons = _order(ok["horizon"], "horizon")
     predictors = _order(ok["predictor"], "predictor")
-    densities = _order(ok["density"].dropna(), "density") if "density" in ok else []
+    densities = [d for d in _order(ok["density"], "density") if d != "n/a"]
     data = aggregate(ok, ["horizon", "predictor"])
     cols = tuple((h, p) for h in horizons for p in predictors
                  if ((data["horizon"] == h) & (data["predictor"] == p)).any())
@@ -247,10 +272,10 @@ def build_tables(ok: pd.DataFrame) -> list[Table]:
                     if sub.empty:
                         continue
                     data = aggregate(sub, ["alpha"])
-                    tables.append(Table(f"Sensitivity to alpha: {where}, density {d:g}",
-                                        f"alpha_{slug}_density_{d:g}", ("alpha",),
+                    tables.append(Table(f"Sensitivity to alpha: {where}, density {d}",
+                                        f"alpha_{slug}_density_{re.sub(r'[^A-Za-z0-9]+', '_', d)}", ("alpha",),
                                         tuple((a,) for a in _order(sub["alpha"], "alpha")), data))
-                data = aggregate(sel[sel["density"].notna()], ["density"])
+                data = aggregate(sel[sel["density"] != "n/a"], ["density"])
                 tables.append(Table(f"Per density: {where}", f"density_{slug}", ("density",),
                                     tuple((d,) for d in densities if (data["density"] == d).any()), data))
     return tables
@@ -265,7 +290,7 @@ def _plots(ok: pd.DataFrame, out: Path) -> list[Path]:
     figures: list[Path] = []
     horizons = _order(ok["horizon"], "horizon")
     predictors = _order(ok["predictor"], "predictor")
-    dens = ok["density"].fillna(-1.0)
+    dens = density_classes(ok)
     densities = _order(dens, "density")
     colors = dict(zip(predictors, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
     for m in METRICS:
@@ -285,7 +310,7 @@ def _plots(ok: pd.DataFrame, out: Path) -> list[Path]:
                 alphas = _order(ok["alpha"], "alpha")
                 ax.set_xticks(alphas, [_fmt_alpha(a) for a in alphas])
                 ax.minorticks_off()
-                ax.set_title(f"{HORIZON_NAMES.get(h, h)}, density {'n/a' if d < 0 else f'{d:g}'}", fontsize=9)
+                ax.set_title(f"{HORIZON_NAMES.get(h, h)}, density {d}", fontsize=9)
                 ax.set_xlabel("alpha (covariance scale)")
                 ax.set_ylabel(m.name)
                 ax.grid(alpha=0.3)
@@ -385,7 +410,9 @@ def write_report(sweep_dir: Path | str, out: Optional[Path | str] = None) -> Rep
             "first table). TTC: minimum time-to-collision of the episode (10 s = none projected "
             "within 3 s). Numbers as CSV in `tables/`."
             + (f" Pooled over the swept keys {', '.join(pooled)}." if pooled else ""), ""]
-    md = head + [_markdown(t) for t in tables] + ["## Plots", ""]
+    stats = statistics_section(df)
+    csvs += write_tables(stats, out / "tables", lambda path, frame: atomic_write(path, lambda tmp: frame.to_csv(tmp, index=False)))
+    md = head + [_markdown(t) for t in tables] + list(stats.markdown) + ["## Plots", ""]
     md += [f"![{p.stem}]({p.name})" for p in figures]
     if len(failed):
         md += ["", "## Failed runs", "", "| run_id | error |", "|---|---|"]
@@ -395,6 +422,7 @@ def write_report(sweep_dir: Path | str, out: Optional[Path | str] = None) -> Rep
 
     body = [f"<h1>Sweep report: {html.escape(sweep_dir.name)}</h1>", f"<p>{html.escape(head[2])}</p>"]
     body += [_html_table(t) for t in tables]
+    body += [markdown_to_html(stats.markdown)]
     body += ["<h2>Plots</h2>"] + [f'<p><img src="{p.name}" alt="{p.stem}"></p>' for p in figures]
     if len(failed):
         body += ["<h2>Failed runs</h2><table><tr><th>run_id</th><th>error</th></tr>"]
