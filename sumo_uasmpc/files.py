@@ -4,7 +4,8 @@ Every writer goes through a temporary file in the target's own folder and ``os.r
 reader (or a crash, a kill, Ctrl-C) never sees a half-written file. Files are created with mode
 0644 (folders 0755) whatever the temporary file's 0600: outputs are shared project files.
 ``write_folder`` builds a whole folder in a temporary sibling and renames it into place, so a
-folder is either the old one or the complete new one.
+folder is either the old one or the complete new one. ``check_output_dir`` and
+``check_output_file`` validate an output path before any work starts (they create nothing).
 """
 
 from __future__ import annotations
@@ -19,11 +20,68 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-__all__ = ["atomic_write", "json_safe", "write_bytes", "write_folder", "write_json", "write_table",
-           "write_text", "write_yaml"]
+__all__ = ["OutputPathError", "atomic_write", "check_output_dir", "check_output_file", "json_safe",
+           "move_into_place", "write_bytes", "write_folder", "write_json", "write_table", "write_text",
+           "write_yaml"]
 
 FILE_MODE = 0o644
 FOLDER_MODE = 0o755
+
+
+class OutputPathError(ValueError):
+    """An output path that cannot be written; ``str()`` is one line naming the path and option."""
+
+    def __init__(self, path: Path | str, option: str, message: str) -> None:
+        self.path, self.option, self.message = Path(path), option, message
+        super().__init__(f"{path}: {option}: {message}")
+
+
+def _writable_folder(folder: Path) -> bool:
+    # access(2) also answers EROFS (read-only mounts) for root, who passes every mode check
+    return os.access(folder, os.W_OK | os.X_OK)
+
+
+def _creatable(path: Path, option: str) -> None:
+    """``path`` does not exist: its nearest existing ancestor must be a writable folder (the
+    folders in between are created by the writer)."""
+    parent = path.parent
+    while not os.path.lexists(parent) and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise OutputPathError(path, option, f"cannot be created: {parent} is a file, not a folder")
+    if not _writable_folder(parent):
+        raise OutputPathError(path, option, f"cannot be created: {parent} is not writable")
+
+
+def check_output_dir(path: Path | str, option: str = "--out") -> Path:
+    """``path`` as an output folder: an existing writable folder, or creatable (its nearest
+    existing ancestor is a writable folder). Raises ``OutputPathError`` otherwise; creates nothing."""
+    path = Path(path).absolute()
+    if os.path.lexists(path):
+        if not path.is_dir():
+            raise OutputPathError(path, option, "is a file, not a folder")
+        if not _writable_folder(path):
+            raise OutputPathError(path, option, "folder is not writable")
+    else:
+        _creatable(path, option)
+    return path
+
+
+def check_output_file(path: Path | str, option: str = "--out") -> Path:
+    """``path`` as an output file written atomically (a temporary file in its folder, then a
+    rename): not a folder, and its folder exists and is writable or can be created. Raises
+    ``OutputPathError`` otherwise; creates nothing."""
+    path = Path(path).absolute()
+    if path.is_dir():
+        raise OutputPathError(path, option, "is a folder, not a file")
+    if os.path.lexists(path.parent):
+        if not path.parent.is_dir():
+            raise OutputPathError(path, option, f"{path.parent} is a file, not a folder")
+        if not _writable_folder(path.parent):
+            raise OutputPathError(path, option, f"folder {path.parent} is not writable")
+    else:
+        _creatable(path, option)
+    return path
 
 
 def atomic_write(path: Path | str, write: Callable[[Path], None]) -> None:

@@ -1,4 +1,10 @@
-"""Sweeps: grid expansion and validation, faults, SIGKILL and resume, the Ray backend (real SUMO)."""
+"""Sweeps: grid expansion and validation, faults, SIGKILL and resume, the Ray backend (real SUMO).
+
+Faults are injected from the test side only (the package has no test hook): a grid point whose
+ego route names an unknown edge fails inside its worker, a worker is killed by its pid (which
+its run folder's lock file holds), and a task whose payload calls ``os._exit(3)`` when the
+worker unpickles it dies with an exit code before it can report.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +13,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -17,8 +24,9 @@ import yaml
 from sumo_uasmpc.cli import EXIT_BAD_INPUT, main
 from sumo_uasmpc.config import ConfigError, RunConfig
 from sumo_uasmpc.experiments.grid import load_sweep
+from sumo_uasmpc.experiments.local import run_local
 from sumo_uasmpc.experiments.store import ResultStore, results_frame
-from sumo_uasmpc.experiments.worker import FAULT_ENV, faults_from_env
+from sumo_uasmpc.experiments.worker import RunTask
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT = str(ROOT / "configs" / "default.yaml")
@@ -32,7 +40,6 @@ TIMING = {"wall_time_s", "real_time_factor", "plan_time_ms_median", "plan_time_m
 @pytest.fixture(autouse=True)
 def _private_cache(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("SUMO_UASMPC_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
-    monkeypatch.delenv(FAULT_ENV, raising=False)
 
 
 def _sweep_file(tmp: Path, grid: dict, name: str = "t", time_limit: float = 6.0, **extra) -> Path:
@@ -90,7 +97,11 @@ def test_inline_base_and_scenario_folders(tmp_path):
         ({"base": DEFAULT}, "grid: empty grid"),
         ({"base": DEFAULT, "grid": {"seed": []}}, "grid.seed: empty list"),
         ({"base": DEFAULT, "grid": {"planner.alpha": [0.5, 0]}}, "grid.planner.alpha"),
-        ({"base": DEFAULT, "grid": {"planner.alpha": [-1]}}, "greater than 0"),
+        ({"base": DEFAULT, "grid": {"planner.alpha": [-1]}}, "greater than or equal to 0.001"),
+        ({"base": DEFAULT, "grid": {"planner.alpha": [1e9]}}, "grid.planner.alpha"),
+        ({"base": DEFAULT, "grid": {"seed": [2**40]}}, "grid.seed"),
+        ({"base": DEFAULT, "set": {"scenario.time_limit": float("inf")}, "grid": {"seed": [0]}},
+         "set.scenario.time_limit"),
         ({"base": DEFAULT, "set": {"planner.alpha": 0}, "grid": {"seed": [0]}}, "set.planner.alpha"),
         ({"base": DEFAULT, "grid": {"seed": 3}}, "grid.seed: must be a list"),
         ({"base": DEFAULT, "grids": {"seed": [0]}}, "grids: unknown key"),
@@ -114,12 +125,6 @@ def test_missing_sweep_file_exits_2(tmp_path, capsys):
     assert "gone.yaml" in capsys.readouterr().err and not (tmp_path / "o").exists()
 
 
-def test_fault_hook_parsing():
-    assert faults_from_env({FAULT_ENV: "ab12:raise, cd:kill@3"}) == {"ab12": "raise", "cd": "kill@3"}
-    with pytest.raises(ValueError, match=FAULT_ENV):
-        faults_from_env({FAULT_ENV: "ab12:explode"})
-
-
 def test_results_table_from_records_keeps_failed_rows_numeric():
     ok = {"run_id": "b", "status": "ok", "error": "", "params": {"seed": 1}, "density": 200.0,
           "summary": {"ego_progress": 0.5, "arrived": True, "seed": 1}, "timings": {"run_time_s": 2.0},
@@ -139,38 +144,86 @@ def _records(out: Path) -> dict[str, dict]:
     return {p.parent.name: json.loads(p.read_text()) for p in (out / "runs").glob("*/record.json")}
 
 
+class _ExitWhenLoaded:
+    """A task payload whose unpickling in the worker process calls ``os._exit(3)``."""
+
+    def __reduce__(self):
+        return (os._exit, (3,))
+
+    def config_hash(self) -> str:
+        return "exit3"
+
+
+def test_a_worker_that_exits_before_reporting_is_recorded_with_its_exit_code(tmp_path):
+    task = RunTask("exit3", {"seed": 0}, _ExitWhenLoaded(), str(tmp_path / "runs" / "exit3"))
+    records: list[dict] = []
+    run_local([task], records.append, workers=1)
+    assert [r["run_id"] for r in records] == ["exit3"]
+    assert records[0]["status"] == "failed"
+    assert records[0]["error"] == "worker process died (exit code 3) before reporting a result"
+
+
+def _kill_when_started(runs: Path, run_id: str, done: threading.Event) -> threading.Thread:
+    """Kill the worker of ``run_id`` with SIGKILL as soon as its run folder's lock names it."""
+
+    def watch() -> None:
+        lock = runs / f".{run_id}.lock"
+        while not done.is_set():
+            try:
+                pid = int(lock.read_text().strip())
+            except (OSError, ValueError):
+                time.sleep(0.01)
+                continue
+            os.kill(pid, signal.SIGKILL)
+            return
+
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    return thread
+
+
 @pytest.mark.sumo
 @pytest.mark.slow
-def test_failing_runs_are_recorded_and_the_others_finish(tmp_path, monkeypatch, capsys):
-    path = _sweep_file(tmp_path, {"planner.alpha": [0.5, 2.0], "seed": [0, 1]})
-    ids = [r.run_id for r in load_sweep(path).runs]
-    raise_id, kill_id, exit_id, ok_id = ids
-    monkeypatch.setenv(FAULT_ENV, f"{raise_id}:raise@4,{kill_id}:kill,{exit_id[:6]}:exit@2")
+def test_failing_runs_are_recorded_and_the_others_finish(tmp_path, capsys):
+    # two grid points fail inside their workers (an ego route through an unknown edge passes the
+    # sweep's validation, which checks values, and fails when the run resolves its scenario)
+    path = _sweep_file(tmp_path, {"scenario.ego_route": [[], ["no_such_edge"]], "seed": [0, 1]})
+    runs = load_sweep(path).runs
+    ok_id, kill_id, raise_ids = runs[0].run_id, runs[1].run_id, [r.run_id for r in runs[2:]]
+    assert [r.param_dict["scenario.ego_route"] for r in runs] == [[], [], ["no_such_edge"], ["no_such_edge"]]
     out = tmp_path / "out"
-    assert main(["sweep", str(path), "--workers", "2", "--out", str(out), "--quiet"]) == 1
+    done = threading.Event()
+    killer = _kill_when_started(out / "runs", kill_id, done)
+    try:
+        assert main(["sweep", str(path), "--workers", "2", "--out", str(out), "--quiet"]) == 1
+    finally:
+        done.set()
+        killer.join(5)
     df = pd.read_parquet(out / "results.parquet").set_index("run_id")
-    assert sorted(df.index) == sorted(ids)
+    assert sorted(df.index) == sorted(r.run_id for r in runs)
     assert df.loc[ok_id, "status"] == "ok" and df.loc[ok_id, "error"] == ""
-    assert df.loc[raise_id, "status"] == "failed"
-    assert df.loc[raise_id, "error"] == "InjectedFault: injected fault at step 4"
-    assert "InjectedFault" in (out / "runs" / raise_id / "error.txt").read_text()
+    for raise_id in raise_ids:
+        assert df.loc[raise_id, "status"] == "failed"
+        assert df.loc[raise_id, "error"].startswith("ScenarioError: ")
+        assert "ego_route: unknown edge id 'no_such_edge'" in df.loc[raise_id, "error"]
+        assert "Traceback" in (out / "runs" / raise_id / "error.txt").read_text()
     assert df.loc[kill_id, "status"] == "failed" and "killed by SIGKILL" in df.loc[kill_id, "error"]
-    assert df.loc[exit_id, "status"] == "failed" and "exit code 3" in df.loc[exit_id, "error"]
     assert pd.isna(df.loc[kill_id, "closed_loop_score"]) and df.loc[ok_id, "closed_loop_score"] >= 0
     assert df.loc[kill_id, "config_hash"] == kill_id
+    assert not list((out / "runs").glob(".*")), "the killed worker's half-built run folder and lock are removed"
     printed = capsys.readouterr().out
     assert "3 failed" in printed and kill_id in printed
 
     # nothing is retried silently: the same command runs nothing
     before = _records(out)
-    monkeypatch.delenv(FAULT_ENV)
     assert main(["sweep", str(path), "--out", str(out), "--quiet"]) == 1
     assert _records(out) == before and "(4 already finished, 0 run now)" in capsys.readouterr().out
-    # ... unless asked to
-    assert main(["sweep", str(path), "--workers", "2", "--out", str(out), "--quiet", "--retry-failed"]) == 0
+    # ... unless asked to: the killed run now finishes, the bad grid points fail again
+    assert main(["sweep", str(path), "--workers", "2", "--out", str(out), "--quiet", "--retry-failed"]) == 1
     after = _records(out)
     assert after[ok_id] == before[ok_id]
-    assert all(r["status"] == "ok" for r in after.values())
+    assert after[kill_id]["status"] == "ok"
+    assert all(after[i]["status"] == "failed" for i in raise_ids)
 
 
 def _children(pid: int) -> set[int]:
@@ -231,19 +284,20 @@ def test_sigkill_mid_sweep_then_resume_runs_each_run_once(tmp_path):
 
 @pytest.mark.sumo
 @pytest.mark.slow
-def test_ray_backend_gives_the_local_table(tmp_path, monkeypatch):
+def test_ray_backend_gives_the_local_table(tmp_path):
     pytest.importorskip("ray", reason="Ray is not installed (pip install 'sumo-uasmpc[ray]')")
-    path = _sweep_file(tmp_path, {"planner.alpha": [0.5, 3.0], "seed": [0, 2]})
+    # two grid points fail inside their Ray tasks (an unknown ego-route edge): recorded as well
+    path = _sweep_file(tmp_path, {"scenario.ego_route": [[], ["no_such_edge"]], "planner.alpha": [0.5, 3.0]})
     ids = [r.run_id for r in load_sweep(path).runs]
-    assert main(["sweep", str(path), "--workers", "2", "--out", str(tmp_path / "local"), "--quiet"]) == 0
-    monkeypatch.setenv(FAULT_ENV, f"{ids[3]}:kill")  # a Ray worker that dies is recorded as well
+    assert main(["sweep", str(path), "--workers", "2", "--out", str(tmp_path / "local"), "--quiet"]) == 1
     code = main(["sweep", str(path), "--backend", "ray", "--workers", "2", "--out", str(tmp_path / "ray"), "--quiet"])
     assert code == 1
     local = pd.read_parquet(tmp_path / "local" / "results.parquet").set_index("run_id")
     ray_df = pd.read_parquet(tmp_path / "ray" / "results.parquet").set_index("run_id")
     assert sorted(ray_df.index) == sorted(local.index) == sorted(ids)
-    assert ray_df.loc[ids[3], "status"] == "failed" and ray_df.loc[ids[3], "error"]
-    same = [i for i in ids if i != ids[3]]
+    bad = [i for i in ids if local.loc[i, "status"] != "ok"]
+    assert len(bad) == 2 and (ray_df.loc[bad, "error"] == local.loc[bad, "error"]).all()
+    same = [i for i in ids if i not in bad]
     assert (ray_df.loc[same, "status"] == "ok").all()
     metrics = [c for c in local.columns if c not in TIMING]
     pd.testing.assert_frame_equal(ray_df.loc[same, metrics], local.loc[same, metrics], check_dtype=False)

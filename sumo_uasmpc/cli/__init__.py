@@ -5,9 +5,19 @@ sets ``handler=fn(args) -> int``: ``run`` (episodes), ``generate`` (scenarios), 
 (datasets, training, evaluation), ``experiments`` (sweeps, reports, renderings). Command
 modules import nothing heavy at module level (no libsumo, torch or CasADi).
 
-Bad input (config, network, edges, values out of range) prints one line naming the file and
-field and exits with status 2 before anything is written: handlers raise ``ConfigError``,
-``ScenarioError`` or ``BadInput`` and ``main`` turns them into that line.
+What every command gets from ``main``:
+
+* Bad input (config, network, edges, values out of range, a corrupt input file, an output path
+  that cannot be written) prints one line naming the file and field and exits with status 2
+  before anything is written: handlers raise ``ConfigError``, ``ScenarioError``,
+  ``OutputPathError`` or ``BadInput`` and ``main`` turns them into that line.
+* The output paths given on the command line (``OUTPUT_OPTIONS``) are checked before the
+  command starts (creatable, writable, not a file where a folder is wanted and the reverse);
+  an output folder the command created is removed again if it fails with bad input or is
+  stopped and the folder is still empty.
+* SIGINT and SIGTERM stop the command with one line and exit status 130 / 143
+  (``sumo_uasmpc.signals``: a signal never ends up as a recorded result). A handler may set
+  ``args.interrupt_note`` to say what was kept.
 """
 
 from __future__ import annotations
@@ -15,7 +25,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
+import signal
 import sys
+from pathlib import Path
 from typing import Optional, Sequence
 
 EXIT_BAD_INPUT = 2
@@ -24,6 +37,19 @@ EXIT_BAD_INPUT = 2
 COMMAND_MODULES: tuple[str, ...] = (
     "sumo_uasmpc.cli.run", "sumo_uasmpc.cli.experiments", "sumo_uasmpc.cli.generate", "sumo_uasmpc.cli.predict",
 )
+
+#: Every output path option of every command: command -> ((argparse dest, 'dir' | 'file'), ...).
+#: Checked before the command starts; a test keeps it complete.
+OUTPUT_OPTIONS: dict[str, tuple[tuple[str, str], ...]] = {
+    "run": (("out", "dir"),),
+    "sweep": (("out", "dir"),),
+    "report": (("out", "dir"),),
+    "render": (("out", "file"),),
+    "generate": (("out", "dir"), ("figure", "file")),
+    "dataset": (("out", "dir"),),
+    "train": (("out", "file"),),
+    "evaluate": (("out", "dir"),),
+}
 
 
 class BadInput(Exception):
@@ -39,16 +65,74 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _check_outputs(args: argparse.Namespace) -> list[Path]:
+    """Check the output paths given on the command line; return the folders among them that
+    do not exist yet (removed again if the command fails with bad input and leaves them empty)."""
+    from sumo_uasmpc.files import check_output_dir, check_output_file
+
+    new = []
+    for dest, kind in OUTPUT_OPTIONS.get(args.command, ()):
+        value = getattr(args, dest, None)
+        if value is None:
+            continue
+        option = "--" + dest.replace("_", "-")
+        if kind == "dir":
+            path = check_output_dir(value, option)
+            if not os.path.lexists(path):
+                new.append(path)
+        else:
+            check_output_file(value, option)
+    return new
+
+
+def _remove_if_empty(folders: list[Path]) -> None:
+    for folder in folders:
+        try:
+            folder.rmdir()  # only an empty folder: never what the command did keep
+        except OSError:
+            pass
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
+
+
+def _interrupted(args: argparse.Namespace, signum: int) -> int:
+    from sumo_uasmpc.signals import exit_status
+
+    note = getattr(args, "interrupt_note", "") or "stopped"
+    print(f"interrupted by {signal.Signals(signum).name}: {note}", file=sys.stderr)
+    return exit_status(signum)
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point; returns the exit status."""
-    from sumo_uasmpc.config import ConfigError
-    from sumo_uasmpc.scenarios import ScenarioError
+    from sumo_uasmpc import signals
 
-    args = _build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
-    try:
-        return int(args.handler(args))
-    except (ConfigError, ScenarioError, BadInput) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+    args = argparse.Namespace()
+    new: list[Path] = []
+    with signals.handled():  # first: a Ctrl-C during the imports below is a clean stop too
+        try:
+            from sumo_uasmpc.config import ConfigError
+            from sumo_uasmpc.files import OutputPathError
+
+            args = _build_parser().parse_args(argv)
+            logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+                                format="%(levelname)s %(name)s: %(message)s")
+            try:
+                new = _check_outputs(args)
+                code = int(args.handler(args))
+                signals.raise_pending()  # a deferred signal that no check saw: still a stop
+                return code
+            except (ConfigError, BadInput, OutputPathError) as exc:  # ScenarioError is a ConfigError
+                print(f"error: {_one_line(exc)}", file=sys.stderr)
+                _remove_if_empty(new)
+                return EXIT_BAD_INPUT
+            except Exception:
+                if signals.pending() is None:
+                    raise
+                # a C extension turned the interrupt into its own error: it is still the signal
+                raise signals.Interrupted(signals.pending()) from None
+        except KeyboardInterrupt as exc:
+            _remove_if_empty(new)
+            return _interrupted(args, getattr(exc, "signum", None) or signals.pending() or signal.SIGINT)

@@ -3,7 +3,8 @@
 Registered through ``sumo_uasmpc.cli.COMMAND_MODULES``; imports nothing heavy at module level.
 
 Exit status: 0 done; 1 a sweep finished but some runs failed (recorded in the table);
-2 bad input (sweep file, folder, step), nothing written; 130 interrupted (rerun to resume).
+2 bad input (sweep file, folder, step, a corrupt table), nothing written; 130 / 143 stopped by
+SIGINT / SIGTERM (a sweep keeps every finished run: rerun to resume).
 """
 
 from __future__ import annotations
@@ -11,9 +12,17 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import logging
+import math
 from pathlib import Path
 
 log = logging.getLogger(__name__)
+
+#: Local workers per core at most: each needs a core and up to 1.5 GB (DESIGN.md section 6).
+WORKERS_PER_CORE_MAX = 4
+#: Workers of a Ray sweep at most (the CPUs of a local Ray; a cluster brings its own).
+RAY_WORKERS_MAX = 1024
+#: [frames/s] of an animation at most.
+FPS_MAX = 100.0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -53,29 +62,32 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     from sumo_uasmpc.experiments.local import default_workers
     from sumo_uasmpc.experiments.ray_backend import RayUnavailable
     from sumo_uasmpc.experiments.runner import run_sweep
-    from sumo_uasmpc.experiments.store import StoreLocked
+    from sumo_uasmpc.experiments.store import StoreLocked, check_sweep_out
 
     sweep = load_sweep(args.sweep_file)  # validates every grid point before anything is written
     cores = default_workers()
     if args.workers is not None and args.workers < 1:
         raise BadInput(f"--workers: must be >= 1 (got {args.workers})")
+    limit = WORKERS_PER_CORE_MAX * cores if args.backend == "local" else RAY_WORKERS_MAX
+    if args.workers is not None and args.workers > limit:
+        raise BadInput(f"--workers: at most {limit} with --backend {args.backend} (got {args.workers})")
     if args.workers is not None and args.workers > cores and args.backend == "local":
         log.warning("--workers %d exceeds the %d cores: runs will slow each other down", args.workers, cores)
     if args.address and args.backend != "ray":
         raise BadInput("--address: only valid with --backend ray")
-    if args.timeout is not None and args.timeout <= 0:
-        raise BadInput(f"--timeout: must be > 0 s (got {args.timeout})")
+    if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise BadInput(f"--timeout: must be a finite number > 0 s (got {args.timeout})")
     if args.backend == "ray" and importlib.util.find_spec("ray") is None:
         raise BadInput("--backend ray: Ray is not installed (pip install 'sumo-uasmpc[ray]')")
     out = args.out or Path("sweeps") / sweep.name
+    check_sweep_out(out)
+    _check_checkpoints(sweep)
+    args.interrupt_note = f"every finished run is kept in {out}/; run the same command again to resume"
     try:
         outcome = run_sweep(sweep, out, backend=args.backend, workers=args.workers, address=args.address,
                             retry_failed=args.retry_failed, timeout=args.timeout, progress=not args.quiet)
     except (StoreLocked, RayUnavailable) as exc:
         raise BadInput(str(exc)) from None
-    except KeyboardInterrupt:
-        print(f"interrupted; finished runs are kept in {out}/ - run the same command again to resume")
-        return 130
     failed = outcome.failed_total
     print(f"sweep {sweep.name}: {outcome.total} runs ({outcome.skipped} already finished, "
           f"{outcome.ran} run now), {outcome.total - failed} ok, {failed} failed, "
@@ -87,10 +99,26 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def _check_checkpoints(sweep) -> None:
+    """Every learned predictor's checkpoint of the grid, once each, before any run starts (a
+    damaged one would otherwise fail, or silently change, every run that uses it)."""
+    from sumo_uasmpc.cli.run import check_predictor
+
+    seen = set()
+    for run in sweep.runs:
+        pc = run.config.predictor
+        key = (pc.name, pc.checkpoint, run.config.planner.horizon)
+        if pc.name != "constant_velocity" and key not in seen:
+            seen.add(key)
+            check_predictor(run.config)
+
+
 def _cmd_report(args: argparse.Namespace) -> int:
     from sumo_uasmpc.cli import BadInput
     from sumo_uasmpc.experiments.report import ReportError, write_report
+    from sumo_uasmpc.files import check_output_dir
 
+    check_output_dir(args.out if args.out is not None else args.sweep_dir / "report")
     try:
         paths = write_report(args.sweep_dir, args.out)
     except ReportError as exc:
@@ -105,8 +133,10 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
     try:
         if args.animate:
-            if args.stride < 1 or args.fps <= 0:
-                raise RenderError("--stride must be >= 1 and --fps > 0")
+            if args.stride < 1:
+                raise RenderError(f"--stride: must be >= 1 (got {args.stride})")
+            if not (math.isfinite(args.fps) and 0 < args.fps <= FPS_MAX):
+                raise RenderError(f"--fps: must be a number in (0, {FPS_MAX:g}] (got {args.fps})")
             path = animate_run(args.run_dir, out=args.out, stride=args.stride, fps=args.fps)
         else:
             path = render_run(args.run_dir, step=args.step, out=args.out)

@@ -56,6 +56,10 @@ def _cmd_generate(args: argparse.Namespace) -> int:
                if v is None]
     if missing:
         raise BadInput(f"generate: {', '.join(missing)} required (or --suite FILE)")
+    from sumo_uasmpc.config.run import SEED_MAX
+
+    if not 0 <= args.seed <= SEED_MAX:  # the scenario's seed is the traffic's and, by convention, the run's
+        raise BadInput(f"--seed: must be an integer in [0, {SEED_MAX}] (got {args.seed})")
     density: object = args.density
     try:
         density = float(args.density)

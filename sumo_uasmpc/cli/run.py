@@ -1,12 +1,20 @@
-"""``sumo-uasmpc run``: one closed-loop episode from a config, a scenario folder or a user network."""
+"""``sumo-uasmpc run``: one closed-loop episode from a config, a scenario folder or a user network.
+
+The output folder holds one whole run or is left as it was (``sim.outputs``): it is checked
+before anything starts, a folder that already holds a run is replaced (whole) only with
+``--force``, and a second ``run`` into the same folder is refused while the first one writes.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 from pathlib import Path
 
 from sumo_uasmpc.cli import BadInput
+
+log = logging.getLogger(__name__)
 
 #: Summary metrics printed after a run, in this order, with their display names.
 TABLE_ROWS = [
@@ -56,6 +64,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config field, e.g. planner.alpha=2 (repeatable)")
     run.add_argument("--out", type=Path, help="output folder (default: runs/<scenario>-<hash>)")
+    run.add_argument("--force", action="store_true", help="replace an output folder that holds a run")
     run.add_argument("--net", type=Path, help="any SUMO .net.xml (user network)")
     run.add_argument("--scenario", type=Path, metavar="DIR",
                      help="a scenario folder written by `sumo-uasmpc generate`")
@@ -63,7 +72,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--ego-to", help="ego destination edge on --net")
     run.add_argument("--routes", type=Path, action="append", default=[],
                      help="background traffic route file(s) for --net")
-    run.add_argument("--density", type=float, help="[veh/h] generated traffic for --net")
+    run.add_argument("--density", type=float,
+                     help="[veh/h] generated traffic for --net, inserted over the whole network "
+                          "(not per lane: a large network needs more)")
     run.add_argument("--seed", type=int, help="random seed (SUMO, numpy, torch)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(handler=_cmd_run)
@@ -95,9 +106,61 @@ def _run_overrides(args: argparse.Namespace) -> list[str]:
     return out
 
 
+def _checkpoint_damage(path: Path) -> str | None:
+    """Why the checkpoint file is damaged (None if its archive is whole). torch writes a zip
+    archive with a CRC-32 per member but never checks them: a flipped bit in the weights loads
+    silently and changes every result, so the CRCs are checked here."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
+        return f"not a readable checkpoint ({type(exc).__name__}: {exc})"
+    return f"damaged (checksum mismatch in {bad})" if bad else None
+
+
+def check_predictor(cfg) -> None:
+    """Load a learned predictor's checkpoint before anything starts: a missing, truncated,
+    empty, bit-flipped or foreign file is one line naming it (``ConfigError``), not a
+    traceback mid-setup or a silently changed model."""
+    from sumo_uasmpc.config import ConfigError
+
+    pc = cfg.predictor
+    if pc.name == "constant_velocity":
+        return
+    from sumo_uasmpc.prediction import torch_runtime
+    from sumo_uasmpc.prediction.learned import default_checkpoint
+    from sumo_uasmpc.prediction.registry import make_predictor
+    from sumo_uasmpc.types import Horizon
+
+    try:
+        path = Path(pc.checkpoint or default_checkpoint(pc.name, Horizon.named(cfg.planner.horizon)))
+    except ValueError as exc:
+        raise ConfigError("<config>", "predictor.checkpoint", str(exc)) from None
+    if not path.is_file():
+        raise ConfigError(str(path), "predictor.checkpoint", "checkpoint file not found")
+    damage = _checkpoint_damage(path)
+    if damage is not None:
+        raise ConfigError(str(path), "predictor.checkpoint", damage)
+    torch_runtime.one_thread()
+    try:
+        make_predictor(pc.name, checkpoint=path)
+    except (ValueError, OSError) as exc:
+        message = str(exc).removeprefix(f"{path}: ")
+        raise ConfigError(str(path), "predictor.checkpoint", message) from None
+
+
+def _after_step(_index: int, _t: float) -> None:
+    from sumo_uasmpc.signals import raise_pending
+
+    raise_pending()  # a signal deferred (or swallowed) during the step's solve stops the run here
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from sumo_uasmpc.config import load_config
     from sumo_uasmpc.sim.loop import run_episode
+    from sumo_uasmpc.sim.outputs import check_run_out
 
     cfg = load_config(args.config, _run_overrides(args))
     if args.quiet:
@@ -105,7 +168,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
     name = cfg.scenario.name or (cfg.scenario.net.name.split(".")[0] if cfg.scenario.net else
                                  cfg.scenario.dir.name if cfg.scenario.dir else "run")
     out = args.out or Path("runs") / f"{name}-{cfg.config_hash()[:8]}"
-    result = run_episode(cfg, out)
+    check_run_out(out, replace=args.force)
+    if cfg.scenario.net is not None and cfg.scenario.routes:
+        from sumo_uasmpc.scenarios.user_networks import check_route_files
+
+        check_route_files(cfg.scenario.net, cfg.scenario.routes)
+    check_predictor(cfg)
+    args.interrupt_note = f"nothing was written ({out} is as it was)"
+    result = run_episode(cfg, out, replace=args.force, on_step=_after_step)
+    if len(result.steps) and int(result.steps["n_agents"].max()) == 0:
+        hint = (" (--density is for the whole network: a large network needs more, or give --routes)"
+                if cfg.scenario.net is not None and not cfg.scenario.routes else "")
+        log.warning("the ego observed no agent in the whole episode%s", hint)
     print(format_summary(result.summary))
-    print(f"\nwrote {out}/ (steps.parquet, agents.parquet, summary.json, config.yaml)")
+    print(f"\nwrote {out}/ (steps.parquet, agents.parquet, summary.json, config.yaml, scenario.yaml)")
     return 0

@@ -6,6 +6,10 @@ that reject unknown keys and out-of-range values. Every problem becomes one ``Co
 whose message names the file and the dotted field, e.g.::
 
     configs/default.yaml: planner.p: Input should be less than 1 (got 1.5)
+
+Every number is finite (``.inf`` and ``.nan`` are refused) and bounded where it could exhaust
+the machine or overflow downstream: the limits are the module constants below (seed, density,
+durations, step length, the covariance scales alpha and sigma2).
 """
 
 from __future__ import annotations
@@ -22,6 +26,21 @@ from sumo_uasmpc.config.yamlfile import read_mapping
 
 #: The repository root: default scenarios, networks and configs are found relative to it.
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
+
+#: Largest seed: SUMO reads ``--seed`` as a C int (numpy's legacy seed would take 2**32 - 1).
+SEED_MAX = 2**31 - 1
+#: [veh/h] generated traffic on a user network (whole network): 28 insertions per second; 1e9
+#: made randomTrips take 6 GB. Default scenarios bound their own densities [veh/h/lane].
+USER_DENSITY_MAX = 1e5
+#: [s] longest episode (time limit) and latest ego departure: one hour of simulated time.
+DURATION_MAX = 3600.0
+#: [s] shortest SUMO step: finer steps only multiply the log (one row per step) and the time.
+STEP_MIN = 0.05
+#: Covariance scale bounds: alpha * Sigma and its inverse square root, which the planner's
+#: keep-out rows use, stay far from overflow and underflow for any predictor's Sigma.
+ALPHA_MIN, ALPHA_MAX = 1e-3, 1e3
+#: [m^2] bounds of the constant-velocity model's per-step variance (the paper's 0.02).
+SIGMA2_MIN, SIGMA2_MAX = 1e-6, 1e4
 
 
 class ConfigError(ValueError):
@@ -42,7 +61,7 @@ EdgeId = Annotated[str, BeforeValidator(_edge_id)]
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class ScenarioConfig(_Strict):
@@ -59,14 +78,15 @@ class ScenarioConfig(_Strict):
     dir: Optional[Path] = Field(default=None, description="scenario folder (sumo-uasmpc generate)")
     net: Optional[Path] = None
     routes: tuple[Path, ...] = ()
-    density: Optional[float] = Field(default=None, gt=0,
-                                     description="[veh/h/lane] with name, [veh/h] with net: generated traffic")
+    density: Optional[float] = Field(default=None, gt=0, le=USER_DENSITY_MAX,
+                                     description="[veh/h/lane] with name, [veh/h] over the whole network "
+                                                 "with net: generated traffic")
     ego_from: Optional[EdgeId] = None
     ego_to: Optional[EdgeId] = None
     ego_route: tuple[EdgeId, ...] = ()
-    ego_depart: Optional[float] = Field(default=None, ge=0, description="[s] ego insertion time")
-    time_limit: Optional[float] = Field(default=None, gt=0, description="[s] episode length cap")
-    step_length: float = Field(default=0.1, gt=0, le=1.0, description="[s] SUMO step")
+    ego_depart: Optional[float] = Field(default=None, ge=0, le=DURATION_MAX, description="[s] ego insertion time")
+    time_limit: Optional[float] = Field(default=None, gt=0, le=DURATION_MAX, description="[s] episode length cap")
+    step_length: float = Field(default=0.1, ge=STEP_MIN, le=1.0, description="[s] SUMO step")
     radius: float = Field(default=100.0, gt=0, le=500,
                           description="[m] neighbour query radius (yielding to 50 km/h traffic needs 6 s of view)")
     end_on_at_fault_collision: bool = Field(
@@ -96,7 +116,7 @@ class PredictorConfig(_Strict):
     model's fixed per-step variance (the paper's 0.02)."""
 
     name: Literal["constant_velocity", "trajectron", "haicu"] = "constant_velocity"
-    sigma2: float = Field(default=0.02, gt=0)
+    sigma2: float = Field(default=0.02, ge=SIGMA2_MIN, le=SIGMA2_MAX)
     checkpoint: Optional[Path] = None
 
 
@@ -117,7 +137,7 @@ class PlannerConfig(_Strict):
 
     horizon: Literal["short", "long"] = "short"
     p: float = Field(default=0.95, gt=0, lt=1)
-    alpha: float = Field(default=1.0, gt=0)
+    alpha: float = Field(default=1.0, ge=ALPHA_MIN, le=ALPHA_MAX)
     policy: Literal["mode_controls", "feedback"] = "mode_controls"
     modes: int = Field(default=3, ge=1, le=10)
     a_max: int = Field(default=8, ge=0, le=64)
@@ -181,7 +201,7 @@ class PerceptionConfig(_Strict):
 
     noise: float = Field(default=0.5, ge=0, le=1)
     correlation: float = Field(default=0.9, ge=0, lt=1)
-    bias_scale: float = Field(default=0.5, ge=0)
+    bias_scale: float = Field(default=0.5, ge=0, le=10)
 
 
 class LoggingConfig(_Strict):
@@ -195,7 +215,7 @@ class LoggingConfig(_Strict):
 class RunConfig(_Strict):
     """One closed-loop episode: scenario x predictor x planner x seed."""
 
-    seed: int = Field(default=0, ge=0)
+    seed: int = Field(default=0, ge=0, le=SEED_MAX)
     scenario: ScenarioConfig = ScenarioConfig()
     predictor: PredictorConfig = PredictorConfig()
     planner: PlannerConfig = PlannerConfig()

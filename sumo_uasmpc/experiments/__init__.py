@@ -2,7 +2,7 @@
 
 * ``grid``: sweep files -> validated runs with ids from a hash of the resolved config;
 * ``store``: the resumable result folder (atomic per-run records, ``results.parquet``);
-* ``worker``: one run in a worker process (and the fault-injection test hook);
+* ``worker``: one run in a worker process;
 * ``local`` / ``ray_backend``: the process-pool and Ray backends;
 * ``runner``: ``run_sweep``; ``report``: Markdown/HTML tables and plots from the table.
 

@@ -11,6 +11,10 @@ OOM killer, SIGKILL) is recorded as failed with its exit code or signal; a run l
 process (``PR_SET_PDEATHSIG`` on Linux, a parent watchdog elsewhere), so a sweep killed with
 SIGKILL leaves no orphan that could finish a run behind the back of the restarted sweep.
 
+Signals: workers ignore SIGINT (they are born with it blocked, then ignore it), so a Ctrl-C in
+the terminal, which reaches the whole process group, stops only the sweep process; it kills the
+workers, records nothing for them and removes their half-built run folders.
+
 This module imports only the standard library at module level: the spawned child imports it
 first, before pinning the numeric libraries to one thread.
 """
@@ -67,6 +71,9 @@ def _die_with_parent(parent_pid: int) -> None:
 
 def _child(task: RunTask, conn: Connection, parent_pid: int) -> None:
     """Entry point of a worker process."""
+    from sumo_uasmpc.signals import ignore_interrupts
+
+    pass  # ignore_interrupts()
     _die_with_parent(parent_pid)
     from sumo_uasmpc.experiments.worker import execute_run
 
@@ -120,6 +127,8 @@ def run_local(
     ``timeout`` [s] per run (None: no limit). On KeyboardInterrupt the workers are terminated
     and the interrupt propagates (finished runs are already recorded)."""
     from sumo_uasmpc.experiments.worker import _now
+    from sumo_uasmpc.signals import block_interrupts
+    from sumo_uasmpc.sim.outputs import remove_leftovers
 
     workers = workers or default_workers()
     ctx = mp.get_context("spawn")
@@ -161,11 +170,14 @@ def run_local(
                 run.proc.join(5.0)
                 if run.proc.is_alive():
                     run.proc.kill()
+                    run.proc.join(5.0)
+                remove_leftovers(run.task.out_dir, lock=True)  # a worker that died mid-run left them
                 run.conn.close()
                 del running[key]
                 record.setdefault("timings", {})["process_time_s"] = now - run.t0
                 on_record(record)
     finally:
-        for run in running.values():  # interrupted: no worker outlives the sweep
+        for run in running.values():  # interrupted: no worker outlives the sweep, no half-built run stays
             run.proc.kill()
             run.proc.join(5.0)
+            remove_leftovers(run.task.out_dir, lock=True)

@@ -12,11 +12,12 @@ Ray is optional (``pip install 'sumo-uasmpc[ray]'``) and imported only when this
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable, Optional, Sequence
+from typing import Callable, Iterator, Optional, Sequence
 
 from sumo_uasmpc.experiments.worker import THREAD_ENV, RunTask, failed_record
 
@@ -36,7 +37,8 @@ def _remote_run(task: RunTask) -> tuple[dict, dict[str, bytes]]:
     with tempfile.TemporaryDirectory(prefix="sumo_uasmpc_ray_") as tmp:
         out = Path(tmp) / task.run_id
         record = execute_run(replace(task, out_dir=str(out)))
-        files = {p.name: p.read_bytes() for p in sorted(out.iterdir()) if p.is_file()} if out.is_dir() else {}
+        files = {p.relative_to(out).as_posix(): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()} \
+            if out.is_dir() else {}
     return record, files
 
 
@@ -46,27 +48,18 @@ def _first_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}"[:500]
 
 
-def run_ray(
-    tasks: Sequence[RunTask],
-    on_record: Callable[[dict, dict[str, bytes]], None],
-    address: Optional[str] = None,
-    workers: Optional[int] = None,
-    timeout: Optional[float] = None,
-) -> None:
-    """Run ``tasks`` as Ray tasks; ``on_record(record, files)`` is called in this process as each
-    finishes. ``address``: a cluster (e.g. ``ray://head:10001`` or ``auto``); None starts a
-    local Ray with ``workers`` CPUs (default: the cores). ``timeout`` [s] per run (measured
-    from submission when the cluster is saturated; None: no limit)."""
+@contextlib.contextmanager
+def ray_session(address: Optional[str] = None, workers: Optional[int] = None) -> Iterator[None]:
+    """Ray, connected: ``address`` a cluster (e.g. ``ray://head:10001`` or ``auto``); None starts
+    a local Ray with ``workers`` CPUs (default: the cores). Shut down on exit if started here.
+    Raises ``RayUnavailable`` if Ray is missing or cannot be reached."""
     try:
         import ray
     except ImportError as exc:
         raise RayUnavailable(f"the ray backend needs Ray: pip install 'sumo-uasmpc[ray]' ({exc})") from None
-    from sumo_uasmpc.experiments.worker import _now
-
-    runtime_env = {"env_vars": dict(THREAD_ENV)}
     started_here = not ray.is_initialized()
     if started_here:
-        kwargs = dict(runtime_env=runtime_env, log_to_driver=False, include_dashboard=False,
+        kwargs = dict(runtime_env={"env_vars": dict(THREAD_ENV)}, log_to_driver=False, include_dashboard=False,
                       configure_logging=False)
         try:
             if address:
@@ -77,6 +70,25 @@ def run_ray(
                 ray.init(num_cpus=workers or default_workers(), **kwargs)
         except Exception as exc:  # noqa: BLE001 - any connection failure is the same to the user
             raise RayUnavailable(f"cannot start or reach Ray at {address or 'local'}: {_first_line(exc)}") from None
+    try:
+        yield
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def run_ray(
+    tasks: Sequence[RunTask],
+    on_record: Callable[[dict, dict[str, bytes]], None],
+    timeout: Optional[float] = None,
+) -> None:
+    """Run ``tasks`` as Ray tasks inside a ``ray_session``; ``on_record(record, files)`` is
+    called in this process as each finishes. ``timeout`` [s] per run (measured from
+    submission when the cluster is saturated; None: no limit)."""
+    import ray
+
+    from sumo_uasmpc.experiments.worker import _now
+
     remote = ray.remote(num_cpus=1, max_calls=1, max_retries=0)(_remote_run)
     pending = {}
     try:
@@ -104,5 +116,3 @@ def run_ray(
     finally:
         for ref in pending:
             ray.cancel(ref, force=True)
-        if started_here:
-            ray.shutdown()

@@ -80,30 +80,67 @@ def _lanes(net_file: Optional[str]) -> tuple:
     return tuple(out)
 
 
-def load_run(folder: Path | str) -> RunLog:
-    """Read a run folder; raises ``RenderError`` if ``steps.parquet`` or ``config.yaml`` is missing."""
-    import yaml
+#: Columns ``draw_scene`` reads from a run's tables.
+_NEEDED = {"steps.parquet": ("t", "x", "y", "heading", "speed", "length", "width"),
+           "agents.parquet": ("t", "agent_id", "x", "y", "heading", "length", "width", "vclass"),
+           "predictions.parquet": ("t", "agent_id", "modes", "steps", "weights", "means", "covs"),
+           "plans.parquet": ("t", "modes", "points", "positions")}
 
+
+def _table(path: Path) -> pd.DataFrame:
+    """A run's Parquet table; ``RenderError`` naming the file if it is damaged or lacks a column."""
+    try:
+        frame = pd.read_parquet(path)
+    except Exception as exc:  # noqa: BLE001 - pyarrow raises many types for a damaged file
+        raise RenderError(f"{path}: not a readable Parquet table ({type(exc).__name__}: "
+                          f"{' '.join(str(exc).split())[:200]})") from None
+    missing = [c for c in _NEEDED.get(path.name, ()) if c not in frame.columns]
+    if missing:
+        raise RenderError(f"{path}: column {missing[0]} missing: not a table written by `run`")
+    return frame
+
+
+def _mapping(path: Path) -> dict:
+    """A run's YAML file as a mapping ({} if absent); ``RenderError`` naming it if damaged."""
+    from sumo_uasmpc.config.yamlfile import read_mapping
+
+    if not path.is_file():
+        return {}
+    return read_mapping(path, lambda msg: RenderError(f"{path}: {msg}"))
+
+
+def load_run(folder: Path | str) -> RunLog:
+    """Read a run folder; raises ``RenderError`` (one line naming the file) if ``steps.parquet``,
+    ``agents.parquet`` or ``config.yaml`` is missing, or any file is damaged."""
     folder = Path(folder)
     for name in ("steps.parquet", "agents.parquet", "config.yaml"):
         if not (folder / name).is_file():
             raise RenderError(f"{folder / name}: missing (not a run folder written by `run` or `sweep`)")
-    cfg = yaml.safe_load((folder / "config.yaml").read_text()) or {}
+    cfg = _mapping(folder / "config.yaml")
+    # the resolved scenario: scenario.yaml; folders of earlier versions kept it in config.yaml
+    scenario = _mapping(folder / "scenario.yaml") or cfg.get("resolved_scenario") or {}
     preds = folder / "predictions.parquet"
     plans = folder / "plans.parquet"
     if not preds.is_file():
         log.warning("%s: no predictions.parquet (logging.predictions was off): drawing without forecasts", folder)
-    steps = pd.read_parquet(folder / "steps.parquet")
+    steps = _table(folder / "steps.parquet")
     if steps.empty:
         raise RenderError(f"{folder / 'steps.parquet'}: the run recorded no step")
+    for section, key in (("planner", "alpha"), ("planner", "p"), ("planner", "modes")):
+        try:
+            value = cfg.get(section, {}).get(key, 1)
+            if not math.isfinite(float(value)):
+                raise ValueError(value)
+        except (AttributeError, TypeError, ValueError):
+            raise RenderError(f"{folder / 'config.yaml'}: {section}.{key}: not a number") from None
     return RunLog(
         folder=folder,
         steps=steps,
-        agents=pd.read_parquet(folder / "agents.parquet"),
-        predictions=pd.read_parquet(preds) if preds.is_file() else None,
-        plans=pd.read_parquet(plans) if plans.is_file() else None,
+        agents=_table(folder / "agents.parquet"),
+        predictions=_table(preds) if preds.is_file() else None,
+        plans=_table(plans) if plans.is_file() else None,
         config=cfg,
-        lanes=_lanes(cfg.get("resolved_scenario", {}).get("net_file")),
+        lanes=_lanes(scenario.get("net_file") if isinstance(scenario, dict) else None),
     )
 
 
@@ -269,11 +306,12 @@ def _check_step(run: RunLog, step: Optional[int]) -> int:
 def render_run(folder: Path | str, step: Optional[int] = None, out: Optional[Path | str] = None) -> Path:
     """Write a PNG of step ``step`` (default: the middle; negative counts from the end) to
     ``out`` (default ``FOLDER/render/step_<step>.png``) and return its path."""
-    from sumo_uasmpc.files import atomic_write
+    from sumo_uasmpc.files import atomic_write, check_output_file
 
     run = load_run(folder)
     step = _check_step(run, step)
     out = Path(out) if out is not None else run.folder / "render" / f"step_{step:05d}.png"
+    check_output_file(out)
     fig, ax = _figure(run)
     draw_scene(ax, run, step)
     fig.tight_layout()
@@ -291,10 +329,13 @@ def animate_run(folder: Path | str, out: Optional[Path | str] = None, stride: in
     import matplotlib.pyplot as plt
     from matplotlib.animation import FuncAnimation, PillowWriter
 
+    from sumo_uasmpc.files import check_output_file
+
     run = load_run(folder)
     out = Path(out) if out is not None else run.folder / "render" / "episode.gif"
     if out.suffix.lower() != ".gif":
         raise RenderError(f"{out}: --animate writes a GIF (give a .gif file)")
+    check_output_file(out)
     frames = list(range(0, len(run.steps), stride))
     fig, ax = _figure(run)
     fig.tight_layout()

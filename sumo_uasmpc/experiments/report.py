@@ -358,15 +358,22 @@ def write_report(sweep_dir: Path | str, out: Optional[Path | str] = None) -> Rep
     path = sweep_dir / "results.parquet"
     if not path.is_file():
         raise ReportError(f"{path}: no results table (run `sumo-uasmpc sweep` into this folder first)")
-    df = pd.read_parquet(path)
-    missing = [c for c in ("status", "horizon", "predictor", "alpha") if c not in df.columns]
+    try:
+        df = pd.read_parquet(path)
+    except Exception as exc:  # noqa: BLE001 - pyarrow raises many types for a damaged file
+        raise ReportError(f"{path}: not a readable Parquet table ({type(exc).__name__}: "
+                          f"{' '.join(str(exc).split())[:200]})") from None
+    if "status" not in df.columns:
+        raise ReportError(f"{path}: column status missing: not a sweep results table")
+    ok = df[df["status"] == "ok"]
+    if ok.empty:  # before the metric columns: the rows of failed runs have none
+        raise ReportError(f"{path}: no successful run to report ({len(df)} runs, all failed)")
+    missing = [c for c in ("horizon", "predictor", "alpha") if c not in df.columns]
     if missing:
         raise ReportError(f"{path}: column {missing[0]} missing: not a sweep results table")
     if "density" not in df.columns:
         df["density"] = np.nan
-    ok = df[df["status"] == "ok"]
-    if ok.empty:
-        raise ReportError(f"{path}: no successful run to report ({len(df)} runs, all failed)")
+        ok = df[df["status"] == "ok"]
     out = Path(out) if out is not None else sweep_dir / "report"
     (out / "tables").mkdir(parents=True, exist_ok=True)
     tables = build_tables(ok)

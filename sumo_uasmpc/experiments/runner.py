@@ -19,7 +19,7 @@ import pandas as pd
 
 from sumo_uasmpc.experiments.grid import Sweep
 from sumo_uasmpc.experiments.store import ResultStore
-from sumo_uasmpc.experiments.worker import RunTask, fault_for, faults_from_env, sweep_provenance
+from sumo_uasmpc.experiments.worker import RunTask, sweep_provenance
 
 log = logging.getLogger(__name__)
 
@@ -62,11 +62,28 @@ def run_sweep(
     Finished runs (a ``record.json`` exists) are skipped; failed ones too unless
     ``retry_failed``. ``workers``: parallel runs (default: the cores; for Ray without
     ``address``, the CPUs of the local Ray). ``timeout`` [s] per run. Raises ``StoreLocked`` if
-    another sweep writes into ``out``, ``RayUnavailable`` if Ray is missing or unreachable.
+    another sweep writes into ``out``, ``RayUnavailable`` if Ray is missing or unreachable (both
+    before anything is written). A ``KeyboardInterrupt`` (SIGINT, SIGTERM) stops the workers and
+    propagates; every run recorded until then is kept, and the same call resumes.
     """
-    from tqdm import tqdm
+    import contextlib
 
     t_start = time.perf_counter()
+    with contextlib.ExitStack() as stack:
+        if backend == "ray":  # reach Ray before the folder is touched: an unreachable cluster is bad input
+            from sumo_uasmpc.experiments.ray_backend import ray_session
+
+            stack.enter_context(ray_session(address, workers))
+        elif backend != "local":
+            raise ValueError(f"unknown backend {backend!r}")
+        return _run(sweep, out, backend, workers, retry_failed, timeout, progress, t_start)
+
+
+def _run(sweep: Sweep, out: Path | str, backend: str, workers: Optional[int], retry_failed: bool,
+         timeout: Optional[float], progress: bool, t_start: float) -> SweepOutcome:
+    """``run_sweep`` once the backend is reachable."""
+    from tqdm import tqdm
+
     store = ResultStore(out)
     store.lock()
     try:
@@ -86,13 +103,11 @@ def run_sweep(
                 todo.append(run)
         skipped = len(records)
         log.info("sweep %s: %d runs, %d finished before, %d to run", sweep.name, len(sweep.runs), skipped, len(todo))
-        faults = faults_from_env()
         provenance = sweep_provenance()
         tasks = []
         for run in todo:
             folder = store.prepare_run_dir(run.run_id)
-            tasks.append(RunTask(run.run_id, run.param_dict, run.config, str(folder),
-                                 fault_for(run.run_id, faults), provenance))
+            tasks.append(RunTask(run.run_id, run.param_dict, run.config, str(folder), provenance))
         keys = list(sweep.keys)
         order = [r.run_id for r in sweep.runs]
         state = {"failed": 0, "written": time.perf_counter()}
@@ -121,12 +136,10 @@ def run_sweep(
                 from sumo_uasmpc.experiments.local import run_local
 
                 run_local(tasks, on_record, workers=workers, timeout=timeout)
-            elif tasks and backend == "ray":
+            elif tasks:
                 from sumo_uasmpc.experiments.ray_backend import run_ray
 
-                run_ray(tasks, on_record, address=address, workers=workers, timeout=timeout)
-            elif tasks:
-                raise ValueError(f"unknown backend {backend!r}")
+                run_ray(tasks, on_record, timeout=timeout)
         finally:
             bar.close()
             table = flush()

@@ -45,6 +45,24 @@ class StoreLocked(RuntimeError):
     """Another sweep is writing into the same folder."""
 
 
+def holds_sweep(folder: Path | str) -> bool:
+    """Whether ``folder`` is (the beginning of) a sweep's result folder."""
+    folder = Path(folder)
+    return (folder / MANIFEST).exists() or (folder / RESULTS).exists() or (folder / "runs").is_dir()
+
+
+def check_sweep_out(out: Path | str, option: str = "--out") -> Path:
+    """Raise ``OutputPathError`` (one line) unless ``out`` can be a sweep's result folder: new,
+    empty (hidden files aside), or a sweep's folder (which is resumed). Creates nothing."""
+    from sumo_uasmpc.files import OutputPathError, check_output_dir
+
+    out = check_output_dir(out, option)
+    if out.is_dir() and not holds_sweep(out) and any(not p.name.startswith(".") for p in out.iterdir()):
+        raise OutputPathError(out, option, "is a folder that holds no sweep: give a new or empty folder, "
+                                           "or a sweep's folder to resume it")
+    return out
+
+
 class ResultStore:
     """A sweep folder (see the module docstring). ``lock()`` before writing."""
 
@@ -65,10 +83,17 @@ class ResultStore:
         self._lock_fd = fd
 
     def remove_stale_temp_files(self) -> None:
-        """Delete temporary files a killed sweep left half-written (call with the lock held)."""
+        """Delete what a killed sweep left half-written (call with the lock held: the workers of
+        a dead sweep died with it): temporary files of the table and manifest, and under
+        ``runs/`` the staging folders, lock files and temporary records of unfinished runs."""
         for name in (RESULTS, MANIFEST):
             for tmp in self.root.glob(f".{name}.*"):
                 tmp.unlink(missing_ok=True)
+        for left in [*self.root.glob("runs/.*"), *self.root.glob(f"runs/*/.{RECORD}.*")]:
+            if left.is_dir():
+                shutil.rmtree(left, ignore_errors=True)
+            else:
+                left.unlink(missing_ok=True)
 
     def unlock(self) -> None:
         if self._lock_fd is not None:
@@ -90,22 +115,27 @@ class ResultStore:
         which atomic writes rule out except for outside tampering)."""
         path = self.run_dir(run_id) / RECORD
         try:
-            return json.loads(path.read_text())
+            data = json.loads(path.read_text())
         except FileNotFoundError:
             return None
-        except (OSError, json.JSONDecodeError) as exc:
-            log.warning("ignoring unreadable record %s: %s", path, exc)
+        except (OSError, ValueError) as exc:  # ValueError: bad JSON or bad UTF-8
+            log.warning("ignoring unreadable record %s (the run is run again): %s", path, exc)
             return None
+        if not isinstance(data, dict) or data.get("run_id") != run_id or data.get("status") not in ("ok", "failed"):
+            log.warning("ignoring record %s: not a record of run %s (the run is run again)", path, run_id)
+            return None
+        return data
 
     def write_record(self, record: dict[str, Any]) -> None:
         write_json(self.run_dir(record["run_id"]) / RECORD, record)
 
     def prepare_run_dir(self, run_id: str) -> Path:
-        """An empty folder for a run about to start (leftovers of an interrupted attempt go)."""
+        """The folder of a run about to start, removed with whatever an earlier attempt left
+        (the run builds it aside and renames it into place: ``sim.outputs``)."""
         path = self.run_dir(run_id)
         if path.exists():
             shutil.rmtree(path)
-        path.mkdir(parents=True)
+        path.parent.mkdir(parents=True, exist_ok=True)
         return path
 
     def write_files(self, run_id: str, files: dict[str, bytes]) -> None:
@@ -121,10 +151,17 @@ class ResultStore:
         write_json(self.root / MANIFEST, manifest)
 
     def read_manifest(self) -> Optional[dict[str, Any]]:
+        """The manifest of the sweep that wrote here last, None if absent or unreadable (it is
+        only informative: the records are the state, and the manifest is rewritten)."""
+        path = self.root / MANIFEST
         try:
-            return json.loads((self.root / MANIFEST).read_text())
+            data = json.loads(path.read_text())
         except FileNotFoundError:
             return None
+        except (OSError, ValueError) as exc:
+            log.warning("ignoring unreadable %s: %s", path, exc)
+            return None
+        return data if isinstance(data, dict) else None
 
     def write_results(self, records: Iterable[dict[str, Any]], keys: Iterable[str]) -> pd.DataFrame:
         """Rebuild ``results.parquet`` from ``records`` (one row each) and return the table."""

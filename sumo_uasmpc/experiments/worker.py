@@ -8,11 +8,9 @@ A record is a JSON-able dict: ``run_id``, ``status`` ('ok' | 'failed'), ``error`
 '' when ok), ``params`` (the swept values), ``summary`` (the episode's ``summary.json``, empty
 when the run raised), ``density`` (of the resolved scenario), ``timings`` and ``provenance``.
 
-Test hook (fault injection): ``SUMO_UASMPC_FAULT="<run-id prefix>:<kind>[@<step>],..."`` in the
-environment of the *sweep* process makes the matching run fail at simulation step ``<step>``
-(default 5). Kinds: ``raise`` (an exception in the run), ``exit`` (the worker calls
-``os._exit(3)``), ``kill`` (the worker sends itself SIGKILL). The sweep reads the variable when it
-builds the tasks, so the hook works the same for the local and the Ray backend.
+A signal is not a failure: ``Interrupted`` is a ``KeyboardInterrupt`` and passes through
+``execute_run`` unrecorded (the local backend's workers ignore SIGINT altogether and are stopped
+by the sweep process, which records nothing for them).
 """
 
 from __future__ import annotations
@@ -21,7 +19,6 @@ import datetime as _dt
 import logging
 import os
 import platform
-import signal
 import socket
 import subprocess
 import sys
@@ -33,43 +30,21 @@ from typing import Any, Optional
 
 log = logging.getLogger(__name__)
 
-FAULT_ENV = "SUMO_UASMPC_FAULT"
 #: Variables that pin the numeric libraries to one thread per worker (set before they load).
 THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
-
-
-class InjectedFault(RuntimeError):
-    """The exception raised by the ``raise`` fault of the test hook."""
 
 
 @dataclass(frozen=True)
 class RunTask:
     """Everything a worker needs for one run. ``config`` is a ``RunConfig``; ``out_dir`` the run
-    folder (the episode files go there); ``fault`` the test-hook fault for this run or None;
-    ``provenance`` what the sweep process knows (package version, git commit)."""
+    folder (the episode files go there; it must not hold a run); ``provenance`` what the sweep
+    process knows (package version, git commit)."""
 
     run_id: str
     params: dict
     config: Any
     out_dir: str
-    fault: Optional[str] = None
     provenance: dict = field(default_factory=dict)
-
-
-def faults_from_env(env: Optional[dict] = None) -> dict[str, str]:
-    """Parse ``SUMO_UASMPC_FAULT`` into ``{run_id_prefix: 'kind@step'}``."""
-    raw = (os.environ if env is None else env).get(FAULT_ENV, "")
-    out: dict[str, str] = {}
-    for item in filter(None, (s.strip() for s in raw.split(","))):
-        prefix, _, kind = item.partition(":")
-        if not prefix or kind.split("@")[0] not in ("raise", "exit", "kill"):
-            raise ValueError(f"{FAULT_ENV}: bad entry {item!r} (want '<run id prefix>:raise|exit|kill[@step]')")
-        out[prefix] = kind
-    return out
-
-
-def fault_for(run_id: str, faults: dict[str, str]) -> Optional[str]:
-    return next((kind for prefix, kind in faults.items() if run_id.startswith(prefix)), None)
 
 
 def git_commit() -> Optional[str]:
@@ -106,24 +81,6 @@ def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
-def _fault_callback(kind: Optional[str]):
-    if kind is None:
-        return None
-    name, _, at = kind.partition("@")
-    step = int(at) if at else 5
-
-    def on_step(index: int, _t: float) -> None:
-        if index < step:
-            return
-        if name == "raise":
-            raise InjectedFault(f"injected fault at step {index}")
-        if name == "exit":
-            os._exit(3)
-        os.kill(os.getpid(), signal.SIGKILL)
-
-    return on_step
-
-
 def _peak_rss_mb() -> Optional[float]:
     """Peak resident memory of this worker process [MB] (libsumo runs in-process, so SUMO is in it)."""
     try:
@@ -151,8 +108,7 @@ def _density(out_dir: Path) -> Optional[float]:
     import yaml
 
     try:
-        resolved = yaml.safe_load((out_dir / "config.yaml").read_text()).get("resolved_scenario", {})
-        value = resolved.get("density")
+        value = yaml.safe_load((out_dir / "scenario.yaml").read_text()).get("density")
         return float(value) if value is not None else None
     except (OSError, AttributeError, TypeError, ValueError, yaml.YAMLError):
         return None
@@ -170,14 +126,15 @@ def execute_run(task: RunTask) -> dict[str, Any]:
     started, t0 = _now(), time.perf_counter()
     status, error, summary = "ok", "", {}
     try:
-        result = run_episode(cfg, out, progress=False, on_step=_fault_callback(task.fault))
+        result = run_episode(cfg, out, progress=False)
         summary = dict(result.summary)
         if str(result.termination).startswith("error"):
             status, error = "failed", str(result.termination)
     except Exception as exc:  # noqa: BLE001 - any failure of a run is recorded, the sweep goes on
+        from sumo_uasmpc.files import write_text
+
         status, error = "failed", f"{type(exc).__name__}: {' '.join(str(exc).split())}"
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "error.txt").write_text(traceback.format_exc())
+        write_text(out / "error.txt", traceback.format_exc())
         log.warning("run %s failed: %s", task.run_id, error)
     try:
         sumo = sumo_version()

@@ -19,6 +19,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Optional, Sequence
 
+from sumo_uasmpc.config.run import USER_DENSITY_MAX
 from sumo_uasmpc.files import write_bytes
 from sumo_uasmpc.scenarios.errors import ScenarioError
 from sumo_uasmpc.scenarios.scenario import Scenario
@@ -31,6 +32,7 @@ __all__ = [
     "USER_NET_DEPART",
     "USER_NET_TIME_LIMIT",
     "check_route",
+    "check_route_files",
     "ego_route_between",
     "generate_traffic",
     "load_network",
@@ -46,10 +48,12 @@ USER_NET_DENSITY = 600.0
 
 
 def _check_density(file: object, density: object, field: str, unit: str) -> None:
-    """Raise ScenarioError unless ``density`` is a finite real number > 0 (bools and strings rejected)."""
+    """Raise ScenarioError unless ``density`` is a finite real number in (0, USER_DENSITY_MAX]
+    (bools and strings rejected): randomTrips' memory and time grow with it (1e9 veh/h took
+    6 GB)."""
     ok = isinstance(density, numbers.Real) and not isinstance(density, bool)
-    if not (ok and math.isfinite(density) and density > 0):  # type: ignore[arg-type]
-        raise ScenarioError(file, field, f"must be a number > 0 {unit}, got {density!r}")
+    if not (ok and math.isfinite(density) and 0 < density <= USER_DENSITY_MAX):  # type: ignore[arg-type]
+        raise ScenarioError(file, field, f"must be a number in (0, {USER_DENSITY_MAX:g}] {unit}, got {density!r}")
 
 
 def load_network(net_file: Path | str):
@@ -149,6 +153,34 @@ def check_route(net_file: Path | str, edges: Sequence[str], vclass: str = "passe
     return route
 
 
+#: Route-file elements whose ``from``/``to`` attributes are edge ids (elsewhere they are not).
+_EDGE_ENDPOINT_TAGS = frozenset({"trip", "flow", "walk", "personTrip", "ride", "tranship", "transport"})
+
+
+def check_route_files(net_file: Path | str, route_files: Sequence[Path | str], field: str = "scenario.routes") -> None:
+    """Check background-traffic route files before SUMO reads them: each parses as XML and
+    names only edges of the network (``edges`` and ``via`` lists, and ``from``/``to`` of trips,
+    flows and person stages). Raises ScenarioError naming the route file, the element and the
+    edge (SUMO's own message at start-up names the first problem only after minutes of set-up
+    and in 40 lines). What this does not model (e.g. vClass permissions) SUMO still checks."""
+    net = load_network(net_file)
+    for path in map(Path, route_files):
+        try:
+            for _, el in ET.iterparse(path):
+                names = [*el.get("edges", "").split(), *el.get("via", "").split()]
+                if el.tag in _EDGE_ENDPOINT_TAGS:
+                    names += [el.get(a) for a in ("from", "to") if el.get(a)]
+                unknown = next((e for e in names if not net.hasEdge(e)), None)
+                if unknown is not None:
+                    where = f"<{el.tag} id={el.get('id')!r}>" if el.get("id") else f"<{el.tag}>"
+                    raise ScenarioError(path, field, f"{where} names edge {unknown!r}, which is not in {net_file}")
+                el.clear()
+        except ET.ParseError as exc:
+            raise ScenarioError(path, field, f"not valid XML ({exc})") from None
+        except OSError as exc:
+            raise ScenarioError(path, field, f"cannot read: {exc.strerror or exc}") from None
+
+
 def _mix_additional() -> ET.Element:
     """The ``<vTypeDistribution id="uasmpc_mix">`` given to randomTrips/duarouter."""
     root = ET.Element("additional")
@@ -170,13 +202,18 @@ def generate_traffic(
     """Random reactive traffic for a user network, written to ``out_file`` (.rou.xml).
 
     density_veh_h [veh/h]: vehicles inserted per hour into the whole network (randomTrips
-    ``--period 3600/density``, departures evenly spaced); seed: randomTrips and duarouter seed;
+    ``--period 3600/density``, departures evenly spaced), not per lane: the same figure gives
+    a large network far fewer vehicles per lane than a small one (``user_scenario`` records the
+    per-entry-lane figure); seed: randomTrips and duarouter seed;
     begin, end [s]: departure window; fringe_factor: how much more likely trips start and end
     at the network boundary (realistic through traffic). Types: USER_NETWORK_MIX (car/truck) as a
     vTypeDistribution. Trips are validated (routed with duarouter; unroutable ones dropped).
 
-    Raises ScenarioError for a bad network, density <= 0, or an empty window, and if no vehicle
-    could be routed; in every failure case nothing is written. Returns ``out_file``.
+    Raises ScenarioError for a bad network, a density outside (0, USER_DENSITY_MAX], or an
+    empty window, and if no vehicle could be routed; in every failure case nothing is written.
+    randomTrips' intermediate files live in a temporary folder beside ``out_file`` (a run's own
+    work folder), removed when it ends, also on Ctrl-C (``subprocess.run`` kills the tool).
+    Returns ``out_file``.
     """
     out = Path(out_file)
     _check_density(net_file, density_veh_h, "density_veh_h", "veh/h")
@@ -194,8 +231,9 @@ def generate_traffic(
         raise ScenarioError(out, "out_file", "is a directory")
 
     period = 3600.0 / float(density_veh_h)  # [s] between departures
-    # intermediates go to the system temp dir; only the finished file is moved into place
-    with tempfile.TemporaryDirectory(prefix="uasmpc-traffic-") as tmp:
+    # intermediates beside the output (the run's work folder), never in the system's temp folder
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=f".{out.name}.", dir=out.parent) as tmp:
         tmpdir = Path(tmp)
         add = tmpdir / "mix.add.xml"
         add.write_bytes(xml_bytes(_mix_additional()))

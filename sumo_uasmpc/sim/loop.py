@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +29,7 @@ from sumo_uasmpc.config import RunConfig
 from sumo_uasmpc.files import write_json, write_table, write_yaml
 from sumo_uasmpc.planning import rules
 from sumo_uasmpc.planning.reference import RoutePath, reference_trajectory
+from sumo_uasmpc.sim.outputs import RunFolder, run_folder
 from sumo_uasmpc.sim.perception import PerceptionModel
 from sumo_uasmpc.sim.recorder import EpisodeRecorder, StepRecord
 from sumo_uasmpc.sim.vehicle import EgoVehicle, VehicleParams, VehicleState
@@ -116,8 +116,13 @@ def run_episode(
     *,
     progress: Optional[bool] = None,
     on_step: Optional[Callable[[int, float], None]] = None,
+    replace: bool = False,
 ) -> EpisodeResult:
     """Run one closed-loop episode and (if ``out_dir``) write its files.
+
+    ``out_dir`` receives one whole run or is left as it was (``sim.outputs.run_folder``): it is
+    checked before anything starts, built aside and renamed into place at the end; a folder
+    that already holds a run is replaced only with ``replace``.
 
     ``on_step(index, time)`` is called after every SUMO step (progress reporting, fault
     injection in tests).
@@ -132,8 +137,8 @@ def run_episode(
     from sumo_uasmpc.sumo.bridge import EgoSpec, SumoBridge, SumoError
 
     show = cfg.logging.progress if progress is None else progress
-    with tempfile.TemporaryDirectory(prefix="sumo_uasmpc_") as work:
-        scenario = resolve_scenario(cfg, Path(work))
+    with run_folder(out_dir, replace=replace) as folder:
+        scenario = resolve_scenario(cfg, folder.work)
         horizon = Horizon.named(cfg.planner.horizon)
         predictor = _make_predictor(cfg, horizon)
         planner = _make_planner(cfg, horizon)
@@ -186,7 +191,8 @@ def run_episode(
         summary = _summary(cfg, steps, episode_log, termination, wall, scenario)
         summary["sumo_teleports"] = int(teleports)
         if out_dir is not None:
-            _write_outputs(Path(out_dir), cfg, steps, agents_df, recorder, summary, scenario)
+            _write_outputs(folder, cfg, steps, agents_df, recorder, summary, scenario)
+            folder.commit()
     return EpisodeResult(summary, steps, agents_df, out_dir, termination)
 
 
@@ -471,15 +477,20 @@ def _summary(cfg: RunConfig, steps: pd.DataFrame, episode_log, termination: str,
     return summary
 
 
-def _write_outputs(out: Path, cfg: RunConfig, steps: pd.DataFrame, agents: pd.DataFrame,
+def _write_outputs(folder: RunFolder, cfg: RunConfig, steps: pd.DataFrame, agents: pd.DataFrame,
                    recorder: EpisodeRecorder, summary: dict, scenario) -> None:
-    out.mkdir(parents=True, exist_ok=True)
+    """The run's files into the staging folder (``folder.commit`` moves them into place).
+    ``config.yaml`` is the config alone, so that ``sumo-uasmpc run DIR/config.yaml`` runs the
+    run again; the resolved scenario is ``scenario.yaml``, with generated traffic kept in the
+    run folder (``routes/``) instead of naming a deleted temporary file."""
+    out = folder.files
     write_table(out / "steps.parquet", steps)
     write_table(out / "agents.parquet", agents)
     if recorder.keep_predictions:
         write_table(out / "predictions.parquet", recorder.predictions_frame())
         write_table(out / "plans.parquet", recorder.plans_frame())
-    resolved = cfg.to_dict()
-    resolved["resolved_scenario"] = scenario.describe()
-    write_yaml(out / "config.yaml", resolved)
+    write_yaml(out / "config.yaml", cfg.to_dict())
+    resolved = scenario.describe()
+    resolved["route_files"] = [folder.keep(p) for p in resolved["route_files"]]
+    write_yaml(out / "scenario.yaml", resolved)
     write_json(out / "summary.json", summary)
