@@ -10,6 +10,7 @@ folder is either the old one or the complete new one. ``check_output_dir`` and
 
 from __future__ import annotations
 
+import fcntl
 import json
 import math
 import os
@@ -20,8 +21,8 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-__all__ = ["OutputPathError", "atomic_write", "check_output_dir", "check_output_file", "json_safe",
-           "move_into_place", "write_bytes", "write_folder", "write_json", "write_table", "write_text",
+__all__ = ["FileLocked", "OutputPathError", "atomic_write", "check_output_dir", "check_output_file", "json_safe",
+           "move_into_place", "release_lock", "take_lock", "write_bytes", "write_folder", "write_json", "write_table", "write_text",
            "write_yaml"]
 
 FILE_MODE = 0o644
@@ -181,3 +182,44 @@ def move_into_place(built: Path, out: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(built, out)
+
+
+class FileLocked(OSError):
+    """The lock file is held by another process; ``holder`` is its pid as written ('?' unknown)."""
+
+    def __init__(self, path: Path, holder: str) -> None:
+        self.path, self.holder = path, holder
+        super().__init__(f"{path}: held by pid {holder}")
+
+
+def take_lock(path: Path | str) -> int:
+    """Take the exclusive ``flock`` of the lock file ``path`` (created, holding this pid) and
+    return its descriptor for :func:`release_lock`; ``FileLocked`` if another process holds it.
+    The kernel releases it when the holder dies; the file itself is removed on release."""
+    path = Path(path)
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, FILE_MODE)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise FileLocked(path, holder) from None
+        # a releasing holder removes the file before unlocking it: lock the file that is there now
+        try:
+            current = os.stat(path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            current = False
+        if current:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            return fd
+        os.close(fd)
+
+
+def release_lock(fd: int, path: Path | str) -> None:
+    """Remove the lock file and release the lock taken by :func:`take_lock`."""
+    Path(path).unlink(missing_ok=True)  # before releasing: a waiting process then locks a new file
+    fcntl.flock(fd, fcntl.LOCK_UN)
+    os.close(fd)
+

@@ -114,12 +114,53 @@ def bad(tmp_path_factory) -> Path:
     _parquet(b / "rd_no_column" / "steps.parquet", pd.DataFrame({"t": [0.0], "x": [0.0]}))
     _run_tables(b / "rd_no_steps")
     (b / "rd_no_steps" / "steps.parquet").unlink()
+    _datasets(b)
+    _scenario_folders(b)
+    (b / "sweep_trunc_ckpt.yaml").write_text(yaml.safe_dump(
+        {"base": DEFAULT, "set": {"predictor.name": "trajectron", "predictor.checkpoint": str(b / "trunc.pt")},
+         "grid": {"seed": [0]}}))
     # output folders that must not be written into
     (b / "holds_run").mkdir()
     (b / "holds_run" / "summary.json").write_text("{}\n")
     (b / "not_a_run").mkdir()
     (b / "not_a_run" / "notes.txt").write_text("mine\n")
     return b
+
+
+def _datasets(b: Path) -> None:
+    """Dataset folders that ``train`` and ``evaluate`` must refuse, and training configs on them."""
+    (b / "ds_text").mkdir()
+    (b / "ds_text" / "manifest.json").write_text("{not json")
+    (b / "ds_schema").mkdir()
+    (b / "ds_schema" / "manifest.json").write_text(json.dumps({"sources": "all of them"}))
+    shards = b / "ds_trunc" / "shards"
+    shards.mkdir(parents=True)
+    entries = [{"source": f"s_{split}", "split": split, "samples": {"short": 5, "long": 5}}
+               for split in ("train", "val", "test")]
+    (b / "ds_trunc" / "manifest.json").write_text(json.dumps({"sources": entries, "config": {"feature": {}}}))
+    for e in entries:
+        for h in ("short", "long"):
+            (shards / f"{e['source']}.{h}.npz").write_bytes(b"PK\x03\x04 truncated")
+    base = {"predictor": "haicu", "horizon": "short", "out": str(b / "c.pt")}
+    for name, data in (("ds_text", "ds_text"), ("ds_schema", "ds_schema"), ("ds_trunc", "ds_trunc")):
+        (b / f"train_{name}.yaml").write_text(yaml.safe_dump({**base, "data": str(b / data)}))
+    for name, section in (("epochs", {"train": {"epochs": 10**12}}), ("batch", {"train": {"batch_size": 10**9}}),
+                          ("lr", {"train": {"lr": float("inf")}}), ("seed", {"train": {"seed": 2**40}}),
+                          ("budget", {"train": {"max_seconds": float("nan")}}),
+                          ("samples", {"max_train_samples": 10**12}),
+                          ("out_under_file", {"out": str(b / "afile" / "c.pt")})):
+        (b / f"train_{name}.yaml").write_text(yaml.safe_dump({**base, "data": str(b / "nodata"), **section}))
+
+
+def _scenario_folders(b: Path) -> None:
+    """A generated scenario folder, and copies of it with a damaged traffic file."""
+    assert main(["generate", "four_way_signalized", "--maneuver", "left", "--density", "low",
+                 "--out", str(b / "scn_ok")]) == 0
+    for name, text in (("scn_trunc", '<routes>\n<vehicle id="a" depart="0"><route edg'),
+                       ("scn_edge", '<routes>\n<vehicle id="a" depart="0"><route edges="nowhere"/></vehicle>\n'
+                                    '</routes>\n')):
+        shutil.copytree(b / "scn_ok", b / name)
+        (b / name / "traffic.rou.xml").write_text(text)
 
 
 def _tree(root: Path) -> dict[str, tuple]:
@@ -264,6 +305,56 @@ CASES: list[tuple[list[str], str]] = [
     (["evaluate", "--horizon", "3", "--data", "{bad}/nowhere", "--out", "{bad}/afile"],
      "afile: --out: is a file, not a folder"),
     (["evaluate", "--horizon", "3", "--data", "{bad}/nowhere", "--out", "{out}"], "--data: no dataset manifest"),
+    # run: scenario folders with damaged traffic, gui flags
+    (["run", "--scenario", "{bad}/scn_trunc", "--out", "{out}"], "scn_trunc/traffic.rou.xml: scenario.dir: not valid XML"),
+    (["run", "--scenario", "{bad}/scn_edge", "--out", "{out}"], "scn_edge/traffic.rou.xml: scenario.dir"),
+    (["run", "--scenario", "{bad}/nowhere", "--out", "{out}"], "nowhere"),
+    (["run", DEFAULT, "--gui-screenshots", "{bad}/afile", "--out", "{out}"], "--gui-screenshots: is a file"),
+    (["run", DEFAULT, "--gui-delay", "10", "--out", "{out}"], "--gui-delay: only valid together with --gui"),
+    # sweep: a damaged checkpoint is found before any run starts
+    (["sweep", "{bad}/sweep_trunc_ckpt.yaml", "--out", "{out}"], "trunc.pt: predictor.checkpoint"),
+    # dataset: numbers
+    (["dataset", "--scenarios", "four_way_priority", "--seeds", "0-99999999999", "--out", "{out}"],
+     "--seeds: 99999999999 is above the largest allowed value"),
+    (["dataset", "--scenarios", "four_way_priority", "--seeds", "0-20000", "--out", "{out}"],
+     "--seeds: more than 10000 values"),
+    (["dataset", "--scenarios", "four_way_priority", "--seeds", "0-999", "--densities", "100,200,300,400,500,600,"
+      "700,800,900,1000,1100", "--out", "{out}"], "sources, at most 10000"),
+    (["dataset", "--scenarios", "four_way_priority", "--seeds", "-1", "--out", "{out}"], "--seeds"),
+    (["dataset", "--scenarios", "four_way_priority", "--densities", "nan", "--out", "{out}"], "--densities"),
+    (["dataset", "--scenarios", "four_way_priority", "--densities", "inf", "--out", "{out}"], "--densities"),
+    (["dataset", "--scenarios", "four_way_priority", "--densities", "1e9", "--out", "{out}"], "--densities"),
+    (["dataset", "--scenarios", "four_way_priority", "--duration", "nan", "--out", "{out}"], "--duration"),
+    (["dataset", "--scenarios", "four_way_priority", "--duration", "1e9", "--out", "{out}"], "--duration"),
+    (["dataset", "--scenarios", "four_way_priority", "--warmup", "-1", "--out", "{out}"], "--warmup"),
+    (["dataset", "--scenarios", "four_way_priority", "--sample-every", "inf", "--out", "{out}"], "--sample-every"),
+    (["dataset", "--scenarios", "four_way_priority", "--val-fraction", "nan", "--out", "{out}"], "--val-fraction"),
+    (["dataset", "--scenarios", "nowhere", "--out", "{out}"], "--scenarios: unknown scenario 'nowhere'"),
+    # train: numbers, the config's own out, damaged datasets
+    (["train", "{bad}/train_epochs.yaml"], "train.epochs"),
+    (["train", "{bad}/train_batch.yaml"], "train.batch_size"),
+    (["train", "{bad}/train_lr.yaml"], "train.lr"),
+    (["train", "{bad}/train_seed.yaml"], "train.seed"),
+    (["train", "{bad}/train_budget.yaml"], "train.max_seconds"),
+    (["train", "{bad}/train_samples.yaml"], "max_train_samples"),
+    (["train", "{bad}/train_out_under_file.yaml"], "out of"),
+    (["train", "{bad}/train_ds_text.yaml"], "ds_text/manifest.json: not a readable dataset manifest"),
+    (["train", "{bad}/train_ds_schema.yaml"], "ds_schema/manifest.json: not a dataset manifest"),
+    (["train", "{bad}/train_ds_trunc.yaml"], "s_train.short.npz: not a TrajectoryBatch file"),
+    # evaluate: numbers, damaged datasets
+    (["evaluate", "--horizon", "3", "--data", "{bad}/ds_trunc", "--max-samples", "0", "--out", "{out}"],
+     "--max-samples"),
+    (["evaluate", "--horizon", "3", "--data", "{bad}/ds_trunc", "--ece-samples", "1000000000", "--out", "{out}"],
+     "--ece-samples"),
+    (["evaluate", "--horizon", "3", "--data", "{bad}/ds_trunc", "--threads", "0", "--out", "{out}"], "--threads"),
+    (["evaluate", "--horizon", "3", "--data", "{bad}/ds_trunc", "--seed", "-1", "--out", "{out}"], "--seed"),
+    (["evaluate", "--horizon", "5", "--data", "{bad}/ds_trunc", "--out", "{out}"], "--horizon"),
+    (["evaluate", "--horizon", "3", "--data", "{bad}/ds_text", "--out", "{out}"], "ds_text/manifest.json"),
+    (["evaluate", "--horizon", "3", "--data", "{bad}/ds_schema", "--out", "{out}"], "ds_schema/manifest.json"),
+    (["evaluate", "--horizon", "3", "--data", "{bad}/ds_trunc", "--out", "{out}"],
+     "s_test.short.npz: not a TrajectoryBatch file"),
+    (["evaluate", "--horizon", "3", "--data", "{bad}/ds_trunc", "--checkpoint", "haicu={bad}/trunc.pt",
+      "--predictors", "haicu", "--out", "{out}"], "s_test.short.npz"),
 ]
 
 
@@ -299,7 +390,7 @@ def test_every_output_option_of_every_command_is_checked():
     sub = next(a for a in parser._actions if a.dest == "command")
     for name, command in sub.choices.items():
         outputs = {a.dest for a in command._actions
-                   if any(o in ("--out", "--figure") for o in a.option_strings)}
+                   if any(o in ("--out", "--figure", "--gui-screenshots") for o in a.option_strings)}
         assert outputs == {dest for dest, _ in OUTPUT_OPTIONS.get(name, ())}, name
 
 
@@ -559,3 +650,19 @@ def test_an_ego_that_sees_no_agent_is_warned_about(tmp_path, caplog):
     warnings = [r.getMessage() for r in caplog.records]
     assert any("observed no agent in the whole episode" in w and "--density is for the whole network" in w
                for w in warnings), warnings
+
+
+def test_two_dataset_builds_into_one_folder(tmp_path, capsys):
+    from sumo_uasmpc.files import release_lock, take_lock
+
+    out = tmp_path / "data"
+    out.mkdir()
+    fd = take_lock(out / ".lock")  # a build in progress (this process holds its lock)
+    try:
+        code = main(["dataset", "--scenarios", "four_way_priority", "--seeds", "0", "--quiet", "--out", str(out)])
+    finally:
+        release_lock(fd, out / ".lock")
+    err = capsys.readouterr().err
+    assert code == EXIT_BAD_INPUT and err.count("\n") == 1
+    assert f"another `dataset` build (pid {os.getpid()}) is writing into this folder" in err
+    assert not any(out.iterdir())

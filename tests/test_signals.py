@@ -203,3 +203,34 @@ def test_ctrl_c_mid_sweep_keeps_finished_runs_and_resumes(tmp_path):
     assert f"({len(kept)} already finished, {4 - len(kept)} run now)" in done.stdout
     records = _records(out)
     assert len(records) == 4 and all(records[i] == r for i, r in kept.items())
+
+
+def _wait_for(predicate, timeout: float, what: str, proc: subprocess.Popen) -> None:
+    t0 = time.time()
+    while not predicate():
+        assert proc.poll() is None, f"ended before {what}: " + proc.communicate()[1]
+        assert time.time() - t0 < timeout, f"timed out waiting for {what}"
+        time.sleep(0.02)
+
+
+@pytest.mark.sumo
+def test_sigint_mid_dataset_exits_130_and_leaves_no_temporary_files(tmp_path):
+    out = tmp_path / "data"
+    env = dict(os.environ, TMPDIR=str(tmp_path / "systmp"))
+    (tmp_path / "systmp").mkdir()
+    proc = subprocess.Popen([sys.executable, "-m", "sumo_uasmpc", "dataset", "--scenarios", "four_way_priority",
+                             "--seeds", "0-1", "--densities", "400", "--duration", "60", "--quiet", "--out", str(out)],
+                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        # once the first source is being simulated (its temporary folder holds its traffic)
+        _wait_for(lambda: list(out.glob(".work-*/*.rou.xml")), 120, "the first source's traffic", proc)
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr and _last_line(stderr) == "interrupted by SIGINT: stopped"
+    assert not list(out.glob(".*")), "no work folder, temporary shard or lock remains"
+    assert not list((tmp_path / "systmp").iterdir()), "nothing in the system's temporary folder"

@@ -41,7 +41,7 @@ COMMAND_MODULES: tuple[str, ...] = (
 #: Every output path option of every command: command -> ((argparse dest, 'dir' | 'file'), ...).
 #: Checked before the command starts; a test keeps it complete.
 OUTPUT_OPTIONS: dict[str, tuple[tuple[str, str], ...]] = {
-    "run": (("out", "dir"),),
+    "run": (("out", "dir"), ("gui_screenshots", "dir")),
     "sweep": (("out", "dir"),),
     "report": (("out", "dir"),),
     "render": (("out", "file"),),

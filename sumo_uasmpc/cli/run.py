@@ -10,11 +10,19 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 from pathlib import Path
+from typing import TYPE_CHECKING, Optional
 
 from sumo_uasmpc.cli import BadInput
 
 log = logging.getLogger(__name__)
+
+if TYPE_CHECKING:
+    from sumo_uasmpc.sumo.gui import GuiOptions
+
+#: [steps] default of --gui-screenshot-every (one screenshot per simulated second)
+GUI_SCREENSHOT_EVERY = 10
 
 #: Summary metrics printed after a run, in this order, with their display names.
 TABLE_ROWS = [
@@ -33,6 +41,7 @@ TABLE_ROWS = [
     ("min_distance_m", "min distance [m]"),
     ("solver_failures", "solver failures"),
     ("fallback_steps", "fallback steps"),
+    ("violation_steps", "least-violation steps"),
     ("plan_time_ms_median", "plan time median [ms]"),
     ("plan_time_ms_p95", "plan time p95 [ms]"),
     ("steps", "steps"),
@@ -77,6 +86,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                           "(not per lane: a large network needs more)")
     run.add_argument("--seed", type=int, help="random seed (SUMO, numpy, torch)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    gui = run.add_argument_group("live view in sumo-gui (needs an X display; headless: xvfb-run -a)")
+    gui.add_argument("--gui", action="store_true",
+                     help="run the episode in sumo-gui with forecasts, keep-out regions and the plan drawn")
+    gui.add_argument("--gui-delay", type=float, metavar="MS",
+                     help="[ms] at least MS per 0.1 s step, to watch at a human pace (100: real time)")
+    gui.add_argument("--gui-screenshots", type=Path, metavar="DIR", help="write sumo-gui screenshots (PNG) to DIR")
+    gui.add_argument("--gui-screenshot-every", type=int, metavar="K",
+                     help=f"one screenshot every K steps (default {GUI_SCREENSHOT_EVERY})")
     run.set_defaults(handler=_cmd_run)
 
 
@@ -151,10 +168,49 @@ def check_predictor(cfg) -> None:
         raise ConfigError(str(path), "predictor.checkpoint", message) from None
 
 
+def _check_route_files(cfg) -> None:
+    """The route files a user gave (``--routes``, or a scenario folder's, which may have been
+    edited by hand) parse and name only edges of their network, before anything starts."""
+    from sumo_uasmpc.scenarios.user_networks import check_route_files
+
+    if cfg.scenario.net is not None and cfg.scenario.routes:
+        check_route_files(cfg.scenario.net, cfg.scenario.routes)
+    elif cfg.scenario.dir is not None:
+        from sumo_uasmpc.scenarios import load_scenario_dir
+
+        scenario = load_scenario_dir(cfg.scenario.dir)
+        check_route_files(scenario.net_file, scenario.route_files, field="scenario.dir")
+
+
 def _after_step(_index: int, _t: float) -> None:
     from sumo_uasmpc.signals import raise_pending
 
     raise_pending()  # a signal deferred (or swallowed) during the step's solve stops the run here
+
+
+def _gui_options(args: argparse.Namespace) -> Optional[GuiOptions]:
+    """The ``GuiOptions`` of ``--gui`` and its flags (None without ``--gui``); BadInput for
+    flags without ``--gui``, bad values, or no X display (before anything runs)."""
+    flags = {"--gui-delay": args.gui_delay, "--gui-screenshots": args.gui_screenshots,
+             "--gui-screenshot-every": args.gui_screenshot_every}
+    if not args.gui:
+        given = [name for name, value in flags.items() if value is not None]
+        if given:
+            raise BadInput(f"{given[0]}: only valid together with --gui")
+        return None
+    from sumo_uasmpc.sumo.gui import GuiOptions, display_problem
+
+    if args.gui_delay is not None and not (args.gui_delay >= 0 and math.isfinite(args.gui_delay)):
+        raise BadInput(f"--gui-delay: must be a number of milliseconds >= 0 (got {args.gui_delay})")
+    every = GUI_SCREENSHOT_EVERY if args.gui_screenshot_every is None else args.gui_screenshot_every
+    if every < 1:
+        raise BadInput(f"--gui-screenshot-every: must be >= 1 (got {every})")
+    if args.gui_screenshots is not None and args.gui_screenshots.exists() and not args.gui_screenshots.is_dir():
+        raise BadInput(f"--gui-screenshots: {args.gui_screenshots} exists and is not a folder")
+    problem = display_problem()
+    if problem is not None:
+        raise BadInput(problem)
+    return GuiOptions(delay_ms=args.gui_delay or 0.0, screenshots=args.gui_screenshots, screenshot_every=every)
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -163,23 +219,24 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from sumo_uasmpc.sim.outputs import check_run_out
 
     cfg = load_config(args.config, _run_overrides(args))
+    gui = _gui_options(args)
     if args.quiet:
         cfg = cfg.model_copy(update={"logging": cfg.logging.model_copy(update={"progress": False})})
     name = cfg.scenario.name or (cfg.scenario.net.name.split(".")[0] if cfg.scenario.net else
                                  cfg.scenario.dir.name if cfg.scenario.dir else "run")
     out = args.out or Path("runs") / f"{name}-{cfg.config_hash()[:8]}"
     check_run_out(out, replace=args.force)
-    if cfg.scenario.net is not None and cfg.scenario.routes:
-        from sumo_uasmpc.scenarios.user_networks import check_route_files
-
-        check_route_files(cfg.scenario.net, cfg.scenario.routes)
+    _check_route_files(cfg)
     check_predictor(cfg)
     args.interrupt_note = f"nothing was written ({out} is as it was)"
-    result = run_episode(cfg, out, replace=args.force, on_step=_after_step)
+    result = run_episode(cfg, out, replace=args.force, on_step=_after_step, gui=gui)
     if len(result.steps) and int(result.steps["n_agents"].max()) == 0:
         hint = (" (--density is for the whole network: a large network needs more, or give --routes)"
                 if cfg.scenario.net is not None and not cfg.scenario.routes else "")
         log.warning("the ego observed no agent in the whole episode%s", hint)
     print(format_summary(result.summary))
     print(f"\nwrote {out}/ (steps.parquet, agents.parquet, summary.json, config.yaml, scenario.yaml)")
+    if gui is not None and gui.screenshots is not None:
+        shots = sorted(gui.screenshots.glob("step_*.png"))
+        print(f"wrote {len(shots)} screenshots to {gui.screenshots}/")
     return 0

@@ -26,13 +26,21 @@ from typing import Any, Literal, Optional
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from sumo_uasmpc.config import ConfigError
+from sumo_uasmpc.config.run import SEED_MAX
 from sumo_uasmpc.config.yamlfile import read_mapping
 
 __all__ = ["ModelSection", "TrainFileConfig", "TrainSection", "load_train_config"]
 
+#: Bounds where a value could exhaust the machine (every number is also finite).
+EPOCHS_MAX = 100_000
+BATCH_MAX = 65_536
+SAMPLES_MAX = 100_000_000
+#: [s] longest training budget: 30 days.
+BUDGET_MAX = 30 * 86_400.0
+
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class ModelSection(_Strict):
@@ -43,7 +51,7 @@ class ModelSection(_Strict):
     edge_hidden: int = Field(default=32, ge=4, le=512)
     future_hidden: int = Field(default=16, ge=4, le=512)
     dec_hidden: int = Field(default=64, ge=4, le=512)
-    cov_floor: float = Field(default=5e-4, gt=0, description="[m^2]")
+    cov_floor: float = Field(default=5e-4, gt=0, le=100, description="[m^2]")
     log_sigma_min: float = -6.0
     log_sigma_max: float = 2.0
 
@@ -51,9 +59,9 @@ class ModelSection(_Strict):
 class TrainSection(_Strict):
     """Optimisation settings (``training.TrainConfig``)."""
 
-    epochs: int = Field(default=20, ge=1)
-    batch_size: int = Field(default=128, ge=1)
-    lr: float = Field(default=3e-3, gt=0)
+    epochs: int = Field(default=20, ge=1, le=EPOCHS_MAX)
+    batch_size: int = Field(default=128, ge=1, le=BATCH_MAX)
+    lr: float = Field(default=3e-3, gt=0, le=10)
     lr_decay: float = Field(default=0.9999, gt=0, le=1)
     grad_clip: float = Field(default=1.0, ge=0)
     kl_start: float = Field(default=0.0, ge=0)
@@ -61,8 +69,8 @@ class TrainSection(_Strict):
     kl_crossover: float = 400.0
     kl_divisor: float = Field(default=40.0, gt=0)
     mi_weight: float = Field(default=0.0, ge=0)
-    seed: int = Field(default=0, ge=0)
-    max_seconds: float = Field(default=0.0, ge=0, description="[s] wall-time budget, 0 = none")
+    seed: int = Field(default=0, ge=0, le=SEED_MAX)
+    max_seconds: float = Field(default=0.0, ge=0, le=BUDGET_MAX, description="[s] wall-time budget, 0 = none")
 
 
 class TrainFileConfig(_Strict):
@@ -72,8 +80,8 @@ class TrainFileConfig(_Strict):
     horizon: Literal["short", "long"]
     data: Path
     out: Path
-    max_train_samples: Optional[int] = Field(default=None, ge=1)
-    max_val_samples: Optional[int] = Field(default=None, ge=1)
+    max_train_samples: Optional[int] = Field(default=None, ge=1, le=SAMPLES_MAX)
+    max_val_samples: Optional[int] = Field(default=None, ge=1, le=SAMPLES_MAX)
     threads: int = Field(default=1, ge=1, le=64)
     model: ModelSection = ModelSection()
     train: TrainSection = TrainSection()

@@ -18,7 +18,10 @@ perception model's seed) and a density [veh/h/lane]. For each source :func:`buil
    atomically (temporary file + ``os.replace``).
 
 A source whose two shard files exist is skipped, so an interrupted build resumes where it
-stopped. The split is by source group (scenario, seed), never by sample: every density of a
+stopped (a shard that cannot be read is built again). One writer at a time (a lock file
+``<out>/.lock``); a source's temporary files live in ``<out>/.work-*`` and what a killed build
+left there is removed on the next start. A damaged manifest or shard read by
+:func:`load_manifest` / :func:`load_split` is a ``ValueError`` naming the file. The split is by source group (scenario, seed), never by sample: every density of a
 (scenario, seed) lands in the same split (:func:`assign_splits`). ``manifest.json`` lists the
 sources, their split, seeds, densities, sample counts per horizon and class, and the settings.
 
@@ -31,6 +34,7 @@ file (each entry's layout and manoeuvre; densities and seeds come from the comma
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -43,11 +47,11 @@ import xml.etree.ElementTree as ET
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Iterator, Optional
 
 import numpy as np
 
-from sumo_uasmpc.files import write_bytes
+from sumo_uasmpc.files import FileLocked, release_lock, take_lock, write_bytes
 from sumo_uasmpc.prediction.features import FeatureConfig, SceneTracks, TrajectoryBatch, samples_from_tracks
 from sumo_uasmpc.types import CLASSES, AgentState, EgoState
 
@@ -56,6 +60,7 @@ __all__ = [
     "HORIZONS",
     "MANIFEST_NAME",
     "DatasetConfig",
+    "DatasetLocked",
     "Source",
     "assign_splits",
     "build_dataset",
@@ -69,6 +74,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 MANIFEST_NAME = "manifest.json"
+LOCK_NAME = ".lock"
+#: Prefix of a source's temporary folder inside the dataset folder.
+WORK_PREFIX = ".work-"
 DATASET_FORMAT = 1
 #: Horizon name -> (future dt [s], future steps): the paper's 3 s and 8 s horizons.
 HORIZONS: dict[str, tuple[float, int]] = {"short": (0.3, 10), "long": (0.8, 10)}
@@ -156,6 +164,9 @@ class DatasetConfig:
     feature: FeatureConfig = field(default_factory=FeatureConfig)
 
     def __post_init__(self) -> None:
+        numbers = (self.duration or 1.0, self.warmup, self.sample_every, self.val_fraction, self.test_fraction)
+        if not all(math.isfinite(v) for v in numbers):
+            raise ValueError("DatasetConfig: duration, warmup, sample_every and the fractions must be finite")
         if self.duration is not None and not self.duration > 0:
             raise ValueError(f"DatasetConfig.duration must be > 0 s, got {self.duration}")
         if not self.sample_every > 0 or self.warmup < 0 or self.min_future < 1:
@@ -228,26 +239,26 @@ def write_dataset_traffic(in_routes: Path, out: Path, seed: int, has_crossings: 
 
 def _scenario_for(source: Source, work: Path):
     """(Scenario with the dataset traffic, per-class vehicle counts) of ``source``, files in ``work``."""
-    from sumo_uasmpc.scenarios import defaults as scn
+    from sumo_uasmpc import scenarios as scn
+    from sumo_uasmpc.scenarios.layouts import LAYOUTS, build_layout
 
     work.mkdir(parents=True, exist_ok=True)
     if source.scenario.startswith("suite:"):
-        from sumo_uasmpc.scenarios import layouts, suite
-
         parts = source.scenario.split(":")
         layout = parts[1]
-        if layout not in layouts.LAYOUTS:
+        if layout not in LAYOUTS:
             raise scn.ScenarioError("<dataset>", "scenarios", f"unknown suite layout {layout!r}; "
-                                    f"choose one of {sorted(layouts.LAYOUTS)}")
-        maneuver = parts[2] if len(parts) > 2 else layouts.LAYOUTS[layout][2][0]
-        spec = suite.ScenarioSpec(layout, maneuver, float(source.density), int(source.seed))
-        base = suite.generate_scenario(spec, work / "scenario", overwrite=True)
-        built = layouts.build_layout(layout)
-        crossings, motorway = bool(built.crossings), bool(built.motorway)
+                                    f"choose one of {sorted(LAYOUTS)}")
+        maneuver = parts[2] if len(parts) > 2 else LAYOUTS[layout].maneuvers[0]
+        spec = scn.ScenarioSpec(layout, maneuver, float(source.density), int(source.seed))
+        base = scn.generate_scenario(spec, work / "scenario", overwrite=True)
+        built = build_layout(layout)
+        crossings, motorway = bool(built.crossings), LAYOUTS[layout].family == "motorway"
         routes_in = base.route_files[0]
     else:
-        base = scn.default_scenario(source.scenario)
-        routes_in = scn.write_default_traffic(source.scenario, work / "default.rou.xml", source.density, source.seed)
+        folder = scn.default_scenario_dir(source.scenario)
+        base = scn.load_scenario_dir(folder)
+        routes_in = scn.write_traffic(folder, work / "default.rou.xml", float(source.density), int(source.seed))
         crossings = motorway = False
     routes = work / "dataset.rou.xml"
     counts = write_dataset_traffic(routes_in, routes, source.seed, crossings, motorway)
@@ -312,7 +323,8 @@ def build_source(source: Source, out: Path, cfg: DatasetConfig) -> dict:
 
     t0 = time.perf_counter()
     shards = Path(out) / "shards"
-    with tempfile.TemporaryDirectory(prefix=f"uasmpc-ds-{source.name}-") as tmp:
+    # temporary files inside the dataset folder, never in the system's (see the module docstring)
+    with tempfile.TemporaryDirectory(prefix=f"{WORK_PREFIX}{source.name}-", dir=out) as tmp:
         scenario, traffic = _scenario_for(source, Path(tmp))
         duration = cfg.duration if cfg.duration is not None else scenario.ego_depart + scenario.time_limit
         tracks = record_tracks(scenario, source.seed, duration, cfg)
@@ -329,6 +341,47 @@ def build_source(source: Source, out: Path, cfg: DatasetConfig) -> dict:
         entry["classes"][hname] = {c: int((batch.node_class == i).sum()) for i, c in enumerate(CLASSES)}
     entry["seconds"] = round(time.perf_counter() - t0, 2)
     return entry
+
+
+class DatasetLocked(RuntimeError):
+    """Another ``dataset`` build writes into the same folder."""
+
+
+@contextlib.contextmanager
+def _locked(out: Path) -> Iterator[None]:
+    """Hold the dataset folder's lock (``files.take_lock``: released if the holder dies)."""
+    try:
+        fd = take_lock(out / LOCK_NAME)
+    except FileLocked as exc:
+        raise DatasetLocked(f"{out}: --out: another `dataset` build (pid {exc.holder}) is writing "
+                            "into this folder") from None
+    try:
+        yield
+    finally:
+        release_lock(fd, out / LOCK_NAME)
+
+
+def _remove_leftovers(out: Path) -> None:
+    """What a killed build left (call with the lock held): work folders and temporary shards."""
+    import shutil
+
+    for left in out.glob(f"{WORK_PREFIX}*"):
+        shutil.rmtree(left, ignore_errors=True)
+    for left in out.glob("shards/.*.tmp.npz"):
+        left.unlink(missing_ok=True)
+
+
+def _previous_entries(out: Path) -> dict[str, dict]:
+    """Source name -> manifest entry of the previous build ({} if there is none or it is damaged:
+    the entries are then recounted from the shards)."""
+    path = out / MANIFEST_NAME
+    if not path.is_file():
+        return {}
+    try:
+        return {e["source"]: e for e in load_manifest(out)["sources"]}
+    except (ValueError, KeyError, TypeError) as exc:
+        log.warning("%s is damaged (%s): recounting the finished sources from their shards", path, exc)
+        return {}
 
 
 def _save_batch(batch: TrajectoryBatch, path: Path) -> None:
@@ -371,26 +424,35 @@ def build_dataset(sources: Sequence[Source], out: Path, cfg: DatasetConfig = Dat
     A source whose two shards exist already is skipped (its manifest entry is kept from the
     previous manifest, or recounted from the shards). Returns the manifest.
     """
-    from tqdm.auto import tqdm
-
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     names = [s.name for s in sources]
     if len(set(names)) != len(names):
         raise ValueError("dataset sources must be unique")
-    previous = {}
-    if (out / MANIFEST_NAME).is_file():
-        previous = {e["source"]: e for e in json.loads((out / MANIFEST_NAME).read_text()).get("sources", [])}
+    out.mkdir(parents=True, exist_ok=True)
+    with _locked(out):
+        _remove_leftovers(out)
+        return _build(sources, out, cfg, progress)
+
+
+def _build(sources: Sequence[Source], out: Path, cfg: DatasetConfig, progress: bool) -> dict:
+    """``build_dataset`` with the lock held."""
+    from tqdm.auto import tqdm
+
+    previous = _previous_entries(out)
     splits = assign_splits(sources, cfg.val_fraction, cfg.test_fraction)
     entries = []
     bar = tqdm(sources, desc="dataset", unit="run", disable=not progress)
     for src in bar:
         bar.set_postfix_str(src.name)
         files = [out / "shards" / f"{src.name}.{h}.npz" for h in HORIZONS]
+        entry = None
         if all(f.is_file() for f in files):
-            entry = previous.get(src.name) or _recount(src, files)
-            log.info("skipping %s (shards present)", src.name)
-        else:
+            try:
+                entry = previous.get(src.name) or _recount(src, files)
+                log.info("skipping %s (shards present)", src.name)
+            except ValueError as exc:
+                log.warning("%s: building it again", exc)
+        if entry is None:
             entry = build_source(src, out, cfg)
         entries.append({**entry, "split": splits[src.name]})
         _write_manifest(out, entries, cfg, sources)
@@ -433,7 +495,17 @@ def load_manifest(data_dir: Path) -> dict:
     path = Path(data_dir) / MANIFEST_NAME
     if not path.is_file():
         raise FileNotFoundError(f"no dataset manifest at {path} (build it with `sumo-uasmpc dataset`)")
-    return json.loads(path.read_text())
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:  # ValueError: bad JSON or bad UTF-8
+        raise ValueError(f"{path}: not a readable dataset manifest ({' '.join(str(exc).split())[:200]})") from None
+    ok = (isinstance(manifest, dict) and isinstance(manifest.get("sources"), list)
+          and isinstance(manifest.get("config"), dict) and isinstance(manifest["config"].get("feature"), dict)
+          and all(isinstance(e, dict) and isinstance(e.get("source"), str) and e.get("split") in SPLITS
+                  and isinstance(e.get("samples"), dict) for e in manifest["sources"]))
+    if not ok:
+        raise ValueError(f"{path}: not a dataset manifest written by `sumo-uasmpc dataset`")
+    return manifest
 
 
 def load_split(data_dir: Path, split: str, horizon: str) -> TrajectoryBatch:
@@ -444,7 +516,7 @@ def load_split(data_dir: Path, split: str, horizon: str) -> TrajectoryBatch:
                          f"got {split!r}, {horizon!r}")
     manifest = load_manifest(data_dir)
     files = [Path(data_dir) / "shards" / f"{e['source']}.{horizon}.npz"
-             for e in manifest["sources"] if e["split"] == split and e["samples"][horizon] > 0]
+             for e in manifest["sources"] if e["split"] == split and e["samples"].get(horizon, 0) > 0]
     if not files:
         raise ValueError(f"{data_dir}: no {split} samples for the {horizon} horizon")
     return TrajectoryBatch.concat([TrajectoryBatch.load_npz(f) for f in files])

@@ -73,7 +73,7 @@ def _child(task: RunTask, conn: Connection, parent_pid: int) -> None:
     """Entry point of a worker process."""
     from sumo_uasmpc.signals import ignore_interrupts
 
-    pass  # ignore_interrupts()
+    ignore_interrupts()
     _die_with_parent(parent_pid)
     from sumo_uasmpc.experiments.worker import execute_run
 
@@ -141,7 +141,7 @@ def run_local(
                 recv, send = ctx.Pipe(duplex=False)
                 proc = ctx.Process(target=_child, args=(task, send, os.getpid()),
                                    name=f"sumo-uasmpc-run-{task.run_id}", daemon=True)
-                with _thread_env():
+                with _thread_env(), block_interrupts():  # see ignore_interrupts
                     proc.start()
                 send.close()  # the child holds the only write end: EOF means it died
                 running[proc.sentinel] = _Running(proc, recv, task, _now(), time.perf_counter())

@@ -87,7 +87,10 @@ def _make_planner(cfg: RunConfig, horizon: Horizon):
     pc = cfg.planner
     q, r1, r2 = planner_weights(pc, horizon.dt)
     return UASMPC(UASMPCConfig(horizon=horizon, a_max=pc.a_max, modes=pc.modes, p=pc.p, alpha=pc.alpha,
-                               policy=pc.policy, max_cpu_time=pc.max_cpu_time, Q=(q, q), R1=(r1, r1), R2=(r2, r2)))
+                               policy=pc.policy, solver=pc.solver, infeasible=pc.infeasible, penalty=pc.penalty,
+                               max_iter=pc.max_iter, max_cpu_time=pc.max_cpu_time,
+                               lateral_weight=pc.lateral_weight, keepout_frame=pc.keepout_frame,
+                               Q=(q, q), R1=(r1, r1), R2=(r2, r2)))
 
 
 def _make_predictor(cfg: RunConfig, horizon: Horizon):
@@ -117,6 +120,7 @@ def run_episode(
     progress: Optional[bool] = None,
     on_step: Optional[Callable[[int, float], None]] = None,
     replace: bool = False,
+    gui=None,
 ) -> EpisodeResult:
     """Run one closed-loop episode and (if ``out_dir``) write its files.
 
@@ -125,7 +129,8 @@ def run_episode(
     that already holds a run is replaced only with ``replace``.
 
     ``on_step(index, time)`` is called after every SUMO step (progress reporting, fault
-    injection in tests).
+    injection in tests). ``gui`` (``sumo.gui.GuiOptions``): run in sumo-gui with the planner's
+    layers drawn; closing its window ends the episode with ``termination = 'closed'``.
 
     Bad input (unknown scenario, edges, network) raises ``ConfigError``/``ScenarioError``
     before anything is written. A SUMO failure mid-episode ends the episode with
@@ -134,7 +139,7 @@ def run_episode(
     from sumo_uasmpc.metrics.closed_loop import EpisodeLog, ttc_series
     from sumo_uasmpc.sim.expert import expert_trajectory
     from sumo_uasmpc.sim.setup import drivable_geometry, lane_polygons, resolve_scenario
-    from sumo_uasmpc.sumo.bridge import EgoSpec, SumoBridge, SumoError
+    from sumo_uasmpc.sumo.bridge import EgoSpec, GuiClosed, SumoBridge, SumoError
 
     show = cfg.logging.progress if progress is None else progress
     with run_folder(out_dir, replace=replace) as folder:
@@ -155,7 +160,7 @@ def run_episode(
         wall0 = time.perf_counter()
         # observe a few more agents than the planner takes: followers are left out of the plan
         bridge = SumoBridge(run, ego_spec, controlled=True, radius=cfg.scenario.radius,
-                            a_max=cfg.planner.a_max + OBSERVE_EXTRA)
+                            a_max=cfg.planner.a_max + OBSERVE_EXTRA, gui=gui)
         try:
             bridge.start()
             route = bridge.route_lane_shapes()
@@ -166,6 +171,8 @@ def run_episode(
                          on_step)
             termination = loop.drive(scenario.time_limit, show)
             teleports = bridge.teleports()
+        except GuiClosed:  # the user closed the sumo-gui window: a clean end, files are written
+            termination, teleports = "closed", bridge.teleports()
         except SumoError as exc:
             termination = f"error: {exc}"
             log.warning("episode ended by a SUMO error: %s", exc)
@@ -359,7 +366,9 @@ class _Loop:
         if plan is None:
             ref = self.reference(obs, s_now, stop, pending.speed_caps if pending is not None else ())
             plan = self.planner.plan(PlannerInput(obs.ego, agents, kept, ref))
-        return _Decision(plan, len(agents), gate, predictions, 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1))
+        decision = _Decision(plan, len(agents), gate, predictions, 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1))
+        self.bridge.show_plan(obs, agents, kept, plan, cfg.planner)  # sumo-gui only
+        return decision
 
     def reference(self, obs: Observation, s_now: float, stop: Optional[float], caps=()):
         ego_cfg, limit = self.cfg.ego, obs.speed_limit
@@ -400,6 +409,7 @@ class _Loop:
                 observe_ms=ms[0], predict_ms=decision.predict_ms if decision else nan,
                 plan_ms=decision.plan_ms if decision else nan, sumo_ms=ms[2] if decision else nan,
                 solver_status=plan.status if plan else "final_state",
+                solver_message=plan.solver_message if plan else "",
                 solver_iterations=plan.iterations if plan else 0,
                 solver_success=plan.success if plan else True,
                 fallback=plan.fallback if plan else "none",
@@ -452,7 +462,8 @@ def _summary(cfg: RunConfig, steps: pd.DataFrame, episode_log, termination: str,
         arrived=termination == "arrived",
         solver_failures=int((~planned["solver_success"].astype(bool)).sum()) if n else 0,
         fallback_steps=int((planned["fallback"] != "none").sum()) if n else 0,
-        violation_steps=int((planned["violation"] > 0).sum()) if n else 0,
+        violation_steps=int((planned["solver_status"] == "violation").sum()) if n else 0,
+        max_violation=float(planned["violation"].max()) if len(planned) else 0.0,
         gate_hold_steps=int((planned["gate"] == "hold").sum()) if n else 0,
         gate_approach_steps=int((planned["gate"] == "approach").sum()) if n else 0,
         plan_time_ms_median=float(np.median(plan_ms)),

@@ -24,7 +24,6 @@ and any parent folder it created: ``out`` is untouched and nothing new remains.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import os
 import shutil
 import tempfile
@@ -32,7 +31,8 @@ from pathlib import Path
 from typing import Iterator, Optional
 
 from sumo_uasmpc import signals
-from sumo_uasmpc.files import FOLDER_MODE, OutputPathError, check_output_dir, move_into_place, write_bytes
+from sumo_uasmpc.files import (FOLDER_MODE, FileLocked, OutputPathError, check_output_dir, move_into_place,
+                               release_lock, take_lock, write_bytes)
 
 __all__ = ["RUN_FILES", "RunFolder", "check_run_out", "holds_run", "remove_leftovers", "run_folder"]
 
@@ -100,30 +100,10 @@ class RunFolder:
 def _lock(out: Path, option: str) -> tuple[int, Path]:
     """Take the exclusive lock of ``out`` (``.<name>.lock`` beside it)."""
     path = out.parent / f".{out.name}.lock"
-    while True:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
-            os.close(fd)
-            raise OutputPathError(out, option, f"another run (pid {holder}) is writing into this folder") from None
-        # the previous holder removes the file before releasing it: lock the file that is there now
-        try:
-            current = os.stat(path).st_ino == os.fstat(fd).st_ino
-        except FileNotFoundError:
-            current = False
-        if current:
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-            return fd, path
-        os.close(fd)
-
-
-def _unlock(fd: int, path: Path) -> None:
-    path.unlink(missing_ok=True)  # before releasing: a waiting writer then locks a new file
-    fcntl.flock(fd, fcntl.LOCK_UN)
-    os.close(fd)
+    try:
+        return take_lock(path), path
+    except FileLocked as exc:
+        raise OutputPathError(out, option, f"another run (pid {exc.holder}) is writing into this folder") from None
 
 
 def _make_parents(folder: Path) -> list[Path]:
@@ -172,7 +152,7 @@ def run_folder(out: Optional[Path | str], replace: bool = False, option: str = "
                 if not folder.committed:
                     shutil.rmtree(files, ignore_errors=True)
         finally:
-            _unlock(fd, lock_path)
+            release_lock(fd, lock_path)
     except BaseException:
         for f in reversed(created):  # nothing new remains: only folders this run created, if empty
             with contextlib.suppress(OSError):
