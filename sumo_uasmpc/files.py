@@ -174,11 +174,15 @@ def write_folder(out: Path | str, files: Mapping[str, bytes], *, replace: bool =
 
 def move_into_place(built: Path, out: Path) -> None:
     """Rename the finished folder ``built`` to ``out``, replacing an existing ``out`` whole
-    (the old one is moved aside first and deleted after the rename)."""
+    (the old one is moved aside first and deleted after the rename). A signal between the two
+    renames is held until both are done (``signals.deferred``): ``out`` is never missing."""
+    from sumo_uasmpc import signals
+
     if out.exists():
         old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
-        os.replace(out, old / "x")
-        os.replace(built, out)
+        with signals.deferred():
+            os.replace(out, old / "x")
+            os.replace(built, out)
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(built, out)

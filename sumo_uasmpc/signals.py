@@ -6,7 +6,8 @@ planner would record as a solver failure and a fallback step, and the episode wo
 handler installed by :func:`handled` therefore never raises inside a CasADi function call: it
 records the signal (:func:`pending`) and returns, the solve finishes as if nothing happened, and
 the loop raises at its next check (:func:`raise_pending`, called after every simulation step and
-before a result is committed). Everywhere else it raises :class:`Interrupted` at once. Either way
+before a result is committed). Inside :func:`deferred` (a folder being moved into place) it
+is held the same way. Everywhere else it raises :class:`Interrupted` at once. Either way
 the signal is recorded first, so even an interrupt that some C extension swallowed is seen by
 the next check.
 
@@ -21,8 +22,8 @@ import signal
 from types import FrameType
 from typing import Iterator, Optional
 
-__all__ = ["HANDLED", "Interrupted", "block_interrupts", "exit_status", "handled", "ignore_interrupts",
-           "pending", "raise_pending"]
+__all__ = ["HANDLED", "Interrupted", "block_interrupts", "deferred", "exit_status", "handled",
+           "ignore_interrupts", "pending", "raise_pending"]
 
 #: The signals that stop the work (Ctrl-C, and what ``kill``, systemd or a batch scheduler send).
 HANDLED: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM)
@@ -30,6 +31,7 @@ HANDLED: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM)
 _CASADI_CALLS = frozenset({"call", "__call__"})
 
 _pending: Optional[int] = None
+_deferring = 0  # depth of :func:`deferred` blocks
 
 
 class Interrupted(KeyboardInterrupt):
@@ -70,8 +72,20 @@ def _handler(signum: int, frame: Optional[FrameType]) -> None:
     global _pending
     if _pending is None:
         _pending = signum
-    if not _in_casadi_call(frame):
+    if not (_deferring or _in_casadi_call(frame)):
         raise Interrupted(signum)
+
+
+@contextlib.contextmanager
+def deferred() -> Iterator[None]:
+    """Hold a signal inside the block (recorded, raised at the next check after it): for steps
+    that must not be split, such as moving an old folder aside and the new one into its place."""
+    global _deferring
+    _deferring += 1
+    try:
+        yield
+    finally:
+        _deferring -= 1
 
 
 @contextlib.contextmanager

@@ -234,3 +234,18 @@ def test_sigint_mid_dataset_exits_130_and_leaves_no_temporary_files(tmp_path):
     assert "Traceback" not in stderr and _last_line(stderr) == "interrupted by SIGINT: stopped"
     assert not list(out.glob(".*")), "no work folder, temporary shard or lock remains"
     assert not list((tmp_path / "systmp").iterdir()), "nothing in the system's temporary folder"
+
+
+def test_a_signal_inside_a_deferred_block_is_raised_after_it():
+    from sumo_uasmpc import signals
+
+    steps = []
+    with pytest.raises(signals.Interrupted) as stopped:
+        with signals.handled():
+            with signals.deferred():  # e.g. the old run moved aside, the new one not yet in place
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(0.05)  # the handler has run by now
+                steps.append(signals.pending())
+            steps.append("after the block")
+            signals.raise_pending()
+    assert steps == [signal.SIGTERM, "after the block"] and stopped.value.signum == signal.SIGTERM

@@ -230,6 +230,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     check_predictor(cfg)
     args.interrupt_note = f"nothing was written ({out} is as it was)"
     result = run_episode(cfg, out, replace=args.force, on_step=_after_step, gui=gui)
+    args.interrupt_note = f"the run had finished and is kept in {out}"  # a signal during the final rename
     if len(result.steps) and int(result.steps["n_agents"].max()) == 0:
         hint = (" (--density is for the whole network: a large network needs more, or give --routes)"
                 if cfg.scenario.net is not None and not cfg.scenario.routes else "")

@@ -141,14 +141,19 @@ def _cell(value, with_se: bool, digits: int = 3) -> str:
 
 def write_report(results: Mapping[str, dict], out: Path, title: str) -> dict[str, Path]:
     """Write ``table.md`` (Markdown), ``table.csv`` (mean and se columns), ``metrics.json``
-    (everything, calibration curves included) and ``calibration.png`` into ``out``."""
+    (everything, calibration curves included) and ``calibration.png`` into ``out``. All four
+    are made before any is written, and each is written atomically (``files``): a stop
+    leaves no half-written file."""
+    import io
+
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from sumo_uasmpc.files import write_bytes, write_text
+
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     header = ["predictor", *(h for _, h, _ in METRIC_COLUMNS), "N"]
     lines = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for name, r in results.items():
@@ -156,19 +161,14 @@ def write_report(results: Mapping[str, dict], out: Path, title: str) -> dict[str
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "Mean ± standard error over samples; ECE over all predicted points. Lower is better, "
               "except entropy (lower = more confident)."]
-    md = out / "table.md"
-    md.write_text("\n".join(lines) + "\n")
-    csv_path = out / "table.csv"
-    with csv_path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["predictor", *[c for k, _, se in METRIC_COLUMNS for c in ((k, f"{k}_se") if se else (k,))], "count"])
-        for name, r in results.items():
-            row: list = [name]
-            for k, _, se in METRIC_COLUMNS:
-                row += [f"{r[k][0]:.6g}", f"{r[k][1]:.6g}"] if se else [f"{r[k]:.6g}"]
-            w.writerow(row + [r["count"]])
-    js = out / "metrics.json"
-    js.write_text(json.dumps({"title": title, "results": results}, indent=1) + "\n")
+    table = io.StringIO(newline="")
+    w = csv.writer(table)
+    w.writerow(["predictor", *[c for k, _, se in METRIC_COLUMNS for c in ((k, f"{k}_se") if se else (k,))], "count"])
+    for name, r in results.items():
+        row: list = [name]
+        for k, _, se in METRIC_COLUMNS:
+            row += [f"{r[k][0]:.6g}", f"{r[k][1]:.6g}"] if se else [f"{r[k]:.6g}"]
+        w.writerow(row + [r["count"]])
     fig, ax = plt.subplots(figsize=(4.5, 4.5))
     ax.plot([0, 1], [1, 0], "k--", lw=1, label="calibrated")
     for name, r in results.items():
@@ -181,7 +181,12 @@ def write_report(results: Mapping[str, dict], out: Path, title: str) -> dict[str
     ax.set_ylim(0, 1)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    png = out / "calibration.png"
-    fig.savefig(png, dpi=120)
+    png_bytes = io.BytesIO()
+    fig.savefig(png_bytes, dpi=120, format="png")
     plt.close(fig)
+    md, csv_path, js, png = out / "table.md", out / "table.csv", out / "metrics.json", out / "calibration.png"
+    write_text(md, "\n".join(lines) + "\n")
+    write_text(csv_path, table.getvalue())
+    write_text(js, json.dumps({"title": title, "results": results}, indent=1) + "\n")
+    write_bytes(png, png_bytes.getvalue())
     return {"markdown": md, "csv": csv_path, "json": js, "plot": png}

@@ -118,11 +118,11 @@ def _make_parents(folder: Path) -> list[Path]:
 
 
 def remove_leftovers(out: Path | str, lock: bool = False) -> None:
-    """Delete the staging folders a killed writer of ``out`` left (call with the lock held), and
-    with ``lock`` its lock file too (only when the writer is known to be dead: a sweep that
-    killed its worker)."""
+    """Delete the staging folders (and a replaced run moved aside, ``files.move_into_place``) a
+    killed writer of ``out`` left (call with the lock held), and with ``lock`` its lock file
+    too (only when the writer is known to be dead: a sweep that killed its worker)."""
     out = Path(out)
-    for part in out.parent.glob(f".{out.name}.part-*"):
+    for part in [*out.parent.glob(f".{out.name}.part-*"), *out.parent.glob(f".{out.name}.old.*")]:
         shutil.rmtree(part, ignore_errors=True)
     if lock:
         (out.parent / f".{out.name}.lock").unlink(missing_ok=True)
