@@ -104,11 +104,13 @@ def _check_checkpoints(sweep) -> None:
     damaged one would otherwise fail, or silently change, every run that uses it)."""
     from sumo_uasmpc.cli.run import check_predictor
 
+    from sumo_uasmpc.prediction.registry import LEARNED_PREDICTORS
+
     seen = set()
     for run in sweep.runs:
         pc = run.config.predictor
         key = (pc.name, pc.checkpoint, run.config.planner.horizon)
-        if pc.name != "constant_velocity" and key not in seen:
+        if pc.name in LEARNED_PREDICTORS and key not in seen:
             seen.add(key)
             check_predictor(run.config)
 

@@ -138,17 +138,17 @@ def _checkpoint_damage(path: Path) -> str | None:
 
 
 def check_predictor(cfg) -> None:
-    """Load a learned predictor's checkpoint before anything starts: a missing, truncated,
-    empty, bit-flipped or foreign file is one line naming it (``ConfigError``), not a
-    traceback mid-setup or a silently changed model."""
+    """Load a shipped learned predictor's checkpoint before anything starts: a missing,
+    truncated, empty, bit-flipped or foreign file is one line naming it (``ConfigError``), not
+    a traceback mid-setup or a silently changed model."""
     from sumo_uasmpc.config import ConfigError
+    from sumo_uasmpc.prediction.registry import LEARNED_PREDICTORS, make_predictor
 
     pc = cfg.predictor
-    if pc.name == "constant_velocity":
+    if pc.name not in LEARNED_PREDICTORS:  # constant velocity, or a user's: its factory checks its input
         return
     from sumo_uasmpc.prediction import torch_runtime
     from sumo_uasmpc.prediction.learned import default_checkpoint
-    from sumo_uasmpc.prediction.registry import make_predictor
     from sumo_uasmpc.types import Horizon
 
     try:
