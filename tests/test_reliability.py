@@ -112,6 +112,10 @@ def bad(tmp_path_factory) -> Path:
     (b / "rd_bad_alpha" / "config.yaml").write_text("planner: {alpha: lots}\n")
     _run_tables(b / "rd_no_column")
     _parquet(b / "rd_no_column" / "steps.parquet", pd.DataFrame({"t": [0.0], "x": [0.0]}))
+    _run_tables(b / "rd_bad_pred")  # a forecast whose means do not have the shape it states
+    _parquet(b / "rd_bad_pred" / "predictions.parquet", pd.DataFrame(
+        {"t": [0.1], "agent_id": ["a"], "modes": [1], "steps": [2], "dt": [0.3], "weights": [[1.0]],
+         "means": [[1.0, 2.0]], "covs": [[1.0, 0.0, 0.0, 1.0] * 2]}))
     _run_tables(b / "rd_no_steps")
     (b / "rd_no_steps" / "steps.parquet").unlink()
     _datasets(b)
@@ -266,6 +270,8 @@ CASES: list[tuple[list[str], str]] = [
     (["render", "{bad}/rd_bad_yaml"], "rd_bad_yaml/config.yaml: not valid YAML"),
     (["render", "{bad}/rd_bad_alpha"], "rd_bad_alpha/config.yaml: planner.alpha: not a number"),
     (["render", "{bad}/rd_no_column"], "rd_no_column/steps.parquet: column y missing"),
+    (["render", "{bad}/rd_bad_pred"], "rd_bad_pred: its tables do not fit together at step 1"),
+    (["render", "{bad}/rd_bad_pred", "--animate", "--stride", "1", "--out", "{out}.gif"], "rd_bad_pred: its tables do not fit"),
     (["render", "{bad}/rd_ok", "--step", "99"], "--step: 99 is out of range"),
     (["render", "{bad}/rd_ok", "--out", "{bad}"], "--out: is a folder, not a file"),
     (["render", "{bad}/rd_ok", "--out", "{bad}/afile/x.png"], "afile is a file, not a folder"),

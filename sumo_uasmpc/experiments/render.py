@@ -316,6 +316,16 @@ def _check_step(run: RunLog, step: Optional[int]) -> int:
     return step % n
 
 
+def _draw_checked(ax: Any, run: RunLog, step: int) -> list:
+    """``draw_scene``, with tables that do not fit together (a damaged or edited run folder:
+    array lengths that do not match their shapes, missing values) as one ``RenderError``."""
+    try:
+        return draw_scene(ax, run, step)
+    except (ValueError, KeyError, IndexError, TypeError) as exc:
+        raise RenderError(f"{run.folder}: its tables do not fit together at step {step} "
+                          f"({type(exc).__name__}: {' '.join(str(exc).split())[:200]})") from None
+
+
 def render_run(folder: Path | str, step: Optional[int] = None, out: Optional[Path | str] = None) -> Path:
     """Write a PNG of step ``step`` (default: the middle; negative counts from the end) to
     ``out`` (default ``FOLDER/render/step_<step>.png``) and return its path."""
@@ -326,7 +336,7 @@ def render_run(folder: Path | str, step: Optional[int] = None, out: Optional[Pat
     out = Path(out) if out is not None else run.folder / "render" / f"step_{step:05d}.png"
     check_output_file(out)
     fig, ax = _figure(run)
-    draw_scene(ax, run, step)
+    _draw_checked(ax, run, step)
     fig.tight_layout()
     atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
     import matplotlib.pyplot as plt
@@ -357,7 +367,7 @@ def animate_run(folder: Path | str, out: Optional[Path | str] = None, stride: in
     def update(step: int) -> list:
         for artist in current:
             artist.remove()
-        current[:] = [a for a in draw_scene(ax, run, step) if a is not ax.title]
+        current[:] = [a for a in _draw_checked(ax, run, step) if a is not ax.title]
         return current
 
     anim = FuncAnimation(fig, update, frames=frames, blit=False)
