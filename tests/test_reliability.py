@@ -296,6 +296,12 @@ CASES: list[tuple[list[str], str]] = [
       "--out", "{out}"], "approach_length"),
     (["generate", "four_way_priority", "--maneuver", "left", "--density", "100", "--time-limit", "1e9",
       "--out", "{out}"], "time_limit"),
+    (["generate", "four_way_priority", "--maneuver", "left", "--density", "100", "--out", "{bad}/not_a_run",
+      "--force"], "not_a_run: out: is a folder that holds no generated scenario"),
+    (["generate", "--suite", str(ROOT / "configs" / "suites" / "defaults.yaml"), "--out", "{bad}/not_a_run",
+      "--force"], "not_a_run: out: is a folder that holds no generated scenario"),
+    (["generate", "four_way_priority", "--maneuver", "left", "--density", "100", "--out", "{bad}/scn_ok"],
+     "scn_ok: out: already exists"),
     (["generate", "nowhere_layout", "--maneuver", "left", "--density", "100", "--out", "{out}"], "layout"),
     (["generate", "--suite", "{bad}/text.yaml", "--out", "{out}"], "text.yaml"),
     # dataset, train, evaluate: output paths (checked before the command starts) and inputs

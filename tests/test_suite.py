@@ -8,6 +8,7 @@ marked slow but run by default.
 from __future__ import annotations
 
 import math
+import shutil
 import subprocess
 import xml.etree.ElementTree as ET
 from collections import Counter
@@ -294,8 +295,15 @@ def test_existing_folder_is_kept_unless_forced(tmp_path):
     with pytest.raises(ScenarioError) as exc:
         su.generate_scenario(su.ScenarioSpec("t_junction", "left", "low"), out)
     assert exc.value.field == "out" and (out / "mine.txt").read_text() == "keep"
-    su.generate_scenario(su.ScenarioSpec("t_junction", "left", "low"), out, overwrite=True)
-    assert not (out / "mine.txt").exists() and (out / "scenario.yaml").is_file()
+    # a folder that is not a generated one is never replaced, not even with overwrite
+    with pytest.raises(ScenarioError, match="holds no generated scenario"):
+        su.generate_scenario(su.ScenarioSpec("t_junction", "left", "low"), out, overwrite=True)
+    assert (out / "mine.txt").read_text() == "keep"
+    shutil.rmtree(out)
+    su.generate_scenario(su.ScenarioSpec("t_junction", "left", "low"), out)
+    (out / "stale.txt").write_text("from an older generation")
+    su.generate_scenario(su.ScenarioSpec("t_junction", "left", "low"), out, overwrite=True)  # replaced whole
+    assert not (out / "stale.txt").exists() and (out / "scenario.yaml").is_file()
     assert _listing(tmp_path) == ["s"] + [f"s/{p}" for p in _listing(out)]  # no temporary leftovers
 
 

@@ -38,8 +38,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
-    from sumo_uasmpc.cli import BadInput
     from sumo_uasmpc import scenarios
+    from sumo_uasmpc.cli import BadInput
+    from sumo_uasmpc.files import check_output_dir
 
     if args.suite is not None:
         single = [f for f, v in (("LAYOUT", args.layout), ("--maneuver", args.maneuver), ("--density", args.density),
@@ -49,6 +50,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
         if single:
             raise BadInput(f"--suite: cannot be combined with {', '.join(single)}")
         out = args.out or Path("scenarios") / args.suite.name.split(".")[0]
+        check_output_dir(out)  # also the default (``--out`` itself was checked before the command)
         folders = scenarios.generate_suite(args.suite, out, overwrite=args.force, progress=True)
         print(f"wrote {len(folders)} scenarios to {out}/")
         return 0
@@ -69,6 +71,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
                               lanes=args.lanes, speed=args.speed, approach_length=args.approach_length,
                               time_limit=args.time_limit)
     out = args.out or Path("scenarios") / spec.default_name()
+    check_output_dir(out)
     sc = scenarios.generate_scenario(spec, out, overwrite=args.force)
     print(f"wrote {out}/: {sc.name}, ego {' -> '.join(sc.ego_route)}, depart {sc.ego_depart:g} s, "
           f"time limit {sc.time_limit:g} s, {sc.density_veh_h_lane:g} veh/h/lane")

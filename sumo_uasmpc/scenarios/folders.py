@@ -183,8 +183,28 @@ def scenario_folder_files(spec: ScenarioSpec, name: str, *, file: object = "<gen
     return files
 
 
+#: Files that only the generator writes: a folder holding one is a scenario or suite folder.
+GENERATED_MARKERS = (YAML_NAME, "suite.yaml")
+
+
+def check_replaceable(out: Path | str, overwrite: bool) -> None:
+    """ScenarioError unless ``out`` may be written: ``overwrite`` replaces only a generated
+    scenario or suite folder (or an empty one), never a folder of the user's that happens to be
+    named. Called before any work and again when writing."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ScenarioError(out, "out", "exists and is not a folder")
+    if out.exists() and not overwrite:
+        raise ScenarioError(out, "out", "already exists; remove it or pass overwrite (--force)")
+    if overwrite and out.is_dir() and any(out.iterdir()) and not any((out / m).is_file() for m in GENERATED_MARKERS):
+        raise ScenarioError(out, "out", "is a folder that holds no generated scenario: --force replaces only "
+                                        "a scenario or suite folder written by `generate`")
+
+
 def write_scenario_tree(out: Path, files: Mapping[str, bytes], overwrite: bool) -> None:
-    """``files.write_folder`` with the generator's errors (naming ``out``)."""
+    """``files.write_folder`` with the generator's errors (naming ``out``; see
+    :func:`check_replaceable`)."""
+    check_replaceable(out, overwrite)
     try:
         write_folder(out, files, replace=overwrite)
     except FileExistsError:
@@ -200,6 +220,7 @@ def generate_scenario(spec: ScenarioSpec, out: Path | str, *, name: Optional[str
     Raises ScenarioError naming the field (layout, maneuver, density, seed, lanes, speed,
     approach_length, time_limit, out) before anything is written; nothing appears on failure.
     """
+    check_replaceable(out, overwrite)
     files = scenario_folder_files(spec, name or spec.default_name())
     write_scenario_tree(Path(out), files, overwrite)
     return load_scenario_dir(out)

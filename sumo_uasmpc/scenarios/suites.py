@@ -24,7 +24,8 @@ import yaml
 from sumo_uasmpc.config.run import PROJECT_ROOT
 from sumo_uasmpc.config.scenario_files import read_suite_file
 from sumo_uasmpc.scenarios.errors import ScenarioError
-from sumo_uasmpc.scenarios.folders import ScenarioSpec, load_scenario_dir, scenario_folder_files, write_scenario_tree
+from sumo_uasmpc.scenarios.folders import (ScenarioSpec, check_replaceable, load_scenario_dir, scenario_folder_files,
+                                           write_scenario_tree)
 from sumo_uasmpc.scenarios.scenario import Scenario
 
 __all__ = [
@@ -66,6 +67,7 @@ def generate_suite(suite_file: Path | str, out: Path | str, *, overwrite: bool =
     list of folders). All-or-nothing: the whole tree is built first, then renamed into place
     (an existing ``out`` is replaced whole only with ``overwrite``). Returns the folders."""
     entries = load_suite(suite_file)
+    check_replaceable(out, overwrite)  # before the minutes of netconvert
     files: dict[str, bytes] = {}
     cache: dict = {}
     iterator: Iterable[SuiteEntry] = entries
