@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import csv
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -67,6 +72,29 @@ def test_train_then_evaluate_on_a_tiny_dataset(tiny_data, tmp_path, capsys):
     assert float(rows[0]["Entropy"]) == pytest.approx(-1.0742, abs=1e-3)  # ln(2 pi e 0.02)
     assert (out / "calibration.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "wrote" in capsys.readouterr().out
+
+
+@pytest.mark.sumo
+def test_sigterm_mid_training_exits_143_and_keeps_the_previous_checkpoint(tiny_data, tmp_path):
+    old = b"the previous checkpoint\n"
+    (tmp_path / "m.pt").write_bytes(old)
+    cfg = _config(tmp_path, tiny_data, **{"train.epochs": 10_000})
+    proc = subprocess.Popen([sys.executable, "-m", "sumo_uasmpc", "train", str(cfg), "--quiet"], cwd=ROOT,
+                            env=dict(os.environ), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        t0 = time.time()  # stop it once it has written its first (staging) checkpoint
+        while not list(tmp_path.glob(".m.pt.part-*")) and time.time() - t0 < 120 and proc.poll() is None:
+            time.sleep(0.02)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, stderr
+    assert "Traceback" not in stderr and stderr.strip().splitlines()[-1] == "interrupted by SIGTERM: stopped"
+    assert (tmp_path / "m.pt").read_bytes() == old
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.pt", "train.yaml"]
 
 
 @pytest.mark.parametrize(

@@ -1,14 +1,22 @@
-"""``sumo-uasmpc run``: one closed-loop episode from a config, a scenario folder or a user network."""
+"""``sumo-uasmpc run``: one closed-loop episode from a config, a scenario folder or a user network.
+
+The output folder holds one whole run or is left as it was (``sim.outputs``): it is checked
+before anything starts, a folder that already holds a run is replaced (whole) only with
+``--force``, and a second ``run`` into the same folder is refused while the first one writes.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Optional
 
 from sumo_uasmpc.cli import BadInput
+
+log = logging.getLogger(__name__)
 
 if TYPE_CHECKING:
     from sumo_uasmpc.sumo.gui import GuiOptions
@@ -65,6 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config field, e.g. planner.alpha=2 (repeatable)")
     run.add_argument("--out", type=Path, help="output folder (default: runs/<scenario>-<hash>)")
+    run.add_argument("--force", action="store_true", help="replace an output folder that holds a run")
     run.add_argument("--net", type=Path, help="any SUMO .net.xml (user network)")
     run.add_argument("--scenario", type=Path, metavar="DIR",
                      help="a scenario folder written by `sumo-uasmpc generate`")
@@ -72,7 +81,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--ego-to", help="ego destination edge on --net")
     run.add_argument("--routes", type=Path, action="append", default=[],
                      help="background traffic route file(s) for --net")
-    run.add_argument("--density", type=float, help="[veh/h] generated traffic for --net")
+    run.add_argument("--density", type=float,
+                     help="[veh/h] generated traffic for --net, inserted over the whole network "
+                          "(not per lane: a large network needs more)")
     run.add_argument("--seed", type=int, help="random seed (SUMO, numpy, torch)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     gui = run.add_argument_group("live view in sumo-gui (needs an X display; headless: xvfb-run -a)")
@@ -112,6 +123,71 @@ def _run_overrides(args: argparse.Namespace) -> list[str]:
     return out
 
 
+def _checkpoint_damage(path: Path) -> str | None:
+    """Why the checkpoint file is damaged (None if its archive is whole). torch writes a zip
+    archive with a CRC-32 per member but never checks them: a flipped bit in the weights loads
+    silently and changes every result, so the CRCs are checked here."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
+        return f"not a readable checkpoint ({type(exc).__name__}: {exc})"
+    return f"damaged (checksum mismatch in {bad})" if bad else None
+
+
+def check_predictor(cfg) -> None:
+    """Load a shipped learned predictor's checkpoint before anything starts: a missing,
+    truncated, empty, bit-flipped or foreign file is one line naming it (``ConfigError``), not
+    a traceback mid-setup or a silently changed model."""
+    from sumo_uasmpc.config import ConfigError
+    from sumo_uasmpc.prediction.registry import LEARNED_PREDICTORS, make_predictor
+
+    pc = cfg.predictor
+    if pc.name not in LEARNED_PREDICTORS:  # constant velocity, or a user's: its factory checks its input
+        return
+    from sumo_uasmpc.prediction import torch_runtime
+    from sumo_uasmpc.prediction.learned import default_checkpoint
+    from sumo_uasmpc.types import Horizon
+
+    try:
+        path = Path(pc.checkpoint or default_checkpoint(pc.name, Horizon.named(cfg.planner.horizon)))
+    except ValueError as exc:
+        raise ConfigError("<config>", "predictor.checkpoint", str(exc)) from None
+    if not path.is_file():
+        raise ConfigError(str(path), "predictor.checkpoint", "checkpoint file not found")
+    damage = _checkpoint_damage(path)
+    if damage is not None:
+        raise ConfigError(str(path), "predictor.checkpoint", damage)
+    torch_runtime.one_thread()
+    try:
+        make_predictor(pc.name, checkpoint=path)
+    except (ValueError, OSError) as exc:
+        message = str(exc).removeprefix(f"{path}: ")
+        raise ConfigError(str(path), "predictor.checkpoint", message) from None
+
+
+def _check_route_files(cfg) -> None:
+    """The route files a user gave (``--routes``, or a scenario folder's, which may have been
+    edited by hand) parse and name only edges of their network, before anything starts."""
+    from sumo_uasmpc.scenarios.user_networks import check_route_files
+
+    if cfg.scenario.net is not None and cfg.scenario.routes:
+        check_route_files(cfg.scenario.net, cfg.scenario.routes)
+    elif cfg.scenario.dir is not None:
+        from sumo_uasmpc.scenarios import load_scenario_dir
+
+        scenario = load_scenario_dir(cfg.scenario.dir)
+        check_route_files(scenario.net_file, scenario.route_files, field="scenario.dir")
+
+
+def _after_step(_index: int, _t: float) -> None:
+    from sumo_uasmpc.signals import raise_pending
+
+    raise_pending()  # a signal deferred (or swallowed) during the step's solve stops the run here
+
+
 def _gui_options(args: argparse.Namespace) -> Optional[GuiOptions]:
     """The ``GuiOptions`` of ``--gui`` and its flags (None without ``--gui``); BadInput for
     flags without ``--gui``, bad values, or no X display (before anything runs)."""
@@ -140,6 +216,7 @@ def _gui_options(args: argparse.Namespace) -> Optional[GuiOptions]:
 def _cmd_run(args: argparse.Namespace) -> int:
     from sumo_uasmpc.config import load_config
     from sumo_uasmpc.sim.loop import run_episode
+    from sumo_uasmpc.sim.outputs import check_run_out
 
     cfg = load_config(args.config, _run_overrides(args))
     gui = _gui_options(args)
@@ -148,9 +225,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
     name = cfg.scenario.name or (cfg.scenario.net.name.split(".")[0] if cfg.scenario.net else
                                  cfg.scenario.dir.name if cfg.scenario.dir else "run")
     out = args.out or Path("runs") / f"{name}-{cfg.config_hash()[:8]}"
-    result = run_episode(cfg, out, gui=gui)
+    check_run_out(out, replace=args.force)
+    _check_route_files(cfg)
+    check_predictor(cfg)
+    args.interrupt_note = f"nothing was written ({out} is as it was)"
+    result = run_episode(cfg, out, replace=args.force, on_step=_after_step, gui=gui)
+    args.interrupt_note = f"the run had finished and is kept in {out}"  # a signal during the final rename
+    if len(result.steps) and int(result.steps["n_agents"].max()) == 0:
+        hint = (" (--density is for the whole network: a large network needs more, or give --routes)"
+                if cfg.scenario.net is not None and not cfg.scenario.routes else "")
+        log.warning("the ego observed no agent in the whole episode%s", hint)
     print(format_summary(result.summary))
-    print(f"\nwrote {out}/ (steps.parquet, agents.parquet, summary.json, config.yaml)")
+    print(f"\nwrote {out}/ (steps.parquet, agents.parquet, summary.json, config.yaml, scenario.yaml)")
     if gui is not None and gui.screenshots is not None:
         shots = sorted(gui.screenshots.glob("step_*.png"))
         print(f"wrote {len(shots)} screenshots to {gui.screenshots}/")

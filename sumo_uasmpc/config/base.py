@@ -14,9 +14,10 @@ __all__ = ["Strict", "field_path", "first_problem"]
 
 
 class Strict(BaseModel):
-    """Unknown keys are errors and validated objects are frozen."""
+    """Unknown keys are errors, validated objects are frozen, and every number is finite
+    (``.inf`` and ``.nan`` are refused: bounds alone would let ``.nan`` through)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 def field_path(loc: tuple) -> str:
