@@ -136,9 +136,14 @@ class PlannerConfig(Strict):
     alpha: covariance scale (Sigma -> alpha Sigma); policy: 'mode_controls' (fast default, same
     optimum) or 'feedback' (the paper's h + K gains); modes: Xi; a_max: padded neighbour count.
     solver: 'ipopt' or 'fatrop' (both exact, ``planning.config.UASMPCConfig``); infeasible:
-    what a step with no feasible plan returns: 'least_violation' (the exact-penalty plan of
-    least keep-out violation, status 'violation') or 'fallback' (the previous plan shifted,
-    else braking); penalty: the exact penalty's weight; max_iter: the iteration limit, which
+    what a step with no feasible plan drives: 'fallback' (default: the previous plan shifted,
+    else braking) or 'least_violation' (the exact-penalty plan of least keep-out violation,
+    status 'violation'). Chosen by measurement: on the 96 constant-velocity suite runs both
+    arrive in all 96 with 2-3 at-fault runs and the same progress, but with the HAICU-style
+    predictor (alpha 1, long, the six medium scenarios) the least-violation plan swerved around
+    the wide forecasts into at-fault contacts in 6 of 6 runs (score 0), braking in 0 of 6
+    (docs/closed_loop.md). The planner library's own default stays 'least_violation' (a caller
+    gets the plan); penalty: the exact penalty's weight; max_iter: the iteration limit, which
     is what bounds a solve (a time limit would make results depend on the machine's load:
     max_cpu_time is only a safety net).
     lateral_weight: the tracking weight across the reference path is ``lateral_weight`` x q
@@ -162,7 +167,7 @@ class PlannerConfig(Strict):
     modes: int = Field(default=3, ge=1, le=10)
     a_max: int = Field(default=8, ge=0, le=64)
     solver: Literal["ipopt", "fatrop"] = "ipopt"
-    infeasible: Literal["least_violation", "fallback"] = "least_violation"
+    infeasible: Literal["least_violation", "fallback"] = "fallback"
     penalty: float = Field(default=1.0e5, gt=0, le=1e9, description="exact-penalty weight of the keep-out slacks")
     max_iter: int = Field(default=100, ge=1, le=10000, description="solver iteration limit per solve")
     max_cpu_time: float = Field(default=5.0, gt=0, le=60,
