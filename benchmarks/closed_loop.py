@@ -50,7 +50,7 @@ def main() -> None:
             layout, _, maneuver = args.dense.partition("-")
             folder = Path(tmp) / f"{layout}-{maneuver}-high"
             generate_scenario(ScenarioSpec(layout, maneuver, "high", args.seed), folder)
-            overrides.append(f"scenario.dir={folder}")
+            overrides += ["scenario.name=null", f"scenario.dir={folder}"]
         cfg = load_config(args.config, overrides)
         _report(cfg, args)
 
