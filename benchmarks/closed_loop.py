@@ -7,7 +7,7 @@ reference, SUMO inject + step), their sum, the mean whole step from the episode'
 (which also includes logging), the neighbour counts and the real-time factor (0.1 s steps).
 ``--dense`` runs the same config on a standard-suite layout generated at high density instead
 (default ``arterial-left``: two lanes each way and turn lanes, the most neighbours of the suite;
-DESIGN.md's speed targets are stated for at least 6 planned neighbours on average, which the
+the project's speed targets are stated for at least 6 planned neighbours on average, which the
 output reports as ``planned_mean``).
 Not a test: wall time on a shared 2-core machine is noisy; run it on a quiet machine.
 """
@@ -78,7 +78,7 @@ def _report(cfg, args) -> None:
         **{f"{k}_median_ms": v[0] for k, v in row.items()},
         **{f"{k}_p95_ms": v[1] for k, v in row.items()},
     }
-    # steps with a full neighbour set, the size DESIGN.md's target is stated at
+    # steps with a full neighbour set, the size the speed target is stated at
     full = steps["n_agents"] >= 8
     if full.any():
         out["sum_median_ms_at_8_agents"] = float(np.median(parts["sum"][full]))

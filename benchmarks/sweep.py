@@ -13,8 +13,9 @@ Runs the grid (default: configs/sweeps/smoke.yaml) once untimed so that the expe
 trajectories are cached (a real sweep pays for them once per scenario and seed), then once per
 worker count into a fresh folder, and prints runs/hour, the speed-up over one worker and the
 peak resident memory per worker [MB] (each worker's own ``getrusage`` peak, SUMO included as
-libsumo runs in-process; and the largest child seen by this process). Goals (DESIGN.md
-section 6): 2 workers >= 1.8x one worker, <= 1.5 GB per worker. Not a test: wall time on a
+libsumo runs in-process; and the largest child seen by this process). Goals (the project's
+performance targets): 2 workers >= 1.8x one worker, <= 1.5 GB per worker, the paper grid in
+<= 2 h with 2 workers. Not a test: wall time on a
 shared machine is noisy, the load average is printed with the figures.
 """
 

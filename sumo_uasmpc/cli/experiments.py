@@ -17,7 +17,7 @@ from pathlib import Path
 
 log = logging.getLogger(__name__)
 
-#: Local workers per core at most: each needs a core and up to 1.5 GB (DESIGN.md section 6).
+#: Local workers per core at most: each needs a core and up to 1.5 GB (the project's memory target per worker).
 WORKERS_PER_CORE_MAX = 4
 #: Workers of a Ray sweep at most (the CPUs of a local Ray; a cluster brings its own).
 RAY_WORKERS_MAX = 1024
