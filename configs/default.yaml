@@ -12,7 +12,8 @@ planner:
   horizon: short               # short: 3 s at 0.3 s; long: 8 s at 0.8 s (N = 10 both)
   p: 0.95                      # per-step chance level of the collision constraint
   alpha: 1.0                   # covariance scale, Sigma -> alpha * Sigma
-  policy: mode_controls        # or feedback (the paper's h + K gains; same optimum, slower)
+  policy: mode_controls        # or feedback (the paper's h + K gains; same optimum, slower; solved by IPOPT)
+  infeasible: fallback         # brake when no plan keeps out (or least_violation: drive that plan)
   modes: 3                     # Xi, shared mode index across agents
   a_max: 8                     # neighbours planned around (nearest first, padded + masked)
 ego:

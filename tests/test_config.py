@@ -93,3 +93,12 @@ def test_a_registered_predictor_can_be_named_in_a_config_and_is_built_by_the_loo
         assert isinstance(predictor, ConstantVelocityPredictor) and predictor.sigma2 == 0.5
     finally:
         PREDICTORS.pop("cv_wide", None)
+
+
+def test_the_feedback_policy_takes_ipopt_and_refuses_fatrop():
+    default = ROOT / "configs" / "default.yaml"
+    assert load_config(default).planner.solver == "fatrop"
+    assert load_config(default, ["planner.policy=feedback"]).planner.solver == "ipopt"
+    with pytest.raises(ConfigError) as err:
+        load_config(default, ["planner.policy=feedback", "planner.solver=fatrop"])
+    assert err.value.field == "planner.solver"

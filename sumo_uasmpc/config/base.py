@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-__all__ = ["Strict", "field_path", "first_problem"]
+__all__ = ["FieldProblem", "Strict", "field_path", "first_problem"]
 
 
 class Strict(BaseModel):
@@ -18,6 +18,14 @@ class Strict(BaseModel):
     (``.inf`` and ``.nan`` are refused: bounds alone would let ``.nan`` through)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class FieldProblem(ValueError):
+    """Raised by a cross-field check: the bad ``field`` (relative to the model) and why."""
+
+    def __init__(self, field: str, message: str) -> None:
+        self.field, self.message = field, message
+        super().__init__(f"{field}: {message}")
 
 
 def field_path(loc: tuple) -> str:

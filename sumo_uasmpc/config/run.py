@@ -22,7 +22,7 @@ from typing import Annotated, Any, Literal, Optional
 import yaml
 from pydantic import BeforeValidator, Field, ValidationError, field_validator, model_validator
 
-from sumo_uasmpc.config.base import Strict, first_problem
+from sumo_uasmpc.config.base import FieldProblem, Strict, first_problem
 from sumo_uasmpc.config.yamlfile import read_mapping
 
 #: The repository root: default scenarios, networks and configs are found relative to it.
@@ -135,7 +135,10 @@ class PlannerConfig(Strict):
     horizon: 'short' (3 s at 0.3 s) or 'long' (8 s at 0.8 s); p: per-step chance level;
     alpha: covariance scale (Sigma -> alpha Sigma); policy: 'mode_controls' (fast default, same
     optimum) or 'feedback' (the paper's h + K gains); modes: Xi; a_max: padded neighbour count.
-    solver: 'ipopt' or 'fatrop' (both exact, ``planning.config.UASMPCConfig``); infeasible:
+    solver: 'fatrop' (default) or 'ipopt', both exact (``planning.config.UASMPCConfig``).
+    Chosen by measurement on the 96 constant-velocity suite runs, FATROP / IPOPT: at-fault runs
+    3 / 3, fallback steps 0.40 / 0.73 %, least-violation steps 0.30 / 0.67 %, progress 0.999 /
+    0.999, score 0.888 / 0.892, plan time median 6.1 / 9.7 ms; infeasible:
     what a step with no feasible plan drives: 'fallback' (default: the previous plan shifted,
     else braking) or 'least_violation' (the exact-penalty plan of least keep-out violation,
     status 'violation'). Chosen by measurement: on the 96 constant-velocity suite runs both
@@ -166,7 +169,7 @@ class PlannerConfig(Strict):
     policy: Literal["mode_controls", "feedback"] = "mode_controls"
     modes: int = Field(default=3, ge=1, le=10)
     a_max: int = Field(default=8, ge=0, le=64)
-    solver: Literal["ipopt", "fatrop"] = "ipopt"
+    solver: Literal["ipopt", "fatrop"] = "fatrop"
     infeasible: Literal["least_violation", "fallback"] = "fallback"
     penalty: float = Field(default=1.0e5, gt=0, le=1e9, description="exact-penalty weight of the keep-out slacks")
     max_iter: int = Field(default=100, ge=1, le=10000, description="solver iteration limit per solve")
@@ -182,6 +185,19 @@ class PlannerConfig(Strict):
     keepout_frame: Literal["path", "current"] = Field(
         default="path", description="overlap rectangles follow the reference and predicted headings ('path') "
                                     "or use the current headings for the whole horizon ('current', the paper)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _solver_for_policy(cls, data):
+        """FATROP solves the stage-wise form, which has no feedback gains: the paper's
+        'feedback' policy takes IPOPT unless a solver is named (naming 'fatrop' with it is an
+        error naming planner.solver)."""
+        if isinstance(data, dict) and data.get("policy") == "feedback":
+            if "solver" not in data:
+                return {**data, "solver": "ipopt"}
+            if data["solver"] == "fatrop":
+                raise FieldProblem("solver", "'fatrop' solves policy 'mode_controls' only; use 'ipopt' for 'feedback'")
+        return data
 
 
 #: [s] the planner step at which ``PlannerConfig.r2`` is given (the short horizon's dt).
