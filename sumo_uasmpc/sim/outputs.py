@@ -11,8 +11,8 @@
    releases it when the writer dies.
 3. What a killed writer of the same folder left (``.<name>.part-*``) is removed.
 4. The episode writes into a staging folder ``.<name>.part-<random suffix>`` (made by
-   ``tempfile.mkdtemp``) beside ``out``; its temporary files (generated traffic) live in the staging folder's ``work/`` and never in the
-   system's temporary folder.
+   ``tempfile.mkdtemp``) beside ``out``; its temporary files (generated traffic) live in the
+   staging folder's ``work/`` and never in the system's temporary folder.
 5. ``commit()`` removes ``work/``, then renames the staging folder to ``out`` whole (an old run
    is moved aside first and deleted after the rename). It refuses when a signal is pending, so a
    stopped run never replaces anything.
