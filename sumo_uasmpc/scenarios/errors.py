@@ -10,6 +10,7 @@ path around it.
 
 from __future__ import annotations
 
+from sumo_uasmpc.config.base import FieldProblem
 from sumo_uasmpc.config.run import ConfigError
 
 __all__ = ["FieldError", "ScenarioError"]
@@ -27,9 +28,5 @@ class ScenarioError(ConfigError):
         super().__init__(self.file, field, " ".join(str(message).split()))  # one line, whatever the cause
 
 
-class FieldError(ValueError):
-    """A bad value of ``field`` (a name relative to the object being checked); ``message`` says why."""
-
-    def __init__(self, field: str, message: str) -> None:
-        self.field, self.message = field, message
-        super().__init__(f"{field}: {message}")
+#: A bad value found where the file is not known yet: the config package's cross-field error.
+FieldError = FieldProblem
