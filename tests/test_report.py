@@ -12,7 +12,7 @@ import pytest
 
 from sumo_uasmpc.cli import EXIT_BAD_INPUT, main
 from sumo_uasmpc.experiments.grid import load_sweep
-from sumo_uasmpc.experiments.report import METRICS
+from sumo_uasmpc.experiments.report import METRICS, TTC_SHARE, with_ttc_share
 
 ROOT = Path(__file__).resolve().parent.parent
 SMOKE = ROOT / "configs" / "sweeps" / "smoke.yaml"
@@ -54,7 +54,7 @@ def _md_table(md: str, title_start: str) -> list[list[str]]:
 
 def _check_against_pandas(df: pd.DataFrame, report_dir: Path) -> None:
     """Every closed-loop and alpha table equals a direct groupby of the ok rows."""
-    ok = df[df["status"] == "ok"]
+    ok = df[df["status"] == "ok"].assign(**{TTC_SHARE: lambda d: (d.min_ttc_s < 3.0).astype(float)})
     direct = ok.groupby(["horizon", "predictor"])[COLS].agg(["mean", "sem", "count"])
     csv = pd.read_csv(report_dir / "tables" / "closed_loop.csv")
     assert len(csv) == len(direct) * len(COLS)
@@ -105,8 +105,8 @@ def test_report_numbers_equal_a_pandas_aggregation(tmp_path, capsys):
     sel = ok[(ok.predictor == "haicu") & (ok.horizon == "long") & (ok.density == 400.0)]
     # without suite folder names the density class is the numeric density
     csv = pd.read_csv(report / "tables" / "alpha_haicu_long_density_400_veh_h_lane.csv")
-    d = sel.groupby("alpha")["min_ttc_s"].agg(["mean", "sem"])
-    ttc = csv[csv.metric == "min_ttc_s"].set_index("alpha")
+    d = (sel.min_ttc_s < 3.0).astype(float).groupby(sel.alpha).agg(["mean", "sem"])
+    ttc = csv[csv.metric == TTC_SHARE].set_index("alpha")
     assert np.allclose(ttc["mean"], d["mean"]) and np.allclose(ttc["sem"], d["sem"])
     dens = pd.read_csv(report / "tables" / "density_trajectron_short.csv")
     d = ok[(ok.predictor == "trajectron") & (ok.horizon == "short")].groupby("density")["ego_progress"].mean()
@@ -185,3 +185,11 @@ def test_statistics_section_pairs_runs_and_keeps_ttc_censored(tmp_path):
     assert len(ttc) == 4
     for _, r in ttc.iterrows():
         assert r["mean_finite_s"] == pytest.approx(finite[(r["predictor"], r["alpha"])]) and r["mean_finite_s"] < 3.0
+
+
+def test_ttc_row_is_the_share_of_episodes_with_a_collision_projected_within_3_s():
+    """The sentinel (10 s: none projected) and 3.0 s count as none, 2.99 s as one; a run with no
+    TTC stays missing, so it is not counted as safe."""
+    df = pd.DataFrame({"min_ttc_s": [10.0, 2.99, 3.0, 0.4, np.nan]})
+    got = with_ttc_share(df)[TTC_SHARE].to_numpy()
+    assert np.array_equal(got[:4], [0.0, 1.0, 0.0, 1.0]) and np.isnan(got[4])

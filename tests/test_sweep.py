@@ -71,6 +71,25 @@ def test_grid_expands_to_validated_runs_with_config_hash_ids(tmp_path):
     assert sweep.runs[0].run_id != sweep.runs[1].run_id
 
 
+def test_also_grids_add_their_points_once_and_fill_every_swept_key(tmp_path):
+    """The main grid (2 predictors x 2 alphas) plus p = 0.9 at alpha 1 only, plus a grid that
+    repeats main points (run once): 6 runs, and every run's params name every swept key (p at
+    the base config's value where the main grid does not vary it)."""
+    base_p = RunConfig().planner.p
+    path = _sweep_file(tmp_path, {"predictor.name": ["constant_velocity", "haicu"], "planner.alpha": [0.5, 1.0]},
+                       also=[{"planner.alpha": [1.0], "planner.p": [0.9]}, {"planner.alpha": [0.5]}])
+    sweep = load_sweep(path)
+    assert sweep.keys == ("planner.alpha", "predictor.name", "planner.p")  # safe_dump sorts keys
+    got = [tuple(r.param_dict.values()) for r in sweep.runs]
+    assert got == [(0.5, "constant_velocity", base_p), (0.5, "haicu", base_p),
+                   (1.0, "constant_velocity", base_p), (1.0, "haicu", base_p),
+                   (1.0, "constant_velocity", 0.9), (1.0, "haicu", 0.9)]
+    assert len({r.run_id for r in sweep.runs}) == 6
+    for r in sweep.runs:
+        assert r.config.planner.p == r.param_dict["planner.p"]
+        assert r.config.planner.alpha == r.param_dict["planner.alpha"]
+
+
 def test_inline_base_and_scenario_folders(tmp_path):
     folders = [tmp_path / "suite" / n for n in ("a", "b")]
     for f in folders:
@@ -108,6 +127,9 @@ def test_inline_base_and_scenario_folders(tmp_path):
         ({"base": "nowhere.yaml", "grid": {"seed": [0]}}, "base: run config not found"),
         ({"base": DEFAULT, "grid": {"seed": [0, 0]}}, "grid: duplicate grid points"),
         ({"base": DEFAULT, "grid": {"seed": [0]}, "scenarios": ["no/such/folder"]}, "scenarios[0]"),
+        ({"base": DEFAULT, "grid": {"seed": [0]}, "also": {"seed": [1]}}, "also: must be a list"),
+        ({"base": DEFAULT, "grid": {"seed": [0]}, "also": [{"planner.alpha": [0]}]}, "also[0].planner.alpha"),
+        ({"base": DEFAULT, "grid": {"seed": [0]}, "also": [{"seed": []}]}, "also[0].seed: empty list"),
     ],
 )
 def test_bad_sweep_file_exits_2_and_writes_nothing(spec, needle, tmp_path, capsys):

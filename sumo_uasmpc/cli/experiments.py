@@ -44,6 +44,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     report = sub.add_parser("report", help="Markdown/HTML tables and plots of a sweep")
     report.add_argument("sweep_dir", type=Path, help="a sweep's result folder (with results.parquet)")
     report.add_argument("--out", type=Path, help="report folder (default: SWEEP_DIR/report)")
+    report.add_argument("--doc", type=Path, help="also rewrite the generated tables of this Markdown file "
+                                                 "in place (docs/results.md: <!-- results:NAME --> blocks)")
+    report.add_argument("--ece", type=Path, help="with --doc: ECE by alpha (JSON from `evaluate --alphas`)")
     report.set_defaults(handler=_cmd_report)
 
     render = sub.add_parser("render", help="top-down figure (or GIF) of a recorded run")
@@ -121,12 +124,52 @@ def _cmd_report(args: argparse.Namespace) -> int:
     from sumo_uasmpc.files import check_output_dir
 
     check_output_dir(args.out if args.out is not None else args.sweep_dir / "report")
+    ece = _read_ece(args) if args.doc is not None else None  # bad input before anything is written
     try:
         paths = write_report(args.sweep_dir, args.out)
     except ReportError as exc:
         raise BadInput(str(exc)) from None
     print(f"wrote {paths.markdown}\nwrote {paths.html}\n" + "\n".join(f"wrote {p}" for p in paths.figures))
+    if args.doc is not None:
+        _update_results_doc(args, ece)
     return 0
+
+
+def _read_ece(args: argparse.Namespace):
+    """``--doc`` must exist; ``--ece`` (optional) must be the ECE-by-alpha JSON mapping."""
+    import json
+
+    from sumo_uasmpc.cli import BadInput
+
+    if not args.doc.is_file():
+        raise BadInput(f"--doc: {args.doc}: file not found (write its prose with <!-- results:NAME --> blocks first)")
+    ece = None
+    if args.ece is not None:
+        try:
+            ece = json.loads(args.ece.read_text())
+        except (OSError, ValueError) as exc:
+            raise BadInput(f"--ece: {args.ece}: not a readable JSON file ({exc})") from None
+        if not isinstance(ece, dict):
+            raise BadInput(f"--ece: {args.ece}: expected {{horizon: {{predictor: {{alpha: ece}}}}}}")
+    return ece
+
+
+def _update_results_doc(args: argparse.Namespace, ece) -> None:
+    """Rewrite the generated blocks of ``--doc`` from the sweep's results (atomically)."""
+    import pandas as pd
+
+    from sumo_uasmpc.cli import BadInput
+    from sumo_uasmpc.experiments.results_doc import result_blocks, stale_blocks, update_doc
+    from sumo_uasmpc.files import write_text
+
+    try:
+        blocks = result_blocks(pd.read_parquet(args.sweep_dir / "results.parquet"), ece)
+    except ValueError as exc:
+        raise BadInput(f"{args.sweep_dir / 'results.parquet'}: {exc}") from None
+    doc = args.doc.read_text()
+    changed = stale_blocks(doc, blocks)
+    write_text(args.doc, update_doc(doc, blocks))
+    print(f"wrote {args.doc} ({len(changed)} of {len(blocks)} generated blocks changed)")
 
 
 def _cmd_render(args: argparse.Namespace) -> int:

@@ -10,6 +10,14 @@ A sweep file is YAML::
       planner.alpha: [0.5, 2]
       seed: [0, 1]
     scenarios: [suite/*]             # optional: scenario folders (scenario.dir), globs allowed
+    also:                            # optional: more grids, each a mapping like grid: whose
+      - planner.alpha: [1.0]         #  axes replace (or add to) the main grid's axes; e.g.
+        predictor.calibration: [fitted]  # the fitted covariances at alpha 1 only
+
+The runs are the main grid's cartesian product followed by each ``also`` grid's, a point that
+two grids share run once. Every run's ``params`` hold every swept key of every grid: a key a
+grid does not vary takes the run's resolved config value there (e.g. ``predictor.calibration``
+'none' in the main grid above), so the results table has no holes.
 
 Every grid point is validated with :func:`sumo_uasmpc.config.validate_config` before anything
 runs; a bad point raises ``ConfigError`` naming the sweep file and the field (``grid.<key>``,
@@ -31,7 +39,7 @@ from sumo_uasmpc.config import PROJECT_ROOT, ConfigError, RunConfig, set_dotted,
 from sumo_uasmpc.config.yamlfile import read_mapping
 
 #: Top-level keys a sweep file may have.
-SWEEP_KEYS = ("name", "base", "set", "grid", "scenarios")
+SWEEP_KEYS = ("name", "base", "set", "grid", "scenarios", "also")
 #: The grid axis that ``scenarios:`` adds.
 SCENARIO_DIR_KEY = "scenario.dir"
 
@@ -119,9 +127,32 @@ def _scenario_dirs(entries: Any, source: str, roots: tuple[Path, ...]) -> list[s
     return out
 
 
-def _field_origin(field: str, grid_keys: list[str], set_keys: list[str]) -> str:
-    """Name the sweep-file section an invalid field came from (``grid.``/``set.``/``base.``)."""
-    for prefix, keys in (("grid", grid_keys), ("set", set_keys)):
+def _axes(grid: dict, where: str, source: str, has_scenarios: bool) -> dict[str, list[Any]]:
+    """A grid mapping's axes (dotted key -> non-empty list), errors naming ``where.<key>``."""
+    axes: dict[str, list[Any]] = {}
+    for key, values in grid.items():
+        key = str(key)
+        if not isinstance(values, list):
+            raise ConfigError(source, f"{where}.{key}", f"must be a list of values (got {values!r})")
+        if not values:
+            raise ConfigError(source, f"{where}.{key}", "empty list: the grid has no points")
+        if key == SCENARIO_DIR_KEY and has_scenarios:
+            raise ConfigError(source, f"{where}.{key}", "given both here and as scenarios:")
+        axes[key] = values
+    return axes
+
+
+def _dotted(cfg: RunConfig, key: str) -> Any:
+    """The resolved config's value at a dotted key (``planner.alpha``)."""
+    value: Any = cfg
+    for part in key.split("."):
+        value = getattr(value, part)
+    return value
+
+
+def _field_origin(field: str, grid_keys: list[str], set_keys: list[str], grid_name: str = "grid") -> str:
+    """Name the sweep-file section an invalid field came from (``grid.``/``also[i].``/``set.``/``base.``)."""
+    for prefix, keys in ((grid_name, grid_keys), ("set", set_keys)):
         for key in keys:
             if field == key or field.startswith(key + ".") or key.startswith(field + "."):
                 return f"{prefix}.{field}"
@@ -169,42 +200,47 @@ def load_sweep(path: Path | str) -> Sweep:
     axes: dict[str, list[Any]] = {}
     if "scenarios" in spec:
         axes[SCENARIO_DIR_KEY] = _scenario_dirs(spec["scenarios"], source, roots)
-    for key, values in grid.items():
-        key = str(key)
-        if not isinstance(values, list):
-            raise ConfigError(source, f"grid.{key}", f"must be a list of values (got {values!r})")
-        if not values:
-            raise ConfigError(source, f"grid.{key}", "empty list: the grid has no points")
-        if key == SCENARIO_DIR_KEY and SCENARIO_DIR_KEY in axes:
-            raise ConfigError(source, f"grid.{key}", "given both here and as scenarios:")
-        axes[key] = values
+    axes.update(_axes(grid, "grid", source, has_scenarios=SCENARIO_DIR_KEY in axes))
     if not axes:
         raise ConfigError(source, "grid", "empty grid: give at least one key with a list of values")
+    also = spec.get("also") or []
+    if not isinstance(also, list) or not all(isinstance(g, dict) and g for g in also):
+        raise ConfigError(source, "also", "must be a list of non-empty grid mappings")
+    grids = [(axes, "grid")] + [({**axes, **_axes(g, f"also[{i}]", source, has_scenarios=False)}, f"also[{i}]")
+                                for i, g in enumerate(also)]
+    keys = list(dict.fromkeys(k for g, _ in grids for k in g))
 
-    keys = list(axes)
     runs: list[RunSpec] = []
     seen: dict[str, tuple] = {}
-    for values in itertools.product(*axes.values()):
-        data = copy.deepcopy(base_data)
-        for key, value in fixed.items():
-            set_dotted(data, str(key), copy.deepcopy(value), source)
-        point = tuple(zip(keys, values))
-        for key, value in point:
-            if key == SCENARIO_DIR_KEY:
-                set_dotted(data, "scenario.name", None, source)  # a folder replaces the default
-            set_dotted(data, key, copy.deepcopy(value), source)
-        # per-episode progress bars are never shown in a sweep; keep the flag out of the run id
-        set_dotted(data, "logging.progress", False, source)
-        try:
-            cfg = validate_config(data, source)
-        except ConfigError as exc:
-            field = _field_origin(exc.field, keys, [str(k) for k in fixed])
-            raise ConfigError(source, field, exc.message) from None
-        cfg = resolve_paths(cfg, base_dir)
-        run_id = cfg.config_hash()
-        if run_id in seen:
-            raise ConfigError(source, "grid", f"duplicate grid points {dict(seen[run_id])} and {dict(point)}")
-        seen[run_id] = point
-        runs.append(RunSpec(run_id, point, cfg))
+    for g_axes, where in grids:
+        g_keys = list(g_axes)
+        mine: set[str] = set()
+        for values in itertools.product(*g_axes.values()):
+            data = copy.deepcopy(base_data)
+            for key, value in fixed.items():
+                set_dotted(data, str(key), copy.deepcopy(value), source)
+            point = tuple(zip(g_keys, values))
+            for key, value in point:
+                if key == SCENARIO_DIR_KEY:
+                    set_dotted(data, "scenario.name", None, source)  # a folder replaces the default
+                set_dotted(data, key, copy.deepcopy(value), source)
+            # per-episode progress bars are never shown in a sweep; keep the flag out of the run id
+            set_dotted(data, "logging.progress", False, source)
+            try:
+                cfg = validate_config(data, source)
+            except ConfigError as exc:
+                field = _field_origin(exc.field, g_keys, [str(k) for k in fixed], where)
+                raise ConfigError(source, field, exc.message) from None
+            cfg = resolve_paths(cfg, base_dir)
+            run_id = cfg.config_hash()
+            if run_id in mine:
+                raise ConfigError(source, where, f"duplicate grid points {dict(seen[run_id])} and {dict(point)}")
+            mine.add(run_id)
+            if run_id in seen:  # the same run from an earlier grid: run once
+                continue
+            given = dict(point)
+            full = tuple((k, given[k] if k in given else _plain(_dotted(cfg, k))) for k in keys)
+            seen[run_id] = point
+            runs.append(RunSpec(run_id, full, cfg))
     name = str(spec.get("name") or path.stem)
     return Sweep(name=name, source=str(path.resolve()), keys=tuple(keys), runs=tuple(runs))

@@ -4,15 +4,16 @@ Every number is ``mean ± standard error`` over the runs with ``status == 'ok'``
 exactly what plain pandas gives::
 
     df = pd.read_parquet("DIR/results.parquet")
-    ok = df[df.status == "ok"]
-    ok.groupby(["horizon", "predictor"])[["ego_progress", "mean_abs_jerk", "min_ttc_s",
+    ok = df[df.status == "ok"].assign(ttc_under_3s=lambda d: (d.min_ttc_s < 3).astype(float))
+    ok.groupby(["horizon", "predictor"])[["ego_progress", "mean_abs_jerk", "ttc_under_3s",
                                           "closed_loop_score"]].agg(["mean", "sem", "count"])
 
 (``sem`` is pandas' standard error, ddof = 1; a group of one run has none, shown as '-').
 
 Contents:
 
-* Closed-loop table (the paper's Table III shape): rows progress, jerk, TTC, closed-loop score;
+* Closed-loop table (the paper's Table III shape): rows progress, jerk, TTC (as the share of
+  episodes with a collision projected within 3 s: minimum TTCs are censored), closed-loop score;
   columns predictor within horizon; the best value of each row within a horizon in bold.
 * Sensitivity tables (Tables IV and V shape): per predictor (and horizon, when the sweep has
   several), columns alpha; again per density class when the sweep has several: (urban |
@@ -22,7 +23,7 @@ Contents:
   against constant velocity with bootstrap intervals, eta^2 of the score per factor, the score
   by density family and level, TTC with its censoring explicit.
 * Plots: each metric against alpha per predictor with error bars, one panel per density (rows:
-  horizons); the progress-safety trade-off (progress against TTC, one point per predictor,
+  horizons); the progress-safety trade-off (progress against the TTC share, one point per predictor,
   horizon and alpha).
 
 Each table is also written as CSV (long format: group keys, metric, mean, sem, n) under
@@ -43,7 +44,7 @@ import numpy as np
 import pandas as pd
 
 from sumo_uasmpc.experiments.report_statistics import markdown_to_html, statistics_section, write_tables
-from sumo_uasmpc.experiments.statistics import LEVELS, family_density
+from sumo_uasmpc.experiments.statistics import LEVELS, TTC_WITHIN_S, family_density
 from sumo_uasmpc.files import atomic_write
 
 log = logging.getLogger(__name__)
@@ -62,11 +63,18 @@ class Metric:
         return f"{self.name} [{'↑' if self.higher_is_better else '↓'}]"
 
 
-#: The paper's closed-loop rows (TTC is the minimum TTC of the episode, 10 s = none within 3 s).
+#: Derived column: 1 if the episode's minimum TTC is below ``TTC_WITHIN_S`` (a collision was
+#: projected within 3 s at some step), else 0. The paper's TTC row averages minimum TTCs; ours
+#: are censored at the 10 s sentinel ("none within 3 s"), so a mean over them is not a time.
+#: The share is a mean of an indicator (its standard error is exact); the censored medians are
+#: in the Statistics section (``statistics.ttc_summary``).
+TTC_SHARE = "ttc_under_3s"
+
+#: The paper's closed-loop rows, with TTC as the share of episodes with a projected collision.
 METRICS: tuple[Metric, ...] = (
     Metric("ego_progress", "Ego progress", True),
     Metric("mean_abs_jerk", "Jerk [m/s^3]", False),
-    Metric("min_ttc_s", "TTC [s]", True),
+    Metric(TTC_SHARE, "TTC < 3 s [share of episodes]", False),
     Metric("closed_loop_score", "Closed-loop score", True),
 )
 #: Display names and the paper's column order of the predictors.
@@ -134,8 +142,19 @@ def _order(values: Sequence, key: str) -> list:
         return sorted(vals, key=str)
 
 
+def with_ttc_share(df: pd.DataFrame) -> pd.DataFrame:
+    """``df`` with the ``TTC_SHARE`` column (NaN where ``min_ttc_s`` is missing)."""
+    if "min_ttc_s" not in df.columns:
+        return df.assign(**{TTC_SHARE: np.nan})
+    ttc = pd.to_numeric(df["min_ttc_s"], errors="coerce")
+    return df.assign(**{TTC_SHARE: (ttc < TTC_WITHIN_S).astype(float).where(ttc.notna())})
+
+
 def aggregate(ok: pd.DataFrame, by: Sequence[str]) -> pd.DataFrame:
-    """Long format ``by..., metric, mean, sem, n`` over the metric columns (ok runs only)."""
+    """Long format ``by..., metric, mean, sem, n`` over the metric columns (ok runs only;
+    ``TTC_SHARE`` is derived here when absent)."""
+    if TTC_SHARE not in ok.columns:
+        ok = with_ttc_share(ok)
     cols = [m.column for m in METRICS if m.column in ok.columns]
     grouped = ok.groupby(list(by), dropna=False)[cols].agg(["mean", "sem", "count"])
     rows = []
@@ -288,6 +307,7 @@ def _plots(ok: pd.DataFrame, out: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     figures: list[Path] = []
+    ok = with_ttc_share(ok)
     horizons = _order(ok["horizon"], "horizon")
     predictors = _order(ok["predictor"], "predictor")
     dens = density_classes(ok)
@@ -328,14 +348,14 @@ def _plots(ok: pd.DataFrame, out: Path) -> list[Path]:
             sel = ok[(ok["horizon"] == h) & (ok["predictor"] == p)]
             if sel.empty:
                 continue
-            agg = sel.groupby("alpha")[["min_ttc_s", "ego_progress"]].agg(["mean", "sem"]).sort_index()
-            ax.errorbar(agg[("min_ttc_s", "mean")], agg[("ego_progress", "mean")],
-                        xerr=agg[("min_ttc_s", "sem")].fillna(0.0), yerr=agg[("ego_progress", "sem")].fillna(0.0),
+            agg = sel.groupby("alpha")[[TTC_SHARE, "ego_progress"]].agg(["mean", "sem"]).sort_index()
+            ax.errorbar(agg[(TTC_SHARE, "mean")], agg[("ego_progress", "mean")],
+                        xerr=agg[(TTC_SHARE, "sem")].fillna(0.0), yerr=agg[("ego_progress", "sem")].fillna(0.0),
                         marker=markers[h], linestyle="-", capsize=2, color=colors[p],
                         label=f"{PREDICTOR_NAMES.get(p, p)}, {h}")
-            for a, x, y in zip(agg.index, agg[("min_ttc_s", "mean")], agg[("ego_progress", "mean")]):
+            for a, x, y in zip(agg.index, agg[(TTC_SHARE, "mean")], agg[("ego_progress", "mean")]):
                 ax.annotate(_fmt_alpha(a), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
-    ax.set_xlabel("TTC [s] (higher is safer)")
+    ax.set_xlabel("share of episodes with a collision projected within 3 s (lower is safer)")
     ax.set_ylabel("Ego progress")
     ax.set_title("Progress-safety trade-off (labels: alpha)")
     ax.grid(alpha=0.3)
@@ -414,8 +434,8 @@ def write_report(sweep_dir: Path | str, out: Optional[Path | str] = None) -> Rep
     head = [f"# Sweep report: {sweep_dir.name}", "",
             f"{len(df)} runs: {len(ok)} ok, {len(failed)} failed. Values: mean ± standard error over "
             "the ok runs (pandas `sem`, ddof 1); bold: best of the row (within a horizon in the "
-            "first table). TTC: minimum time-to-collision of the episode (10 s = none projected "
-            "within 3 s). Numbers as CSV in `tables/`."
+            "first table). TTC < 3 s: share of episodes whose minimum time-to-collision fell below "
+            "3 s (the censored medians are under Statistics). Numbers as CSV in `tables/`."
             + (f" Pooled over the swept keys {', '.join(pooled)}." if pooled else ""), ""]
     stats = statistics_section(df)
     csvs += write_tables(stats, out / "tables", lambda path, frame: atomic_write(path, lambda tmp: frame.to_csv(tmp, index=False)))
