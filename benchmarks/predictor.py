@@ -1,13 +1,15 @@
 """Inference time of the learned predictors: one ``predict`` call for 8 agents per step, CPU.
 
-    python benchmarks/predictor.py [--agents 8] [--steps 300] [--threads 1] [--json]
+    python benchmarks/predictor.py [--agents 8] [--steps 300] [--threads 1] [--calibration fitted] [--json]
 
 For each of trajectron and haicu (committed default checkpoints) and each horizon, drives the
 predictor through ``steps`` consecutive 0.1 s observations of ``agents`` agents moving along
 straight and curved paths (full 2 s histories, noisy class probabilities), as the closed loop
 calls it, and reports the median and p95 wall time [ms] of ``predict`` (feature building, one
-forward pass, conversion to world-frame GMMs), after 20 warm-up calls. Target: median <= 10 ms.
-Not a test: wall time on a shared machine is noisy.
+forward pass that decodes only the modes the mode rule keeps, conversion to world-frame GMMs,
+calibration), and the median CPU time of the process (less sensitive to other processes on a
+shared machine), after 20 warm-up calls. Target: median <= 3 ms. Not a test: wall time on a
+shared machine is noisy.
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ def main() -> None:
     parser.add_argument("--agents", type=int, default=8)
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--calibration", default="none", choices=("none", "fitted"))
     parser.add_argument("--json", action="store_true", help="one JSON line")
     args = parser.parse_args()
 
@@ -67,26 +70,30 @@ def main() -> None:
     results = {}
     for name in ("trajectron", "haicu"):
         for hname in ("short", "long"):
-            pred = make_predictor(name)
             horizon = Horizon.named(hname)
-            times = []
+            pred = make_predictor(name, calibration=args.calibration, horizon=horizon)
+            times, cpu = [], []
             for k in range(args.steps + 20):
                 obs = _observation(30 + k, args.agents, probs)
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 out = pred.predict(obs, horizon)
-                dt = (time.perf_counter() - t0) * 1000.0
+                dt, dc = (time.perf_counter() - t0) * 1000.0, (time.process_time() - c0) * 1000.0
                 assert len(out) == args.agents
                 if k >= 20:
                     times.append(dt)
-            results[f"{name}_{hname}"] = {"median_ms": float(np.median(times)),
-                                          "p95_ms": float(np.percentile(times, 95)), "calls": len(times)}
+                    cpu.append(dc)
+            results[f"{name}_{hname}"] = {"median_ms": float(np.median(times)), "p95_ms": float(np.percentile(times, 95)),
+                                          "cpu_median_ms": float(np.median(cpu)), "calls": len(times),
+                                          "modes": float(np.mean([p.num_modes for p in out]))}
     if args.json:
         print(json.dumps({"agents": args.agents, "threads": args.threads, "results": results}))
         return
-    print(f"predict() for {args.agents} agents per step, {args.threads} torch thread(s), {args.steps} steps")
+    print(f"predict() for {args.agents} agents per step, {args.threads} torch thread(s), {args.steps} steps, "
+          f"calibration {args.calibration}")
     for key, r in results.items():
-        flag = "ok" if r["median_ms"] <= 10.0 else "SLOW"
-        print(f"  {key:<18} median {r['median_ms']:6.2f} ms   p95 {r['p95_ms']:6.2f} ms   [{flag}]")
+        flag = "ok" if r["median_ms"] <= 3.0 else "SLOW"
+        print(f"  {key:<18} median {r['median_ms']:6.2f} ms   p95 {r['p95_ms']:6.2f} ms   "
+              f"cpu median {r['cpu_median_ms']:6.2f} ms   modes {r['modes']:.1f}   [{flag}]")
 
 
 if __name__ == "__main__":

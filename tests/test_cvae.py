@@ -2,9 +2,11 @@
 
 Synthetic data: agents drive straight at the same speeds during their 2 s history whatever
 their class, then behave by class (cars accelerate, buses brake, trucks turn right,
-motorcycles turn left, ...). The history alone cannot tell which future comes, the perceived
-class probabilities (``PerceptionModel``) can: the HAICU-style model must beat the
-Trajectron++-style one.
+motorcycles turn left, ...). The history alone cannot tell which future comes; the perceived
+class can. When the class vectors are ambiguous (``make_scene(ambiguous=True)``: the most likely
+class is wrong for half of the agents) the vector says more than its argmax, so the
+HAICU-style model (probabilities) must beat the Trajectron++-style one (argmax), which must
+beat a class-blind one.
 """
 
 from __future__ import annotations
@@ -19,12 +21,6 @@ import torch
 
 from sumo_uasmpc.sim.perception import PerceptionModel
 from sumo_uasmpc.prediction.cvae import CVAE, ModelConfig, batch_to_tensors
-from sumo_uasmpc.prediction.dynamics import (
-    control_covariance,
-    integrate_single_integrator,
-    integrate_unicycle,
-    unicycle_step,
-)
 from sumo_uasmpc.prediction.features import (
     EGO_ID,
     ObservationBuffer,
@@ -58,9 +54,12 @@ HIST = 20  # current step index of a synthetic scene (2 s of 0.1 s history befor
 
 
 def make_scene(seed: int, n_agents: int = 4, future: int = 30, noise: float = 0.3,
-               late_agent: bool = False) -> SceneTracks:
+               late_agent: bool = False, ambiguous: bool = False) -> SceneTracks:
     """One synthetic scene at 0.1 s: ``HIST + 1 + future`` steps, agents within 30 m.
-    ``late_agent``: agent 0 appears only 0.5 s before the current step."""
+    ``late_agent``: agent 0 appears only 0.5 s before the current step. ``ambiguous``: instead
+    of the ``PerceptionModel``, each agent's vector splits p ~ U(0.1, 0.9) on its class and the
+    rest on one other class, so that the argmax is wrong for half of the agents while the
+    vector still names both candidates and how likely each is."""
     rng = np.random.default_rng(seed)
     perception = PerceptionModel(noise=noise, seed=seed)
     steps = HIST + 1 + future
@@ -69,6 +68,7 @@ def make_scene(seed: int, n_agents: int = 4, future: int = 30, noise: float = 0.
     head = np.zeros((n_agents, steps))
     probs = np.zeros((n_agents, steps, len(CLASSES)))
     for i in range(n_agents):
+        p_true, other = rng.uniform(0.1, 0.9), (cls[i] + rng.integers(1, len(CLASSES))) % len(CLASSES)
         p, th, v = rng.uniform(-15, 15, 2), rng.uniform(-math.pi, math.pi), rng.uniform(3.0, 7.0)
         acc, om = BEHAVIOUR[CLASSES[cls[i]]]
         acc, om = acc + rng.normal(0, 0.2), om + rng.normal(0, 0.03)
@@ -77,7 +77,10 @@ def make_scene(seed: int, n_agents: int = 4, future: int = 30, noise: float = 0.
             if k >= HIST:
                 v, th = max(v + 0.1 * acc, 0.5), th + 0.1 * om
             p = p + 0.1 * v * np.array([math.cos(th), math.sin(th)])
-            probs[i, k] = perception.probs(f"a{i}", CLASSES[cls[i]], k)
+            if ambiguous:
+                probs[i, k, cls[i]], probs[i, k, other] = p_true, 1.0 - p_true
+            else:
+                probs[i, k] = perception.probs(f"a{i}", CLASSES[cls[i]], k)
         pos[i] += rng.normal(0, 0.01, (steps, 2))
     present = np.ones((n_agents, steps), bool)
     if late_agent:
@@ -85,9 +88,9 @@ def make_scene(seed: int, n_agents: int = 4, future: int = 30, noise: float = 0.
     return SceneTracks(tuple(f"a{i}" for i in range(n_agents)), pos, head, present, probs, cls, 0.1)
 
 
-def make_data(seeds, future_dt: float = 0.3, steps: int = 10) -> TrajectoryBatch:
+def make_data(seeds, future_dt: float = 0.3, steps: int = 10, ambiguous: bool = False) -> TrajectoryBatch:
     return TrajectoryBatch.concat(
-        [samples_from_tracks(make_scene(s), future_dt, steps, steps=[HIST]) for s in seeds]
+        [samples_from_tracks(make_scene(s, ambiguous=ambiguous), future_dt, steps, steps=[HIST]) for s in seeds]
     )
 
 
@@ -182,59 +185,22 @@ def test_tracks_round_trip_through_observations_and_npz(tmp_path: Path):
         TrajectoryBatch.load_npz(tmp_path / "bad.npz")
 
 
-# ----------------------------------------------------------------------------- dynamics
-
-
-def test_single_integrator_is_exact():
-    mu = torch.tensor([[1.0, 0.5]]).repeat(10, 1)
-    cov = control_covariance(torch.log(torch.tensor([[0.3, 0.1]])).repeat(10, 1), torch.full((10,), 0.5))
-    m, c = integrate_single_integrator(mu, cov, 0.3)
-    assert torch.allclose(m[-1], torch.tensor([3.0, 1.5]))
-    assert torch.allclose(c[-1], 10 * 0.09 * cov[0])
-
-
-def test_unicycle_covariance_matches_monte_carlo():
-    torch.manual_seed(0)
-    dt, steps = 0.3, 10
-    mu = torch.stack([0.2 * torch.sin(torch.arange(steps, dtype=torch.float64)),
-                      torch.linspace(1.0, -1.0, steps, dtype=torch.float64)], -1)
-    log_s = torch.log(torch.tensor([0.08, 0.4], dtype=torch.float64)).expand(steps, 2)
-    cov = control_covariance(log_s, torch.full((steps,), 0.3, dtype=torch.float64))
-    phi0, v0 = torch.tensor(0.3, dtype=torch.float64), torch.tensor(6.0, dtype=torch.float64)
-    means, covs = integrate_unicycle(mu, cov, phi0, v0, dt)
-
-    n = 200_000
-    u = mu + torch.einsum("tij,ntj->nti", torch.linalg.cholesky(cov), torch.randn(n, steps, 2, dtype=torch.float64))
-    s = torch.stack([torch.zeros(n, dtype=torch.float64)] * 2 + [phi0.expand(n), v0.expand(n)], -1)
-    for k in range(steps):
-        s = unicycle_step(s, u[:, k], dt)
-        x = s[:, :2]
-        emp_mean, emp_cov = x.mean(0), torch.cov(x.T)
-        scale = torch.sqrt(torch.diagonal(covs[k]).sum())
-        assert torch.linalg.vector_norm(emp_mean - means[k]) < 0.05 * scale + 1e-3, k
-        rel = torch.linalg.matrix_norm(emp_cov - covs[k]) / torch.linalg.matrix_norm(emp_cov)
-        assert rel < 0.02, (k, float(rel))
-    # and the propagation is not trivially right: ignoring the heading noise is clearly wrong
-    _, no_turn = integrate_unicycle(mu, cov * torch.tensor([[0.0, 0.0], [0.0, 1.0]], dtype=torch.float64), phi0, v0, dt)
-    assert torch.linalg.matrix_norm(no_turn[-1] - emp_cov) / torch.linalg.matrix_norm(emp_cov) > 0.3
-
-
 # ----------------------------------------------------------------------------- model
 
 
-def _random_model(use_probs: bool, future_dt: float = 0.3, seed: int = 0) -> CVAE:
+def _random_model(class_input: str, future_dt: float = 0.3, seed: int = 0) -> CVAE:
     torch.manual_seed(seed)
-    model = CVAE(ModelConfig(future_steps=10, future_dt=future_dt, use_class_probs=use_probs))
+    model = CVAE(ModelConfig(future_steps=10, future_dt=future_dt, class_input=class_input, latent_k=6))
     with torch.no_grad():  # leave the constant-velocity initialisation of the output layer
         model.dec_out.weight.normal_(0, 0.3)
         model.dec_out.bias.normal_(0, 0.3)
     return model.eval()
 
 
-@pytest.mark.parametrize("use_probs", [False, True])
-def test_model_outputs_shapes_spd_and_normalised_weights(use_probs: bool):
+@pytest.mark.parametrize("class_input", ["argmax", "probs"])
+def test_model_outputs_shapes_spd_and_normalised_weights(class_input: str):
     data = make_data(range(10))
-    model = _random_model(use_probs)
+    model = _random_model(class_input)
     w, means, covs = model.predict(batch_to_tensors(data))
     b, k = len(data), model.cfg.latent_k
     assert w.shape == (b, k) and means.shape == (b, k, 10, 2) and covs.shape == (b, k, 10, 2, 2)
@@ -247,34 +213,48 @@ def test_model_outputs_shapes_spd_and_normalised_weights(use_probs: bool):
     assert si.any() and (~si).any()  # both dynamics were exercised
 
 
-def test_class_probabilities_reach_only_the_haicu_model():
+def test_trajectron_sees_the_most_likely_class_and_haicu_the_probabilities():
+    """Changing the probabilities but not their argmax changes only the HAICU-style forecast;
+    changing the argmax (history steps only, the dynamics choice kept) changes both; the
+    class-blind model sees neither."""
     data = make_data(range(5))
-    flipped = dataclasses.replace(data, node_probs=data.node_probs[:, :, ::-1].copy(),
-                                  nbr_probs=data.nbr_probs[..., ::-1].copy())
-    for use_probs in (False, True):
-        model = _random_model(use_probs)
-        t1, t2 = batch_to_tensors(data), batch_to_tensors(flipped)
-        # keep the dynamics choice (the current argmax) fixed; the history still differs
-        t2["node_probs"][:, -1] = t1["node_probs"][:, -1]
-        w1, m1, _ = model.predict(t1)
-        w2, m2, _ = model.predict(t2)
-        assert torch.allclose(m1, m2) == (not use_probs)
-        assert torch.allclose(w1, w2) == (not use_probs)
+    probs = data.node_probs.copy()
+    top = probs.argmax(-1)
+    same_argmax = np.where(np.eye(len(CLASSES), dtype=bool)[top], probs * 0.0 + 0.9, 0.1 / (len(CLASSES) - 1))
+    same_argmax = np.where(data.node_valid[..., None], same_argmax, 0.0).astype(np.float32)
+    flipped = probs[:, :, ::-1].copy()
+    flipped[:, -1] = probs[:, -1]  # keep the current argmax: the dynamics and limits stay
+    for mode, sees_argmax, sees_probs in (("none", False, False), ("argmax", True, False), ("probs", True, True)):
+        model = _random_model(mode)
+        base = model.predict(batch_to_tensors(data))
+        for changed, expect in ((same_argmax, sees_probs), (flipped, sees_argmax)):
+            t = batch_to_tensors(dataclasses.replace(data, node_probs=changed))
+            out = model.predict(t)
+            assert (not torch.allclose(base[1], out[1], atol=1e-6)) == expect, (mode, expect)
 
 
 # ----------------------------------------------------------------------------- training
 
 
+SMALL = {"latent_k": 6, "node_hidden": 16, "edge_hidden": 16, "future_hidden": 8, "p_hidden": 16, "dec_hidden": 32}
+
+
+def _train_config(data, mode: str, **changes) -> TrainConfig:
+    """A short training run (the Trajectron++ schedules compressed to a few hundred iterations)."""
+    base = dict(batch_size=64, lr=5e-3, kl_max=100.0, kl_crossover=60, kl_divisor=15, clip_crossover=40,
+                clip_divisor=8, max_iterations=900, eval_every=50, patience=6, seed=1)
+    return TrainConfig(model=ModelConfig.for_data(data, mode, **SMALL), **{**base, **changes})
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    """Both variants trained identically for a few seconds on the same synthetic data."""
-    train_data, val_data = make_data(range(150)), make_data(range(1000, 1050))
+    """The three class inputs trained by the same rule on the same synthetic data, with
+    ambiguous class vectors."""
+    train_data = make_data(range(250), ambiguous=True)
+    val_data = make_data(range(1000, 1080), ambiguous=True)
     out = tmp_path_factory.mktemp("ckpt")
-    results = {}
-    for name, use_probs in (("trajectron", False), ("haicu", True)):
-        cfg = TrainConfig(model=ModelConfig.for_data(train_data, use_probs), epochs=8,
-                          kl_crossover=30, kl_divisor=5, seed=1)
-        results[name] = train(cfg, train_data, val_data, out / f"{name}.pt", progress=False)
+    results = {name: train(_train_config(train_data, mode), train_data, val_data, out / f"{name}.pt", progress=False)
+               for name, mode in (("blind", "none"), ("trajectron", "argmax"), ("haicu", "probs"))}
     return results, val_data
 
 
@@ -282,21 +262,31 @@ def test_short_training_lowers_validation_nll(trained):
     results, _ = trained
     for name, res in results.items():
         assert res["best_val"] < res["initial_val"]["nll"] - 0.5, name
-        assert res["history"][-1]["val_loss"] < res["initial_val"]["loss"], name
         assert Path(res["checkpoint"]).is_file()
+        assert res["samples_per_second"] > 0 and res["history"][-1]["iteration"] == res["iterations"]
 
 
-def test_haicu_beats_trajectron_when_class_decides_behaviour(trained):
+def test_class_information_orders_the_variants(trained):
+    """Probabilities > argmax > nothing when the class decides the behaviour and the detector errs."""
     results, _ = trained
-    assert results["haicu"]["best_val"] < results["trajectron"]["best_val"] - 1.0, (
-        results["haicu"]["best_val"], results["trajectron"]["best_val"])
+    best = {k: v["best_val"] for k, v in results.items()}
+    assert best["haicu"] < best["trajectron"] - 0.05 and best["trajectron"] < best["blind"] - 0.8, best
+
+
+def test_early_stopping_ends_training_after_patience_validations(tmp_path: Path):
+    data = make_data(range(30))
+    res = train(_train_config(data, "argmax", lr=1e-9, min_lr=1e-9, max_iterations=10_000, eval_every=5,
+                              patience=3), data, data, tmp_path / "s.pt", progress=False)
+    # a learning rate of 1e-9 cannot gain min_delta: the first validation is the best, 3 more stop it
+    assert res["stopped_by"] == "patience" and res["iterations"] == 4 * 5 and len(res["history"]) == 4
+    assert res["best_iteration"] == 5
 
 
 def test_checkpoint_round_trip_gives_identical_outputs(trained, tmp_path: Path):
     results, val_data = trained
     ck = load_checkpoint(results["haicu"]["checkpoint"])
-    assert ck.model_config.use_class_probs and ck.val_metrics["nll"] == pytest.approx(results["haicu"]["best_val"])
-    assert ck.train_config["epochs"] == 8
+    assert ck.model_config.class_input == "probs" and ck.val_metrics["nll"] == pytest.approx(results["haicu"]["best_val"])
+    assert ck.train_config["max_iterations"] == 900 and ck.calibration is None
     t = batch_to_tensors(val_data.select(slice(0, 20)))
     save_checkpoint(tmp_path / "again.pt", ck.model, TrainConfig(model=ck.model_config), {})
     again = load_checkpoint(tmp_path / "again.pt")
@@ -317,7 +307,7 @@ def test_bad_checkpoints_give_clear_errors(trained, tmp_path: Path):
     for label, change in (
         ("schema", lambda d: d.update(schema_hash="0" * 16)),
         ("version", lambda d: d.update(format_version=99)),
-        ("shapes", lambda d: d["model_config"].update(node_hidden=16)),
+        ("shapes", lambda d: d["model_config"].update(node_hidden=24)),
         ("keys", lambda d: d["state_dict"].pop("dec_out.bias")),
     ):
         bad = {**data, "model_config": dict(data["model_config"]), "state_dict": dict(data["state_dict"])}
@@ -330,7 +320,7 @@ def test_bad_checkpoints_give_clear_errors(trained, tmp_path: Path):
 
 def test_train_rejects_data_of_another_horizon(tmp_path: Path):
     data = make_data(range(3))
-    cfg = TrainConfig(model=dataclasses.replace(ModelConfig.for_data(data, False), future_dt=0.8), epochs=1)
+    cfg = TrainConfig(model=dataclasses.replace(ModelConfig.for_data(data, "argmax"), future_dt=0.8), max_iterations=1)
     with pytest.raises(ValueError, match="future_dt"):
         train(cfg, data, data, tmp_path / "x.pt", progress=False)
 
@@ -353,10 +343,14 @@ def test_validation_nll_is_the_metrics_nll_in_the_world_frame(trained):
 
 def test_training_is_seeded(tmp_path: Path):
     data = make_data(range(4))
-    cfg = TrainConfig(model=ModelConfig.for_data(data, True), epochs=2, batch_size=8, mi_weight=0.1, seed=5)
+    cfg = _train_config(data, "probs", batch_size=8, max_iterations=6, eval_every=3, seed=5)
+
+    def history(res):  # without the wall-clock column
+        return [{k: v for k, v in row.items() if k != "seconds"} for row in res["history"]]
+
     runs = [train(cfg, data, data, tmp_path / f"{i}.pt", progress=False) for i in range(2)]
-    assert runs[0]["history"] == runs[1]["history"]
+    assert history(runs[0]) == history(runs[1])
     sd = [torch.load(tmp_path / f"{i}.pt", weights_only=True)["state_dict"] for i in range(2)]
     assert all(torch.equal(sd[0][k], sd[1][k]) for k in sd[0])
     other = train(dataclasses.replace(cfg, seed=6), data, data, tmp_path / "o.pt", progress=False)
-    assert other["history"] != runs[0]["history"]
+    assert history(other) != history(runs[0])

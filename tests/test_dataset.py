@@ -1,74 +1,50 @@
-"""The predictor dataset: traffic rewrite, split by (scenario, seed), SUMO-built shards, resume."""
+"""The predictor dataset: suite sources, split by (scenario, seed), SUMO-built shards, resume,
+perception variants of a split."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
-import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from sumo_uasmpc.datasets.recording import (
-    DATASET_VTYPES,
-    HORIZONS,
-    MANIFEST_NAME,
-    DatasetConfig,
-    Source,
-    assign_splits,
-    build_dataset,
-    load_manifest,
-    load_split,
-    write_dataset_traffic,
-)
+from sumo_uasmpc.datasets.recording import DatasetConfig, build_dataset
+from sumo_uasmpc.datasets.sources import Source, assign_splits, sources_from_suite
+from sumo_uasmpc.datasets.store import HORIZONS, MANIFEST_NAME, load_manifest, load_split
 from sumo_uasmpc.prediction.features import FeatureConfig, TrajectoryBatch
 from sumo_uasmpc.types import CLASSES
 
 ROOT = Path(__file__).resolve().parent.parent
+SUITE = ROOT / "configs" / "suites" / "standard.yaml"
 
 
 # ----------------------------------------------------------------------------- no SUMO
 
 
-def test_dataset_traffic_keeps_departures_and_mixes_all_vehicle_classes(tmp_path):
-    src = ROOT / "routes" / "four_way_priority.rou.xml"
-    out = tmp_path / "ds.rou.xml"
-    counts = write_dataset_traffic(src, out, seed=3, has_crossings=False)
-    before = ET.parse(src).getroot()
-    after = ET.parse(out).getroot()
-    assert {v.get("id") for v in after.iter("vType")} == set(DATASET_VTYPES)
-    veh_in = {v.get("id"): v for v in before.iter("vehicle")}
-    veh_out = {v.get("id"): v for v in after.iter("vehicle")}
-    assert veh_in.keys() == veh_out.keys()
-    for vid, v in veh_out.items():  # same route and departure, type re-drawn
-        assert v.get("route") == veh_in[vid].get("route") and v.get("depart") == veh_in[vid].get("depart")
-        if v.get("type") in ("truck", "bus"):
-            assert "straight" in v.get("route"), vid  # heavy vehicles never turn
-    departs = [float(v.get("depart")) for v in after.iter("vehicle")]
-    assert departs == sorted(departs)
-    assert sum(counts.values()) == len(veh_out) and counts["pedestrian"] == 0
-    for cls in ("car", "motorcycle", "bicycle", "truck"):
-        assert counts[cls] > 0, counts
-    # the classes differ clearly in what SUMO lets them do
-    limit = 13.89  # [m/s] the default scenarios' speed limit: desired speed = min(maxSpeed, factor * limit)
-    speed = {c: min(float(a["maxSpeed"]), float(a.get("speedFactor", 1)) * limit) for c, a in DATASET_VTYPES.items()}
-    assert speed["pedestrian"] < speed["bicycle"] < speed["bus"] < speed["car"] < speed["motorcycle"]
-    accel = {c: float(a["accel"]) for c, a in DATASET_VTYPES.items() if "accel" in a}
-    assert accel["truck"] < accel["car"] < accel["motorcycle"]
-    # deterministic
-    write_dataset_traffic(src, tmp_path / "again.rou.xml", seed=3, has_crossings=False)
-    assert (tmp_path / "again.rou.xml").read_bytes() == out.read_bytes()
+def test_suite_sources_cover_every_entry_and_refuse_the_suites_own_seeds():
+    sources = sources_from_suite(SUITE, [1000, 1001])
+    layouts = {s.layout for s in sources}
+    assert layouts == {"four_way_priority", "four_way_signalized", "t_junction", "roundabout", "arterial",
+                       "highway_merge"}
+    assert len(sources) == 48 * 2 and {s.density for s in sources} == {"low", "medium", "high"}
+    assert len({s.name for s in sources}) == len(sources)
+    with pytest.raises(ValueError, match=r"seeds \[101\] are scenario seeds"):
+        sources_from_suite(SUITE, [101, 1000])
+    with pytest.raises(ValueError, match="LAYOUT:MANEUVER"):
+        Source("four_way_priority", 1000, "low")
 
 
 def test_split_is_by_scenario_and_seed_never_by_sample():
-    sources = [Source(s, seed, d) for s in ("a", "b", "c") for seed in range(5) for d in (100.0, 200.0)]
+    sources = [Source(f"{s}:left", seed, d) for s in ("a", "b", "c") for seed in range(5) for d in ("low", "high")]
     split = assign_splits(sources, 0.2, 0.2)
     by_group: dict = {}
     for src in sources:
         by_group.setdefault(src.group, set()).add(split[src.name])
     assert all(len(v) == 1 for v in by_group.values())  # every density of a group: one split
-    for scen in ("a", "b", "c"):  # each scenario has a train, a val and a test seed
-        got = sorted(split[s.name] for s in sources if s.scenario == scen and s.density == 100.0)
+    for scen in ("a:left", "b:left", "c:left"):  # each scenario has a train, a val and a test seed
+        got = sorted(split[s.name] for s in sources if s.scenario == scen and s.density == "low")
         assert got == ["test", "train", "train", "train", "val"]
     # scenarios rotate: not the same seed held out everywhere
     test_seeds = {s.scenario: s.seed for s in sources if split[s.name] == "test"}
@@ -79,7 +55,7 @@ def test_split_is_by_scenario_and_seed_never_by_sample():
 
 
 CFG = DatasetConfig(duration=30.0, warmup=3.0, sample_every=0.5)
-SOURCES = [Source("four_way_priority", seed, 400.0) for seed in (0, 1, 2)]
+SOURCES = [Source("four_way_signalized:left", seed, 400.0) for seed in (1000, 1001, 1002)]
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +68,7 @@ def dataset(tmp_path_factory) -> Path:
 @pytest.mark.sumo
 def test_dataset_shards_have_the_contract_shapes(dataset):
     manifest = load_manifest(dataset)
-    assert manifest["complete"] and manifest["seeds"] == [0, 1, 2] and manifest["densities"] == [400.0]
+    assert manifest["complete"] and manifest["seeds"] == [1000, 1001, 1002] and manifest["densities"] == ["400.0"]
     f = FeatureConfig()
     for hname, (fdt, steps) in HORIZONS.items():
         for entry in manifest["sources"]:
@@ -111,8 +87,8 @@ def test_dataset_shards_have_the_contract_shapes(dataset):
             # the first future step is a plausible displacement (< 20 m/s)
             v = np.linalg.norm(batch.future[:, 0], axis=-1)[batch.future_valid[:, 0]]
             assert v.max() < 20.0 * fdt
-            # the SUMO-driven traffic is mixed: several classes are nodes
-            assert len(np.unique(batch.node_class)) >= 3
+            # the suite's own traffic: its class mix, pedestrians on the crossings
+            assert len(np.unique(batch.node_class)) >= 2 and CLASSES.index("pedestrian") in batch.node_class
     counts = {sp: sum(e["samples"]["short"] for e in manifest["sources"] if e["split"] == sp)
               for sp in ("train", "val", "test")}
     assert counts == {sp: manifest["counts"][sp]["short"] for sp in counts}
@@ -141,7 +117,8 @@ def test_dataset_resumes_and_rebuilds_only_missing_shards(dataset):
     manifest_before = json.loads((dataset / MANIFEST_NAME).read_text())
     missing = dataset / "shards" / f"{SOURCES[1].name}.long.npz"
     missing.unlink()
-    (dataset / "shards" / f".{SOURCES[1].name}.long.tmp.npz").write_bytes(b"partial")  # a crashed write
+    leftover = dataset / "shards" / f".{SOURCES[1].name}.long.npz.k3x9q.tmp"
+    leftover.write_bytes(b"partial")  # what a killed write leaves behind
     build_dataset(SOURCES, dataset, CFG, progress=False)
     assert missing.is_file()
     for p, t in stamps.items():
@@ -152,4 +129,29 @@ def test_dataset_resumes_and_rebuilds_only_missing_shards(dataset):
     assert after["counts"] == manifest_before["counts"]  # the same seed gives the same samples
     rebuilt = TrajectoryBatch.load_npz(missing)
     assert len(rebuilt) == [e for e in after["sources"] if e["source"] == SOURCES[1].name][0]["samples"]["long"]
-    assert not (dataset / "shards" / f".{SOURCES[1].name}.long.tmp.npz").exists()  # replaced into place
+    assert not leftover.exists()  # cleaned up
+
+
+@pytest.mark.sumo
+def test_perception_variant_keeps_the_split_and_the_motion_and_changes_only_the_probabilities(dataset, tmp_path):
+    from sumo_uasmpc.cli import main
+
+    out = tmp_path / "noise0"
+    assert main(["dataset", "--like", str(dataset), "--splits", "test", "--perception-noise", "0",
+                 "--out", str(out), "--quiet"]) == 0
+    base, variant = load_manifest(dataset), load_manifest(out)
+    assert [e["source"] for e in variant["sources"]] == [e["source"] for e in base["sources"] if e["split"] == "test"]
+    assert variant["config"]["perception_noise"] == 0.0 and variant["config"]["warmup"] == base["config"]["warmup"]
+    a, b = load_split(dataset, "test", "short"), load_split(out, "test", "short")
+    np.testing.assert_array_equal(a.node_hist, b.node_hist)  # the same SUMO run
+    np.testing.assert_array_equal(a.future, b.future)
+    p = b.node_probs[b.node_valid]
+    assert np.all((p == 0) | (p == 1)) and not np.array_equal(a.node_probs, b.node_probs)  # one-hot now
+
+
+@pytest.mark.sumo
+def test_load_split_draws_a_seeded_share_of_every_shard(dataset):
+    full = load_split(dataset, "train", "long")
+    part = load_split(dataset, "train", "long", max_samples=len(full) // 2, seed=3)
+    again = load_split(dataset, "train", "long", max_samples=len(full) // 2, seed=3)
+    assert abs(len(part) - len(full) // 2) <= 2 and np.array_equal(part.origin, again.origin)

@@ -14,7 +14,8 @@ import torch
 
 from sumo_uasmpc.prediction.base import Predictor
 from sumo_uasmpc.prediction.cvae import CVAE, ModelConfig
-from sumo_uasmpc.prediction.learned import LearnedPredictor, default_checkpoint
+from sumo_uasmpc.prediction.learned import DEFAULT_MODE_RULE, LearnedPredictor, default_checkpoint, gmm_arrays
+from sumo_uasmpc.prediction.modes import ModeRule
 from sumo_uasmpc.prediction.registry import make_predictor
 from sumo_uasmpc.prediction.training import TrainConfig, save_checkpoint
 from sumo_uasmpc.types import CLASSES, AgentState, EgoState, GMMPrediction, Horizon, Observation
@@ -28,9 +29,9 @@ def checkpoints(tmp_path_factory) -> dict[str, Path]:
     """Untrained models with random (non-trivial) output layers, both variants, short horizon."""
     out = tmp_path_factory.mktemp("learned")
     paths = {}
-    for name, use_probs in (("trajectron", False), ("haicu", True)):
+    for name, mode in (("trajectron", "argmax"), ("haicu", "probs")):
         torch.manual_seed(3)
-        cfg = ModelConfig(future_steps=10, future_dt=0.3, use_class_probs=use_probs)
+        cfg = ModelConfig(future_steps=10, future_dt=0.3, class_input=mode)
         model = CVAE(cfg)
         with torch.no_grad():
             model.dec_out.weight.normal_(0, 0.3)
@@ -72,9 +73,11 @@ def test_predictions_are_valid_gmms_for_a_hand_built_observation(checkpoints, na
     obs = _observation()
     out = pred.predict(obs, SHORT)
     assert [p.agent_id for p in out] == [a.agent_id for a in obs.agents]
+    rule = DEFAULT_MODE_RULE
     for p, ag in zip(out, obs.agents):
         assert isinstance(p, GMMPrediction)  # its constructor checks SPD and normalisation
-        assert p.num_modes == 6 and p.steps == SHORT.steps and p.dt == SHORT.dt
+        assert 1 <= p.num_modes <= rule.max_modes and p.steps == SHORT.steps and p.dt == SHORT.dt
+        assert np.all(np.diff(p.weights) <= 0)  # most likely first
         assert np.linalg.eigvalsh(p.covs).min() > 0
         assert np.isclose(p.weights.sum(), 1.0)
         # world frame: forecasts start near the agent, not near the world origin
@@ -104,22 +107,44 @@ def test_world_frame_transform_is_equivariant(checkpoints):
 
 
 def test_haicu_reads_the_class_probability_history(checkpoints):
-    """The predictor buffers class probabilities: an agent perceived as a truck for the last
-    second gets another forecast than one perceived as a car, even with the same current vector."""
-    car = np.eye(len(CLASSES))[0]
-    truck = np.eye(len(CLASSES))[1]
+    """The predictor buffers class probabilities: an agent perceived for the last second with
+    another vector gets another forecast, even with the same current vector. Trajectron-style
+    reads only the most likely class: a vector with the same argmax changes nothing for it."""
+    eye = np.eye(len(CLASSES))
+    sure_car = eye[0]
+    unsure_car = 0.55 * eye[0] + 0.45 * eye[1]  # still a car by argmax
+    truck = eye[1]
     results = {}
     for name in ("trajectron", "haicu"):
-        for label, earlier in (("car", car), ("truck", truck)):
-            pred = LearnedPredictor(checkpoints[name], name)
+        for label, earlier in (("car", sure_car), ("unsure", unsure_car), ("truck", truck)):
+            pred = LearnedPredictor(checkpoints[name], name, mode_rule=ModeRule())
             for k in range(11):  # 1 s of steps: earlier vector, then the current one
                 obs = _observation(9.0 + 0.1 * k)
-                probs = car if k == 10 else earlier
+                probs = sure_car if k == 10 else earlier
                 agents = (dataclasses.replace(obs.agents[0], class_probs=probs),) + obs.agents[1:]
                 out = pred.predict(dataclasses.replace(obs, agents=agents), SHORT)
             results[name, label] = out[0].means
-    assert np.allclose(results["trajectron", "car"], results["trajectron", "truck"])
-    assert not np.allclose(results["haicu", "car"], results["haicu", "truck"], atol=1e-4)
+    assert np.allclose(results["trajectron", "car"], results["trajectron", "unsure"])
+    assert not np.allclose(results["trajectron", "car"], results["trajectron", "truck"], atol=1e-4)
+    assert not np.allclose(results["haicu", "car"], results["haicu", "unsure"], atol=1e-4)
+
+
+def test_decoding_only_the_kept_modes_gives_exactly_their_full_decoding(checkpoints):
+    from sumo_uasmpc.prediction.features import ObservationBuffer, features_from_observation
+
+    obs = _observation()
+    pred = LearnedPredictor(checkpoints["haicu"], "haicu")
+    ck = pred.checkpoint_for(SHORT)
+    buffer = ObservationBuffer()
+    buffer.update(obs)
+    batch = features_from_observation(obs, buffer, ck.feature_config, 0.3, 10)
+    w_all, idx_all, m_all, c_all = gmm_arrays(ck.model, batch)
+    w, idx, m, c = gmm_arrays(ck.model, batch, top=3)
+    assert idx.shape == (len(batch), 3) and np.array_equal(w, w_all)
+    for i in range(len(batch)):
+        assert np.all(np.diff(w[i, idx[i]]) <= 0)
+        np.testing.assert_allclose(m[i], m_all[i, idx[i]], atol=1e-5)
+        np.testing.assert_allclose(c[i], c_all[i, idx[i]], rtol=1e-5, atol=1e-7)
 
 
 def test_mismatches_and_missing_files_give_clear_errors(checkpoints, tmp_path: Path):
@@ -178,28 +203,33 @@ def test_committed_checkpoint_is_small_and_documents_its_training(name):
     assert path.is_file() and path.stat().st_size < 1_000_000
     ck = load_checkpoint(path)
     variant, hname = name.split("_")
-    assert ck.model_config.use_class_probs == (variant == "haicu")
+    assert ck.model_config.class_input == {"trajectron": "argmax", "haicu": "probs"}[variant]
     h = Horizon.named(hname)
     assert (ck.model_config.future_steps, ck.model_config.future_dt) == (h.steps, h.dt)
     assert math.isfinite(ck.val_metrics["nll"]) and ck.val_metrics["count"] > 1000
-    assert ck.train_config["max_seconds"] > 0
     record = torch.load(path, weights_only=True)["training"]
     assert record["predictor"] == variant and record["horizon"] == hname
-    assert 0 < record["train_seconds"] <= 480  # the 2-core budget
+    assert record["stopped_by"] in ("patience", "max_iterations") and record["train_samples"] >= 100_000
     assert ck.val_metrics["nll"] < record["initial_val_nll"] - 1.0  # training helped a lot
+    # the same stopping rule for both variants of a horizon
+    other = DEFAULT_CHECKPOINT_DIR / f"{'haicu' if variant == 'trajectron' else 'trajectron'}_{hname}.pt"
+    rule = ("max_iterations", "eval_every", "patience", "min_delta", "batch_size")
+    assert {k: ck.train_config[k] for k in rule} == {k: load_checkpoint(other).train_config[k] for k in rule}
+    # and a fitted calibration under the predictors' mode rule
+    assert ck.calibration is not None and ModeRule.from_dict(ck.calibration["mode_rule"]) == DEFAULT_MODE_RULE
 
 
 @pytest.fixture(scope="module")
 def held_out(tmp_path_factory) -> dict:
-    """A small test split simulated here: seeds and a density the dataset never used, on the
-    two suite layouts with the most classes; perception as in the closed loop (informative)."""
+    """A small test split simulated here: two standard-suite scenarios with their own seeds,
+    which the dataset (seeds 1000+) never used; perception as in the closed loop."""
     from sumo_uasmpc.datasets.recording import DatasetConfig, Source, build_source
     from sumo_uasmpc.prediction.evaluation import complete_futures
     from sumo_uasmpc.prediction.features import TrajectoryBatch
 
     out = tmp_path_factory.mktemp("held_out")
-    cfg = DatasetConfig(duration=90.0, warmup=10.0, sample_every=1.5)
-    sources = [Source("suite:four_way_signalized", 101, 220.0), Source("suite:t_junction", 102, 220.0)]
+    cfg = DatasetConfig(duration=90.0, warmup=10.0, sample_every=1.0)
+    sources = [Source("four_way_signalized:left", 110, "high"), Source("arterial:straight", 137, "high")]
     for src in sources:
         build_source(src, out, cfg)
     return {h: complete_futures(TrajectoryBatch.concat(
@@ -225,7 +255,7 @@ def test_paper_ordering_on_held_out_traffic(held_out, hname):
     constant-velocity NLL is far worse than both, on the committed checkpoints."""
     batch = held_out[hname]
     assert len(batch) > 500
-    assert set(np.unique(batch.node_class)) == set(range(len(CLASSES)))  # every class, pedestrians too
+    assert len(np.unique(batch.node_class)) >= 5  # pedestrians, bicycles and vehicles
     nll = _nlls(batch)
     diff = nll["trajectron"] - nll["haicu"]  # paired over the same samples
     se = diff.std(ddof=1) / math.sqrt(len(diff))
@@ -256,4 +286,4 @@ def test_learned_predictor_drives_the_closed_loop(name, tmp_path, tmp_path_facto
     assert (steps["fallback"] == "none").mean() > 0.9
     assert result.summary["at_fault_collisions"] == 0
     preds = pd.read_parquet(tmp_path / "run" / "predictions.parquet")
-    assert len(preds) > 0 and (preds["modes"] == 6).all()  # the CVAE's K modes reached the planner
+    assert len(preds) > 0 and preds["modes"].between(1, DEFAULT_MODE_RULE.max_modes).all()  # the mode rule's

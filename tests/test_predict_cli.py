@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 from pathlib import Path
 
 import pytest
@@ -13,13 +14,14 @@ from sumo_uasmpc.cli import EXIT_BAD_INPUT, main
 from sumo_uasmpc.prediction.training import load_checkpoint
 
 ROOT = Path(__file__).resolve().parent.parent
-TINY_MODEL = {"latent_k": 3, "node_hidden": 8, "edge_hidden": 8, "future_hidden": 4, "dec_hidden": 16}
+TINY_MODEL = {"latent_k": 4, "node_hidden": 8, "edge_hidden": 8, "future_hidden": 4, "p_hidden": 8, "dec_hidden": 8,
+              "dec_input": 4}
 
 
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("cli") / "data"
-    code = main(["dataset", "--scenarios", "four_way_priority", "--seeds", "0-2", "--densities", "400",
+    code = main(["dataset", "--scenarios", "four_way_signalized:left", "--seeds", "1000-1002", "--densities", "400",
                  "--duration", "30", "--warmup", "3", "--sample-every", "0.5", "--out", str(out), "--quiet"])
     assert code == 0
     return out
@@ -28,7 +30,8 @@ def tiny_data(tmp_path_factory) -> Path:
 def _config(tmp_path: Path, data: Path, **changes) -> Path:
     cfg = {"predictor": "haicu", "horizon": "short", "data": str(data), "out": str(tmp_path / "m.pt"),
            "max_val_samples": 300, "model": dict(TINY_MODEL),
-           "train": {"epochs": 3, "batch_size": 64, "lr": 0.005, "kl_crossover": 5, "kl_divisor": 2}}
+           "train": {"max_iterations": 60, "eval_every": 20, "batch_size": 64, "lr": 0.005, "kl_crossover": 5,
+                     "kl_divisor": 2, "clip_crossover": 5, "clip_divisor": 2}}
     for key, value in changes.items():
         node = cfg
         *parents, last = key.split(".")
@@ -41,37 +44,57 @@ def _config(tmp_path: Path, data: Path, **changes) -> Path:
 
 
 @pytest.mark.sumo
-def test_train_then_evaluate_on_a_tiny_dataset(tiny_data, tmp_path, capsys):
+def test_train_calibrate_then_evaluate_on_a_tiny_dataset(tiny_data, tmp_path, capsys):
     torch.set_num_threads(1)
     cfg = _config(tmp_path, tiny_data)
     assert main(["train", str(cfg), "--quiet"]) == 0
     ck = load_checkpoint(tmp_path / "m.pt")
-    assert ck.model_config.use_class_probs and ck.model_config.latent_k == 3
-    assert ck.val_metrics["count"] > 0 and "nll" in ck.val_metrics
-    assert ck.train_config["epochs"] == 3
+    assert ck.model_config.class_input == "probs" and ck.model_config.latent_k == 4
+    assert ck.val_metrics["count"] > 0 and "nll" in ck.val_metrics and ck.calibration is None
+    assert ck.train_config["max_iterations"] == 60
     record = torch.load(tmp_path / "m.pt", weights_only=True)["training"]
     assert record["predictor"] == "haicu" and record["train_seconds"] >= 0 and len(record["history"]) == 3
+    assert record["iterations"] == 60 and record["samples_per_second"] > 0
     assert record["history"][-1]["val_nll"] < record["initial_val_nll"]  # it learned something
+
+    cv_file = tmp_path / "cv.json"
+    code = main(["calibrate", "--predictors", "constant_velocity,haicu", "--horizon", "3", "--data", str(tiny_data),
+                 "--checkpoint", f"haicu={tmp_path / 'm.pt'}", "--cv-calibration", str(cv_file), "--quiet"])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "haicu (short): factors" in printed and "constant_velocity (short)" in printed
+    cal = load_checkpoint(tmp_path / "m.pt").calibration
+    assert len(cal["scales"]) == 10 and cal["fitted_on"]["split"] == "val"
+    assert cal["metrics"]["ECE_after"] <= cal["metrics"]["ECE_before"] + 0.01
+    assert set(json.loads(cv_file.read_text())) == {"short"}
 
     out = tmp_path / "eval"
     code = main(["evaluate", "--predictors", "constant_velocity,haicu", "--horizon", "3", "--data", str(tiny_data),
-                 "--out", str(out), "--checkpoint", f"haicu={tmp_path / 'm.pt'}", "--ece-samples", "200", "--quiet"])
+                 "--out", str(out), "--checkpoint", f"haicu={tmp_path / 'm.pt'}", "--ece-samples", "200",
+                 "--calibrated", "--cv-calibration", str(cv_file), "--quiet"])
     assert code == 0
     table = (out / "table.md").read_text()
     assert "| constant_velocity |" in table and "| haicu |" in table and "minADE_5" in table and "±" in table
     rows = list(csv.DictReader((out / "table.csv").open()))
-    assert [r["predictor"] for r in rows] == ["constant_velocity", "haicu"]
+    names = ["constant_velocity", "constant_velocity+calibrated", "haicu", "haicu+calibrated"]
+    assert [r["predictor"] for r in rows] == names
     for r in rows:
         assert float(r["ECE"]) >= 0 and float(r["minADE_5"]) <= float(r["minFDE_5"]) + 1e-9
         assert int(r["count"]) > 20
     assert float(rows[0]["Entropy"]) == pytest.approx(-1.0742, abs=1e-3)  # ln(2 pi e 0.02)
+    results = json.loads((out / "metrics.json").read_text())["results"]
+    assert set(results) == set(names)
+    for name in ("constant_velocity", "haicu"):  # the calibrated rows: same keys, plus the factors
+        assert set(results[name]) | {"scales"} == set(results[f"{name}+calibrated"])
+        assert len(results[f"{name}+calibrated"]["NLL"]) == 2 and len(results[f"{name}+calibrated"]["scales"]) == 10
+    assert results["haicu+calibrated"]["scales"] == pytest.approx(cal["scales"])
     assert (out / "calibration.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "wrote" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(
     "change, field",
-    [({"model.latnt_k": 3}, "model.latnt_k"), ({"train.lr": -1.0}, "train.lr"),
+    [({"model.latnt_k": 3}, "model.latnt_k"), ({"train.lr": -1.0}, "train.lr"), ({"train.epochs": 3}, "train.epochs"),
      ({"predictor": "lstm"}, "predictor"), ({"extra": 1}, "extra"), ({"horizon": "medium"}, "horizon")],
 )
 def test_bad_training_config_exits_2_naming_file_and_field(tmp_path, capsys, change, field):
@@ -93,7 +116,9 @@ def test_training_config_with_missing_data_and_bad_cli_input_exit_2(tmp_path, ca
     assert "kalman" in capsys.readouterr().err
     assert main(["dataset", "--scenarios", "nowhere", "--out", str(tmp_path / "d")]) == EXIT_BAD_INPUT
     assert "nowhere" in capsys.readouterr().err
-    assert main(["dataset", "--scenarios", "four_way_priority", "--seeds", "3-1",
+    assert main(["dataset", "--scenarios", "nowhere:left", "--out", str(tmp_path / "d")]) == EXIT_BAD_INPUT
+    assert "nowhere" in capsys.readouterr().err  # an unknown layout, named by the scenario generator
+    assert main(["dataset", "--scenarios", "four_way_priority:left", "--seeds", "3-1",
                  "--out", str(tmp_path / "d")]) == EXIT_BAD_INPUT
     assert "--seeds" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
@@ -106,4 +131,7 @@ def test_committed_training_configs_are_valid(name):
     cfg = load_train_config(ROOT / "configs" / "train" / f"{name}.yaml")
     assert f"{cfg.predictor}_{cfg.horizon}" == name
     assert cfg.out == Path(f"sumo_uasmpc/prediction/checkpoints/{name}.pt")
-    assert 0 < cfg.train.max_seconds <= 480  # fits the 2-core budget
+    # every setting but predictor, horizon and out is the same in all four: one budget rule
+    ref = load_train_config(ROOT / "configs" / "train" / "haicu_short.yaml")
+    assert cfg.model == ref.model and cfg.train == ref.train and cfg.max_train_samples == ref.max_train_samples
+    assert cfg.train.max_seconds == 0 and cfg.train.patience >= 1

@@ -81,11 +81,14 @@ class ScenarioConfig(_Strict):
 
 class PredictorConfig(_Strict):
     """Which predictor forecasts the neighbours. ``sigma2`` [m^2] is the constant-velocity
-    model's fixed per-step variance (the paper's 0.02)."""
+    model's fixed per-step variance (the paper's 0.02). ``calibration: fitted`` multiplies the
+    predictor's step-t covariances by the factors ``sumo-uasmpc calibrate`` fitted (before the
+    planner's alpha); ``none`` uses them as the predictor gives them."""
 
     name: Literal["constant_velocity", "trajectron", "haicu"] = "constant_velocity"
     sigma2: float = Field(default=0.02, gt=0)
     checkpoint: Optional[Path] = None
+    calibration: Literal["none", "fitted"] = "none"
 
 
 class PlannerConfig(_Strict):

@@ -11,9 +11,10 @@ and the dotted field)::
     max_train_samples: 80000  # random subset (seeded) of the train split; null = all
     max_val_samples: 6000     # random subset of the val split; null = all
     threads: 1                # torch.set_num_threads
-    model: {...}              # ModelConfig overrides (widths, latent_k, covariance floor, ...)
-    train: {...}              # TrainConfig fields (epochs, batch_size, lr, KL schedule, seed,
-                              #  max_seconds wall-time budget)
+    model: {...}              # ModelConfig overrides (widths, latent_k, covariance floor, dropout)
+    train: {...}              # TrainConfig fields (batch_size, lr, KL schedule and free bits,
+                              #  mutual information, logit clip, max_iterations, eval_every,
+                              #  patience, min_delta: the early-stopping rule; seed)
 
 Relative ``data`` and ``out`` paths resolve against the current working directory.
 """
@@ -36,33 +37,45 @@ class _Strict(BaseModel):
 
 
 class ModelSection(_Strict):
-    """Architecture overrides (``cvae.ModelConfig``; the shapes and dt come from the data)."""
+    """Architecture overrides (``cvae.ModelConfig``; the shapes, dt and class input come from
+    the data and the predictor)."""
 
-    latent_k: int = Field(default=6, ge=1, le=32)
+    latent_k: int = Field(default=25, ge=1, le=64)
     node_hidden: int = Field(default=32, ge=4, le=512)
     edge_hidden: int = Field(default=32, ge=4, le=512)
-    future_hidden: int = Field(default=16, ge=4, le=512)
-    dec_hidden: int = Field(default=64, ge=4, le=512)
+    future_hidden: int = Field(default=32, ge=4, le=512)
+    p_hidden: int = Field(default=32, ge=4, le=512)
+    dec_hidden: int = Field(default=32, ge=4, le=512)
+    dec_input: int = Field(default=16, ge=1, le=512)
     cov_floor: float = Field(default=5e-4, gt=0, description="[m^2]")
-    log_sigma_min: float = -6.0
-    log_sigma_max: float = 2.0
+    rnn_dropout: float = Field(default=0.25, ge=0, lt=1)
+    mlp_dropout: float = Field(default=0.1, ge=0, lt=1)
 
 
 class TrainSection(_Strict):
-    """Optimisation settings (``training.TrainConfig``)."""
+    """Optimisation and stopping settings (``training.TrainConfig``)."""
 
-    epochs: int = Field(default=20, ge=1)
-    batch_size: int = Field(default=128, ge=1)
+    batch_size: int = Field(default=256, ge=1, le=65536)
     lr: float = Field(default=3e-3, gt=0)
     lr_decay: float = Field(default=0.9999, gt=0, le=1)
+    min_lr: float = Field(default=1e-5, gt=0)
     grad_clip: float = Field(default=1.0, ge=0)
     kl_start: float = Field(default=0.0, ge=0)
-    kl_max: float = Field(default=1.0, ge=0)
+    kl_max: float = Field(default=100.0, ge=0)
     kl_crossover: float = 400.0
-    kl_divisor: float = Field(default=40.0, gt=0)
-    mi_weight: float = Field(default=0.0, ge=0)
+    kl_divisor: float = Field(default=100.0, gt=0)
+    kl_min: float = Field(default=0.07, ge=0)
+    mi_weight: float = Field(default=1.0, ge=0)
+    clip_start: float = Field(default=0.05, gt=0)
+    clip_final: float = Field(default=5.0, gt=0)
+    clip_crossover: float = 300.0
+    clip_divisor: float = Field(default=60.0, gt=0)
+    max_iterations: int = Field(default=60000, ge=1, le=10_000_000)
+    eval_every: int = Field(default=500, ge=1)
+    patience: int = Field(default=8, ge=1)
+    min_delta: float = Field(default=0.005, ge=0, description="[nats]")
     seed: int = Field(default=0, ge=0)
-    max_seconds: float = Field(default=0.0, ge=0, description="[s] wall-time budget, 0 = none")
+    max_seconds: float = Field(default=0.0, ge=0, description="[s] safety cap on wall time, 0 = none")
 
 
 class TrainFileConfig(_Strict):

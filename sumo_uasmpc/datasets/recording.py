@@ -1,135 +1,54 @@
 """Offline training data for the learned predictors: SUMO runs -> ``TrajectoryBatch`` shards.
 
-A *source* is one SUMO run: a scenario network, a traffic seed (also SUMO's seed and the
-perception model's seed) and a density [veh/h/lane]. For each source :func:`build_source`
+For each :class:`~sumo_uasmpc.datasets.sources.Source` :func:`build_source`
 
-1. writes the background traffic with :func:`write_dataset_traffic` (xml.etree): the
-   scenario's own departures and routes, but the vehicle types re-drawn from a mix of all six
-   classes with clearly different behaviour (:data:`DATASET_VTYPES`: sizes, maximum speeds,
-   accelerations, driver imperfection, junction impatience), heavy vehicles (truck, bus) only
-   on straight-through routes, pedestrians multiplied where the network has crossings;
-2. runs SUMO with the bridge (the ego is SUMO-driven, ``controlled=False``, departing at 0 s)
+1. generates the suite scenario (``sumo_uasmpc.scenarios.generate_scenario``) with the source's
+   layout, manoeuvre, density and seed: the suite's own traffic, vTypes and class mix, so the
+   predictors learn the traffic the closed loop is scored on;
+2. runs SUMO with the bridge (SUMO drives every vehicle, the ego included, departing at 0 s)
    and records *every* agent of the network at every 0.1 s step (``SumoBridge.all_agents`` and
-   the ego's state), with perceived class probabilities from a seeded
-   :class:`~sumo_uasmpc.sim.perception.PerceptionModel` (the closed loop's defaults);
+   the ego's state) for the scenario's traffic window (ego depart + time limit), with perceived
+   class probabilities from a seeded :class:`~sumo_uasmpc.sim.perception.PerceptionModel`;
 3. turns the tracks into samples (``features.samples_from_tracks``: 2 s history, up to 8
    neighbours, future 10 x 0.3 s "short" and 10 x 0.8 s "long"), one sample per agent every
-   ``sample_every`` seconds, and writes ``<out>/shards/<source>.<short|long>.npz``
-   atomically (temporary file + ``os.replace``).
+   ``sample_every`` seconds after ``warmup``, written atomically to
+   ``<out>/shards/<source>.<short|long>.npz``.
 
-A source whose two shard files exist is skipped, so an interrupted build resumes where it
-stopped. The split is by source group (scenario, seed), never by sample: every density of a
-(scenario, seed) lands in the same split (:func:`assign_splits`). ``manifest.json`` lists the
-sources, their split, seeds, densities, sample counts per horizon and class, and the settings.
-
-Scenarios are named like ``four_way_priority`` (a default scenario: ``scenario.py``'s network,
-its traffic re-typed; no sidewalks, so no pedestrians) or ``suite:LAYOUT[:MANEUVER]`` (a
-layout of ``sumo.suite``, generated with ``suite.generate_scenario``; ``four_way_signalized``
-has sidewalks and crossings, so pedestrians). ``--suite FILE`` takes the scenarios of a suite
-file (each entry's layout and manoeuvre; densities and seeds come from the command line).
+:func:`build_dataset` skips a source whose two shards exist, so an interrupted build resumes
+where it stopped, and rewrites ``manifest.json`` after every source (sources, split, seeds,
+densities, sample counts per horizon and class, settings, build seconds).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import math
-import os
-import random
-import re
 import tempfile
-import xml.etree.ElementTree as ET
-from collections.abc import Sequence
+import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
-from sumo_uasmpc.files import write_bytes
+from sumo_uasmpc.datasets.sources import SPLITS, Source, assign_splits
+from sumo_uasmpc.datasets.store import (
+    DATASET_FORMAT,
+    HORIZONS,
+    MANIFEST_NAME,
+    load_manifest,
+    save_batch,
+    shard_path,
+    write_manifest,
+)
 from sumo_uasmpc.prediction.features import FeatureConfig, SceneTracks, TrajectoryBatch, samples_from_tracks
 from sumo_uasmpc.types import CLASSES, AgentState, EgoState
 
-__all__ = [
-    "DATASET_VTYPES",
-    "HORIZONS",
-    "MANIFEST_NAME",
-    "DatasetConfig",
-    "Source",
-    "assign_splits",
-    "build_dataset",
-    "build_source",
-    "load_manifest",
-    "load_split",
-    "record_tracks",
-    "write_dataset_traffic",
-]
+__all__ = ["DatasetConfig", "build_dataset", "build_source", "record_tracks", "scenario_for"]
 
 log = logging.getLogger(__name__)
-
-MANIFEST_NAME = "manifest.json"
-DATASET_FORMAT = 1
-#: Horizon name -> (future dt [s], future steps): the paper's 3 s and 8 s horizons.
-HORIZONS: dict[str, tuple[float, int]] = {"short": (0.3, 10), "long": (0.8, 10)}
-SPLITS: tuple[str, ...] = ("train", "val", "test")
-
-#: Vehicle and person types of the dataset traffic (SUMO Krauss). Sizes [m], accel/decel
-#: [m/s^2], maxSpeed [m/s], speedFactor/speedDev (mean and spread of the desired speed as a
-#: fraction of the limit), sigma (driver imperfection), jmTimegapMinor [s] (gap a yielding
-#: driver accepts), impatience. The classes differ clearly: trucks and buses are long, slow to
-#: accelerate and below the limit; motorcycles accelerate hard and ride above it; bicycles
-#: ride at ~5 m/s; pedestrians walk on sidewalks and crossings at ~1.3 m/s.
-DATASET_VTYPES: dict[str, dict[str, str]] = {
-    "car": {"vClass": "passenger", "length": "4.5", "width": "1.8", "minGap": "2.5", "accel": "2.6",
-            "decel": "4.5", "emergencyDecel": "9", "maxSpeed": "50", "speedFactor": "1.0", "speedDev": "0.1",
-            "sigma": "0.5", "jmTimegapMinor": "1.5", "impatience": "0.2"},
-    "truck": {"vClass": "truck", "length": "12", "width": "2.5", "minGap": "3", "accel": "1.0", "decel": "3.5",
-              "emergencyDecel": "7", "maxSpeed": "22", "speedFactor": "0.85", "speedDev": "0.05",
-              "sigma": "0.3", "jmTimegapMinor": "3", "impatience": "0"},
-    "bus": {"vClass": "bus", "length": "12", "width": "2.5", "minGap": "3", "accel": "1.1", "decel": "3.5",
-            "emergencyDecel": "7", "maxSpeed": "20", "speedFactor": "0.8", "speedDev": "0.05", "sigma": "0.2",
-            "jmTimegapMinor": "3", "impatience": "0"},
-    "motorcycle": {"vClass": "motorcycle", "length": "2.2", "width": "0.9", "minGap": "1.5", "accel": "4.5",
-                   "decel": "7", "emergencyDecel": "10", "maxSpeed": "40", "speedFactor": "1.15",
-                   "speedDev": "0.15", "sigma": "0.7", "jmTimegapMinor": "1", "impatience": "0.6"},
-    "bicycle": {"vClass": "bicycle", "length": "1.8", "width": "0.65", "minGap": "0.5", "accel": "1.0",
-                "decel": "3", "emergencyDecel": "7", "maxSpeed": "5.5", "speedFactor": "1.0", "speedDev": "0.15",
-                "sigma": "0.6", "jmTimegapMinor": "2", "impatience": "0.3"},
-    "pedestrian": {"vClass": "pedestrian", "length": "0.3", "width": "0.5", "minGap": "0.25",
-                   "maxSpeed": "1.3", "speedDev": "0.15"},
-}
-#: Class shares of vehicles on straight-through routes and on turning routes (heavy vehicles
-#: only go straight: turning 12 m vehicles make SUMO's junction model produce contacts).
-MIX_STRAIGHT: dict[str, float] = {"car": 0.36, "truck": 0.14, "bus": 0.10, "motorcycle": 0.18, "bicycle": 0.22}
-MIX_TURN: dict[str, float] = {"car": 0.45, "motorcycle": 0.25, "bicycle": 0.30}
-#: Motorways (no bicycles allowed): mainline and ramp traffic.
-MIX_MOTORWAY_STRAIGHT: dict[str, float] = {"car": 0.55, "truck": 0.2, "bus": 0.07, "motorcycle": 0.18}
-MIX_MOTORWAY_MERGE: dict[str, float] = {"car": 0.75, "motorcycle": 0.25}
-#: Each person of the scenario's traffic walks this many times (copies shifted in time).
-PEDESTRIAN_COPIES = 2
-PEDESTRIAN_SHIFT = 7.3  # [s] between copies
-
-
-@dataclass(frozen=True)
-class Source:
-    """One SUMO run of the dataset: scenario name (see the module docstring), seed (traffic,
-    SUMO and perception), density [veh/h/lane]."""
-
-    scenario: str
-    seed: int
-    density: float
-
-    @property
-    def name(self) -> str:
-        """File-name-safe id ``<scenario>-d<density>-s<seed>``."""
-        scen = re.sub(r"[^A-Za-z0-9_.-]+", "_", self.scenario)
-        return f"{scen}-d{self.density:g}-s{self.seed}"
-
-    @property
-    def group(self) -> tuple[str, int]:
-        """The split unit: (scenario, seed)."""
-        return (self.scenario, self.seed)
 
 
 @dataclass(frozen=True)
@@ -156,102 +75,31 @@ class DatasetConfig:
     feature: FeatureConfig = field(default_factory=FeatureConfig)
 
     def __post_init__(self) -> None:
-        if self.duration is not None and not self.duration > 0:
-            raise ValueError(f"DatasetConfig.duration must be > 0 s, got {self.duration}")
+        if self.duration is not None and not (math.isfinite(self.duration) and 0 < self.duration <= 3600):
+            raise ValueError(f"DatasetConfig.duration must be in (0, 3600] s, got {self.duration}")
         if not self.sample_every > 0 or self.warmup < 0 or self.min_future < 1:
             raise ValueError("DatasetConfig: sample_every must be > 0, warmup >= 0, min_future >= 1")
+        if not 0 <= self.perception_noise <= 1:
+            raise ValueError(f"DatasetConfig.perception_noise must be in [0, 1], got {self.perception_noise}")
         if not (0 <= self.val_fraction < 1 and 0 <= self.test_fraction < 1
                 and self.val_fraction + self.test_fraction < 1):
             raise ValueError("DatasetConfig: val_fraction and test_fraction must be in [0, 1) with sum < 1")
 
-
-# ----------------------------------------------------------------------------- traffic
-
-
-def write_dataset_traffic(in_routes: Path, out: Path, seed: int, has_crossings: bool,
-                          motorway: bool = False) -> dict[str, int]:
-    """Rewrite a scenario's route file ``in_routes`` into ``out`` with the dataset class mix.
-
-    Keeps every route, departure time and person walk; replaces the vTypes by
-    :data:`DATASET_VTYPES`; re-draws each vehicle's type (seeded) from :data:`MIX_STRAIGHT` if
-    its route id names a straight movement, else :data:`MIX_TURN` (``motorway``: the
-    bicycle-free :data:`MIX_MOTORWAY_STRAIGHT` / :data:`MIX_MOTORWAY_MERGE`); with ``has_crossings``
-    every person walks :data:`PEDESTRIAN_COPIES` times (copies ``PEDESTRIAN_SHIFT`` s apart).
-    Written atomically; returns the count per class.
-    """
-    rng = random.Random(f"dataset-traffic|{seed}")
-    root = ET.parse(in_routes).getroot()
-    for el in list(root):
-        if el.tag in ("vType", "vTypeDistribution"):
-            root.remove(el)
-    types = [ET.Element("vType", {"id": cls, **attrs}) for cls, attrs in DATASET_VTYPES.items()]
-    items: list[tuple[float, int, str, ET.Element]] = []
-    counts = {c: 0 for c in CLASSES}
-    for el in list(root):
-        if el.tag not in ("vehicle", "person", "trip", "flow"):
-            continue
-        root.remove(el)
-        if el.tag == "person":
-            if not has_crossings:
-                continue
-            for k in range(PEDESTRIAN_COPIES):
-                cp = ET.fromstring(ET.tostring(el))
-                t = float(cp.get("depart", "0")) + k * PEDESTRIAN_SHIFT
-                cp.set("id", f"{el.get('id')}.c{k}")
-                cp.set("depart", f"{t:.1f}")
-                cp.set("type", "pedestrian")
-                items.append((t, 1, cp.get("id"), cp))
-                counts["pedestrian"] += 1
-            continue
-        route = el.get("route", "")
-        straight = "straight" in route
-        if motorway:
-            mix = MIX_MOTORWAY_STRAIGHT if straight else MIX_MOTORWAY_MERGE
-        else:
-            mix = MIX_STRAIGHT if straight else MIX_TURN
-        cls = rng.choices(list(mix), weights=list(mix.values()))[0]
-        el.set("type", cls)
-        if cls in ("bicycle", "truck", "bus"):
-            el.set("departSpeed", "desired")  # "max" would insert a bicycle at the road's limit
-        items.append((float(el.get("depart", "0")), 0, el.get("id", ""), el))
-        counts[cls] += 1
-    for i, t in enumerate(types):
-        root.insert(i, t)
-    for _t, _k, _id, el in sorted(items, key=lambda x: (x[0], x[1], x[2])):
-        root.append(el)  # SUMO wants departures sorted
-    root.insert(0, ET.Comment(f" dataset traffic (sumo_uasmpc.datasets.recording) from {Path(in_routes).name}, "
-                              f"seed {seed}: {counts} "))
-    ET.indent(root, space="    ")
-    write_bytes(Path(out), ET.tostring(root, encoding="UTF-8", xml_declaration=True) + b"\n")
-    return counts
+    @staticmethod
+    def from_dict(data: Mapping) -> "DatasetConfig":
+        """The config stored in a manifest (``dataclasses.asdict`` form)."""
+        d = dict(data)
+        d["feature"] = FeatureConfig(**d.get("feature", {}))
+        return DatasetConfig(**d)
 
 
-def _scenario_for(source: Source, work: Path):
-    """(Scenario with the dataset traffic, per-class vehicle counts) of ``source``, files in ``work``."""
-    from sumo_uasmpc.scenarios import defaults as scn
+def scenario_for(source: Source, work: Path):
+    """The runnable suite scenario of ``source`` (its folder written under ``work``).
+    ScenarioError naming the field for an unknown layout, manoeuvre or density."""
+    from sumo_uasmpc.scenarios import ScenarioSpec, generate_scenario
 
-    work.mkdir(parents=True, exist_ok=True)
-    if source.scenario.startswith("suite:"):
-        from sumo_uasmpc.scenarios import layouts, suite
-
-        parts = source.scenario.split(":")
-        layout = parts[1]
-        if layout not in layouts.LAYOUTS:
-            raise scn.ScenarioError("<dataset>", "scenarios", f"unknown suite layout {layout!r}; "
-                                    f"choose one of {sorted(layouts.LAYOUTS)}")
-        maneuver = parts[2] if len(parts) > 2 else layouts.LAYOUTS[layout][2][0]
-        spec = suite.ScenarioSpec(layout, maneuver, float(source.density), int(source.seed))
-        base = suite.generate_scenario(spec, work / "scenario", overwrite=True)
-        built = layouts.build_layout(layout)
-        crossings, motorway = bool(built.crossings), bool(built.motorway)
-        routes_in = base.route_files[0]
-    else:
-        base = scn.default_scenario(source.scenario)
-        routes_in = scn.write_default_traffic(source.scenario, work / "default.rou.xml", source.density, source.seed)
-        crossings = motorway = False
-    routes = work / "dataset.rou.xml"
-    counts = write_dataset_traffic(routes_in, routes, source.seed, crossings, motorway)
-    return dataclasses.replace(base, route_files=(routes,), density_veh_h_lane=float(source.density)), counts
+    spec = ScenarioSpec(source.layout, source.maneuver, source.density, source.seed)
+    return generate_scenario(spec, Path(work) / "scenario", overwrite=True)
 
 
 # ----------------------------------------------------------------------------- recording
@@ -307,95 +155,74 @@ def _ego_agent(e: EgoState) -> AgentState:
 
 def build_source(source: Source, out: Path, cfg: DatasetConfig) -> dict:
     """Simulate ``source`` and write its shards ``out/shards/<name>.<horizon>.npz`` (atomic).
-    Returns the manifest entry (counts per horizon and class, seconds, traffic mix)."""
-    import time
-
+    Returns the manifest entry (counts per horizon and class, agents, seconds)."""
     t0 = time.perf_counter()
-    shards = Path(out) / "shards"
     with tempfile.TemporaryDirectory(prefix=f"uasmpc-ds-{source.name}-") as tmp:
-        scenario, traffic = _scenario_for(source, Path(tmp))
+        scenario = scenario_for(source, Path(tmp))
         duration = cfg.duration if cfg.duration is not None else scenario.ego_depart + scenario.time_limit
         tracks = record_tracks(scenario, source.seed, duration, cfg)
     stride = max(1, int(round(cfg.sample_every / cfg.feature.obs_dt)))
     first = int(math.ceil(cfg.warmup / cfg.feature.obs_dt))
     steps = range(first, tracks.steps, stride)
     entry = {"source": source.name, "scenario": source.scenario, "seed": source.seed, "density": source.density,
-             "agents": len(tracks.agent_ids), "traffic": traffic, "samples": {}, "classes": {}}
-    shards.mkdir(parents=True, exist_ok=True)
+             "agents": len(tracks.agent_ids), "duration_s": duration,
+             "agents_by_class": {c: int((tracks.classes == i).sum()) for i, c in enumerate(CLASSES)},
+             "samples": {}, "classes": {}}
     for hname, (fdt, fsteps) in HORIZONS.items():
         batch = samples_from_tracks(tracks, fdt, fsteps, cfg.feature, steps=steps, min_future=cfg.min_future)
-        _save_batch(batch, shards / f"{source.name}.{hname}.npz")
+        save_batch(batch, shard_path(out, source.name, hname))
         entry["samples"][hname] = len(batch)
         entry["classes"][hname] = {c: int((batch.node_class == i).sum()) for i, c in enumerate(CLASSES)}
     entry["seconds"] = round(time.perf_counter() - t0, 2)
     return entry
 
 
-def _save_batch(batch: TrajectoryBatch, path: Path) -> None:
-    """``batch.save_npz`` to a temporary sibling, then ``os.replace`` (readers never see a part)."""
-    tmp = path.with_name(f".{path.stem}.tmp.npz")
-    batch.save_npz(tmp)
-    os.replace(tmp, path)
-
-
-# ----------------------------------------------------------------------------- splits + build
-
-
-def assign_splits(sources: Sequence[Source], val_fraction: float = 0.2, test_fraction: float = 0.2) -> dict[str, str]:
-    """Source name -> 'train' | 'val' | 'test', by (scenario, seed) group, never by sample.
-
-    Per scenario its seeds are sorted and rotated by the scenario's index, then the first
-    ``round(test_fraction * n)`` (at least 1 if n >= 3) go to test, the next
-    ``round(val_fraction * n)`` (at least 1 if n >= 3) to val, the rest to train; so every
-    scenario is in every split and all densities of one (scenario, seed) share a split.
-    """
-    scenarios = sorted({s.scenario for s in sources})
-    group_split: dict[tuple[str, int], str] = {}
-    for i, scen in enumerate(scenarios):
-        seeds = sorted({s.seed for s in sources if s.scenario == scen})
-        n = len(seeds)
-        rot = i % n
-        seeds = seeds[rot:] + seeds[:rot]
-        n_test = max(1 if n >= 3 and test_fraction > 0 else 0, int(round(test_fraction * n)))
-        n_val = max(1 if n >= 3 and val_fraction > 0 else 0, int(round(val_fraction * n)))
-        n_test, n_val = min(n_test, n - 1), min(n_val, max(n - 1 - n_test, 0))
-        for j, seed in enumerate(seeds):
-            group_split[(scen, seed)] = "test" if j < n_test else "val" if j < n_test + n_val else "train"
-    return {s.name: group_split[s.group] for s in sources}
+# ----------------------------------------------------------------------------- build
 
 
 def build_dataset(sources: Sequence[Source], out: Path, cfg: DatasetConfig = DatasetConfig(),
-                  progress: bool = True) -> dict:
+                  progress: bool = True, splits: Optional[Mapping[str, str]] = None) -> dict:
     """Build (or resume) the dataset of ``sources`` in ``out`` and write ``manifest.json``.
 
-    A source whose two shards exist already is skipped (its manifest entry is kept from the
-    previous manifest, or recounted from the shards). Returns the manifest.
+    ``splits``: source name -> split to use instead of :func:`assign_splits` (a perception
+    variant of another dataset keeps that dataset's split). A source whose two shards exist
+    already is skipped (its manifest entry is kept from the previous manifest, or recounted
+    from the shards). Returns the manifest.
     """
     from tqdm.auto import tqdm
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     names = [s.name for s in sources]
     if len(set(names)) != len(names):
         raise ValueError("dataset sources must be unique")
+    split_of = dict(splits) if splits is not None else assign_splits(sources, cfg.val_fraction, cfg.test_fraction)
+    missing = [n for n in names if split_of.get(n) not in SPLITS]
+    if missing:
+        raise ValueError(f"no split for sources {missing[:3]}")
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in (out / "shards").glob(".*.tmp"):  # a write that a killed build left behind
+        stale.unlink(missing_ok=True)
     previous = {}
     if (out / MANIFEST_NAME).is_file():
-        previous = {e["source"]: e for e in json.loads((out / MANIFEST_NAME).read_text()).get("sources", [])}
-    splits = assign_splits(sources, cfg.val_fraction, cfg.test_fraction)
+        try:
+            previous = {e["source"]: e for e in load_manifest(out).get("sources", [])}
+        except ValueError:
+            previous = {}
     entries = []
+    t0 = time.perf_counter()
     bar = tqdm(sources, desc="dataset", unit="run", disable=not progress)
     for src in bar:
         bar.set_postfix_str(src.name)
-        files = [out / "shards" / f"{src.name}.{h}.npz" for h in HORIZONS]
+        files = [shard_path(out, src.name, h) for h in HORIZONS]
         if all(f.is_file() for f in files):
             entry = previous.get(src.name) or _recount(src, files)
             log.info("skipping %s (shards present)", src.name)
         else:
             entry = build_source(src, out, cfg)
-        entries.append({**entry, "split": splits[src.name]})
-        _write_manifest(out, entries, cfg, sources)
+        entries.append({**entry, "split": split_of[src.name]})
+        _write(out, entries, cfg, sources, time.perf_counter() - t0)
     bar.close()
-    return _write_manifest(out, entries, cfg, sources)
+    return _write(out, entries, cfg, sources, time.perf_counter() - t0)
 
 
 def _recount(src: Source, files: Sequence[Path]) -> dict:
@@ -408,43 +235,26 @@ def _recount(src: Source, files: Sequence[Path]) -> dict:
     return entry
 
 
-def _write_manifest(out: Path, entries: list[dict], cfg: DatasetConfig, sources: Sequence[Source]) -> dict:
+def _write(out: Path, entries: list[dict], cfg: DatasetConfig, sources: Sequence[Source], seconds: float) -> dict:
     counts = {sp: {h: sum(e["samples"][h] for e in entries if e["split"] == sp) for h in HORIZONS} for sp in SPLITS}
+    by_class = {sp: {c: sum(e["classes"]["short"].get(c, 0) for e in entries if e["split"] == sp) for c in CLASSES}
+                for sp in SPLITS}
     manifest = {
         "format": DATASET_FORMAT,
         "horizons": {h: {"future_dt": dt, "future_steps": n} for h, (dt, n) in HORIZONS.items()},
         "scenarios": sorted({s.scenario for s in sources}),
         "seeds": sorted({s.seed for s in sources}),
-        "densities": sorted({s.density for s in sources}),
-        "density_unit": "veh/h/lane",
+        "densities": sorted({str(s.density) for s in sources}),
+        "density_unit": "suite level (low/medium/high) or veh/h/lane",
+        "traffic": "suite (sumo_uasmpc.scenarios.generate_scenario)",
         "split_by": "scenario and seed",
         "split": {sp: sorted({f"{e['scenario']}:s{e['seed']}" for e in entries if e["split"] == sp}) for sp in SPLITS},
         "counts": counts,
+        "short_samples_by_class": by_class,
         "config": dataclasses.asdict(cfg),
+        "build_seconds_this_session": round(seconds, 1),
+        "build_seconds_total": round(sum(e.get("seconds", 0.0) for e in entries), 1),
         "sources": entries,
         "complete": len(entries) == len(sources),
     }
-    write_bytes(out / MANIFEST_NAME, json.dumps(manifest, indent=2).encode() + b"\n")
-    return manifest
-
-
-def load_manifest(data_dir: Path) -> dict:
-    """The manifest of a dataset folder; FileNotFoundError naming it if absent."""
-    path = Path(data_dir) / MANIFEST_NAME
-    if not path.is_file():
-        raise FileNotFoundError(f"no dataset manifest at {path} (build it with `sumo-uasmpc dataset`)")
-    return json.loads(path.read_text())
-
-
-def load_split(data_dir: Path, split: str, horizon: str) -> TrajectoryBatch:
-    """All samples of ``split`` ('train' | 'val' | 'test') at ``horizon`` ('short' | 'long') of
-    the dataset in ``data_dir``, concatenated in manifest order. ValueError if there are none."""
-    if split not in SPLITS or horizon not in HORIZONS:
-        raise ValueError(f"split must be one of {SPLITS} and horizon one of {tuple(HORIZONS)}, "
-                         f"got {split!r}, {horizon!r}")
-    manifest = load_manifest(data_dir)
-    files = [Path(data_dir) / "shards" / f"{e['source']}.{horizon}.npz"
-             for e in manifest["sources"] if e["split"] == split and e["samples"][horizon] > 0]
-    if not files:
-        raise ValueError(f"{data_dir}: no {split} samples for the {horizon} horizon")
-    return TrajectoryBatch.concat([TrajectoryBatch.load_npz(f) for f in files])
+    return write_manifest(out, manifest)

@@ -37,7 +37,8 @@ from sumo_uasmpc.prediction.constant_velocity import PAPER_SIGMA2
 from sumo_uasmpc.prediction.features import TrajectoryBatch
 from sumo_uasmpc.types import CLASSES, GMMPrediction
 
-__all__ = ["METRIC_COLUMNS", "complete_futures", "constant_velocity_predictions", "evaluate_predictors",
+__all__ = ["CHI2_95", "METRIC_COLUMNS", "complete_futures", "constant_velocity_predictions", "ellipse_and_fde",
+           "evaluate_predictors", "keep_out_area", "predictions_for",
            "write_report"]
 
 log = logging.getLogger(__name__)
@@ -81,14 +82,83 @@ def constant_velocity_predictions(batch: TrajectoryBatch, sigma2: float = PAPER_
                  for i in range(len(batch)))
 
 
-def _predictions(name: str, batch: TrajectoryBatch, checkpoints: Mapping[str, Path]) -> tuple[GMMPrediction, ...]:
-    if name == "constant_velocity":
-        return constant_velocity_predictions(batch)
-    if name in ("trajectron", "haicu"):
-        from sumo_uasmpc.prediction.learned import LearnedPredictor
+def _predictor(name: str, checkpoints: Mapping[str, Path], batch: TrajectoryBatch, mode_rule, calibrated: bool):
+    from sumo_uasmpc.prediction.learned import LearnedPredictor
+    from sumo_uasmpc.types import Horizon
 
-        return LearnedPredictor(checkpoints.get(name), name=name).predict_batch(batch)
-    raise ValueError(f"unknown predictor {name!r}; choose from constant_velocity, trajectron, haicu")
+    if name not in ("trajectron", "haicu"):
+        raise ValueError(f"unknown predictor {name!r}; choose from constant_velocity, trajectron, haicu")
+    kwargs = {} if mode_rule is None else {"mode_rule": mode_rule}
+    return LearnedPredictor(checkpoints.get(name), name=name, calibration="fitted" if calibrated else "none",
+                            horizon=Horizon(batch.future_dt, batch.future_steps), **kwargs)
+
+
+def predictions_for(name: str, batch: TrajectoryBatch, checkpoints: Mapping[str, Path] | None = None,
+                    calibrated: bool = False, mode_rule=None, cv_calibration: Optional[Path] = None,
+                    ) -> tuple[tuple[GMMPrediction, ...], Optional[np.ndarray]]:
+    """The forecasts predictor ``name`` hands the planner for every sample of ``batch`` (world
+    frame) and the per-step covariance factors applied (None when not ``calibrated``): its mode
+    rule (``mode_rule`` overrides it; ``ModeRule()`` = every mode) and, with ``calibrated``,
+    its fitted factors (ValueError naming the file if it has none). Constant velocity:
+    :func:`constant_velocity_predictions`, calibration from ``cv_calibration`` (default the
+    shipped file)."""
+    from sumo_uasmpc.prediction.calibration import scale_prediction
+    from sumo_uasmpc.types import Horizon
+
+    horizon = Horizon(batch.future_dt, batch.future_steps)
+    if name == "constant_velocity":
+        preds = constant_velocity_predictions(batch)
+        if not calibrated:
+            return preds, None
+        from sumo_uasmpc.prediction.constant_velocity import CALIBRATION_FILE, ConstantVelocityPredictor
+
+        scales = ConstantVelocityPredictor(PAPER_SIGMA2, "fitted", cv_calibration or CALIBRATION_FILE).scales_for(horizon)
+        return tuple(scale_prediction(p, scales) for p in preds), scales
+    predictor = _predictor(name, checkpoints or {}, batch, mode_rule, calibrated)
+    return predictor.predict_batch(batch), predictor.scales_for(horizon)
+
+
+#: chi2.ppf(0.95, df=2) = -2 ln(0.05): the squared Mahalanobis radius of a 95 % ellipse.
+CHI2_95: float = -2.0 * math.log(0.05)
+
+
+def ellipse_and_fde(preds: Sequence[GMMPrediction], gts: Sequence[np.ndarray]) -> dict[str, float]:
+    """Size of the most likely mode's 95 % ellipse at the last step against the final errors:
+    medians over forecasts of its semi-major axis [m], of the final displacement of the most
+    likely mode's mean [m] and of the best of the top-5 means (minFDE_5) [m], and the ratios
+    semi-major / FDE."""
+    major, fde_ml = [], []
+    for p, g in zip(preds, gts):
+        top = int(np.argmax(p.weights))
+        lam = np.linalg.eigvalsh(p.covs[top, -1])[-1]
+        major.append(math.sqrt(CHI2_95 * lam))
+        fde_ml.append(float(np.linalg.norm(p.means[top, -1] - g[-1])))
+    fde_best = min_fde_batch(preds, gts, 5)
+    out = {"semi_major_95_median": float(np.median(major)), "fde_most_likely_median": float(np.median(fde_ml)),
+           "fde_best_of_5_median": float(np.median(fde_best))}
+    out["ratio_to_most_likely"] = out["semi_major_95_median"] / max(out["fde_most_likely_median"], 1e-9)
+    out["ratio_to_best_of_5"] = out["semi_major_95_median"] / max(out["fde_best_of_5_median"], 1e-9)
+    return out
+
+
+def keep_out_area(preds: Sequence[GMMPrediction], gts: Optional[Sequence[np.ndarray]] = None,
+                  step: int = -1) -> dict[str, float]:
+    """What the planner must keep out of: per forecast the sum over its modes of the 95 % ellipse
+    areas pi chi2_95 sqrt(det Sigma) [m^2] at one step (default the last; every mode is a
+    keep-out region at the same level, however light), median and mean over forecasts; with
+    ``gts``, ``coverage``: the share of ground-truth points (every step) inside at least one of
+    their forecast's 95 % ellipses."""
+    area = np.array([float(np.sum(math.pi * CHI2_95 * np.sqrt(np.linalg.det(p.covs[:, step])))) for p in preds])
+    out = {"median": float(np.median(area)), "mean": float(area.mean())}
+    if gts is not None:
+        inside = []
+        for p, g in zip(preds, gts):
+            d = g[None] - p.means  # (K, T, 2)
+            a, b, c = p.covs[..., 0, 0], p.covs[..., 0, 1], p.covs[..., 1, 1]
+            d2 = (c * d[..., 0] ** 2 - 2 * b * d[..., 0] * d[..., 1] + a * d[..., 1] ** 2) / (a * c - b * b)
+            inside.append((d2 <= CHI2_95).any(0))
+        out["coverage"] = float(np.mean(inside))
+    return out
 
 
 def evaluate_predictors(
@@ -98,38 +168,68 @@ def evaluate_predictors(
     ece_samples: int = 1000,
     seed: int = 0,
     progress: bool = True,
+    calibrated: bool = False,
+    all_modes: bool = False,
+    cv_calibration: Optional[Path] = None,
+    mode_rules: Sequence = (),
 ) -> dict[str, dict]:
     """Metrics of each predictor in ``names`` on ``batch`` (only complete futures are used;
     pass the output of :func:`complete_futures`). ``checkpoints``: predictor name -> file
-    (default: the committed checkpoint of the batch's horizon).
+    (default: the committed checkpoint of the batch's horizon). Rows: every name as it hands
+    forecasts to the planner (mode rule, no calibration); with ``calibrated`` also
+    ``<name>+calibrated`` (its fitted factors); with ``all_modes`` also ``<name>:all_modes``
+    (learned predictors with every latent mode, the model's full mixture); for every
+    ``modes.ModeRule`` in ``mode_rules`` also ``<name>[<rule>]`` (learned predictors, that rule
+    instead of their own, uncalibrated).
 
-    Returns name -> the ``metrics.prediction.evaluate_predictions`` keys (``minADE_5``,
-    ``minFDE_5``, ``NLL``, ``Entropy`` as (mean, se), ``ECE``, ``count``; the same definitions,
-    ECE from ``ece_samples`` draws per step with ``default_rng(seed)``) plus ``'calibration':
-    (tau, y)`` lists and ``'NLL_by_class': {class: (mean, count)}``.
+    Returns row name -> the ``metrics.prediction.evaluate_predictions`` keys (``minADE_5``,
+    ``minFDE_5``, ``NLL``, ``Entropy`` as (mean, se), ``ECE``, ``count``; ECE from
+    ``ece_samples`` draws per step with ``default_rng(seed)``) plus ``'calibration': (tau, y)``
+    lists, ``'NLL_by_class': {class: (mean, count)}``, ``'modes'`` (mean number of modes),
+    ``'ellipse'`` (:func:`ellipse_and_fde`) and, for calibrated rows, ``'scales'``.
     """
     from tqdm.auto import tqdm
+
+    from sumo_uasmpc.prediction.modes import ModeRule
 
     batch = complete_futures(batch)
     if len(batch) == 0:
         raise ValueError("no sample with a complete future to evaluate")
     gts = list(world_futures(batch))
+    rows: list[tuple[str, str, bool, object]] = []
+    for name in names:
+        rows.append((name, name, False, None))
+        if calibrated:
+            rows.append((f"{name}+calibrated", name, True, None))
+        if all_modes and name != "constant_velocity":
+            rows.append((f"{name}:all_modes", name, False, ModeRule()))
+        if name != "constant_velocity":
+            rows += [(f"{name}[{r.label()}]", name, False, r) for r in mode_rules]
     out: dict[str, dict] = {}
-    for name in tqdm(list(names), desc="evaluate", unit="predictor", disable=not progress):
-        preds = _predictions(name, batch, checkpoints or {})
-        per = nll_batch(preds, gts)
-        # the levels once, for ECE and the curve (as metrics.prediction.ece / calibration_curve)
-        rng = np.random.default_rng(seed)
-        levels = np.concatenate([hdr_levels(p, g, ece_samples, rng) for p, g in zip(preds, gts)])
-        ece, tau, y = ece_from_levels(levels)
-        res = {"minADE_5": summarise(min_ade_batch(preds, gts, 5)), "minFDE_5": summarise(min_fde_batch(preds, gts, 5)),
-               "NLL": summarise(per), "Entropy": summarise(entropy_batch(preds)), "ECE": ece, "count": len(preds),
-               "calibration": (tau.tolist(), y.tolist())}
-        res["NLL_by_class"] = {c: (float(per[batch.node_class == i].mean()), int((batch.node_class == i).sum()))
-                               for i, c in enumerate(CLASSES) if np.any(batch.node_class == i)}
-        out[name] = res
-        log.info("%s: NLL %.3f, ECE %.3f on %d samples", name, res["NLL"][0], res["ECE"], len(batch))
+    for row, name, cal, rule in tqdm(rows, desc="evaluate", unit="row", disable=not progress):
+        preds, scales = predictions_for(name, batch, checkpoints, cal, rule, cv_calibration)
+        out[row] = _metrics(preds, gts, batch, ece_samples, seed)
+        if scales is not None:
+            out[row]["scales"] = [float(v) for v in scales]
+        log.info("%s: NLL %.3f, ECE %.3f on %d samples", row, out[row]["NLL"][0], out[row]["ECE"], len(batch))
     return out
+
+
+def _metrics(preds, gts, batch: TrajectoryBatch, ece_samples: int, seed: int) -> dict:
+    per = nll_batch(preds, gts)
+    # the levels once, for ECE and the curve (as metrics.prediction.ece / calibration_curve)
+    rng = np.random.default_rng(seed)
+    levels = np.stack([hdr_levels(p, g, ece_samples, rng) for p, g in zip(preds, gts)])  # (N, T)
+    ece, tau, y = ece_from_levels(levels)
+    res = {"minADE_5": summarise(min_ade_batch(preds, gts, 5)), "minFDE_5": summarise(min_fde_batch(preds, gts, 5)),
+           "NLL": summarise(per), "Entropy": summarise(entropy_batch(preds)), "ECE": ece, "count": len(preds),
+           "calibration": (tau.tolist(), y.tolist()),
+           "ECE_by_step": [ece_from_levels(levels[:, t])[0] for t in range(levels.shape[1])],
+           "modes": float(np.mean([p.num_modes for p in preds])), "ellipse": ellipse_and_fde(preds, gts),
+           "keep_out_m2": keep_out_area(preds, gts)}
+    res["NLL_by_class"] = {c: (float(per[batch.node_class == i].mean()), int((batch.node_class == i).sum()))
+                           for i, c in enumerate(CLASSES) if np.any(batch.node_class == i)}
+    return res
 
 
 def _cell(value, with_se: bool, digits: int = 3) -> str:
@@ -139,49 +239,66 @@ def _cell(value, with_se: bool, digits: int = 3) -> str:
     return f"{value:.{digits}f}"
 
 
-def write_report(results: Mapping[str, dict], out: Path, title: str) -> dict[str, Path]:
-    """Write ``table.md`` (Markdown), ``table.csv`` (mean and se columns), ``metrics.json``
-    (everything, calibration curves included) and ``calibration.png`` into ``out``."""
+def write_report(results: Mapping[str, dict], out: Path, title: str, extra: Optional[dict] = None) -> dict[str, Path]:
+    """Write ``table.md`` (Markdown: the metrics, then the ellipse-vs-FDE check), ``table.csv``
+    (mean and se columns), ``metrics.json`` (everything, calibration curves included, plus
+    ``extra``) and ``calibration.png`` into ``out``, each atomically."""
+    import io
+
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from sumo_uasmpc.files import atomic_write, json_safe, write_bytes, write_text
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    header = ["predictor", *(h for _, h, _ in METRIC_COLUMNS), "N"]
+    header = ["predictor", *(h for _, h, _ in METRIC_COLUMNS), "modes", "keep-out [m²]", "coverage", "N"]
     lines = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for name, r in results.items():
-        cells = [name, *(_cell(r[k], se) for k, _, se in METRIC_COLUMNS), str(r["count"])]
+        cells = [name, *(_cell(r[k], se) for k, _, se in METRIC_COLUMNS), f"{r['modes']:.2f}",
+                 f"{r['keep_out_m2']['median']:.0f}", f"{r['keep_out_m2']['coverage']:.3f}", str(r["count"])]
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "Mean ± standard error over samples; ECE over all predicted points. Lower is better, "
-              "except entropy (lower = more confident)."]
+    lines += ["", "Mean ± standard error over samples; ECE over all predicted points; modes: mean number of "
+              "modes handed to the planner; keep-out: median over forecasts of the summed 95 % ellipse areas "
+              "of its modes at the last step; coverage: share of ground-truth points inside one of their "
+              "forecast's 95 % ellipses. Lower is better, except entropy (lower = more confident).", "",
+              "| predictor | 95 % semi-major, last step [m] | FDE most likely mode [m] | minFDE_5 [m] | "
+              "ratio (most likely) | ratio (best of 5) |", "|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        e = r["ellipse"]
+        lines.append(f"| {name} | {e['semi_major_95_median']:.2f} | {e['fde_most_likely_median']:.2f} | "
+                     f"{e['fde_best_of_5_median']:.2f} | {e['ratio_to_most_likely']:.2f} | "
+                     f"{e['ratio_to_best_of_5']:.2f} |")
+    lines += ["", "Medians over forecasts; the ellipse is the most likely mode's at the last step."]
     md = out / "table.md"
-    md.write_text("\n".join(lines) + "\n")
+    write_text(md, "\n".join(lines) + "\n")
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["predictor", *[c for k, _, se in METRIC_COLUMNS for c in ((k, f"{k}_se") if se else (k,))], "count"])
+    for name, r in results.items():
+        row: list = [name]
+        for k, _, se in METRIC_COLUMNS:
+            row += [f"{r[k][0]:.6g}", f"{r[k][1]:.6g}"] if se else [f"{r[k]:.6g}"]
+        w.writerow(row + [r["count"]])
     csv_path = out / "table.csv"
-    with csv_path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["predictor", *[c for k, _, se in METRIC_COLUMNS for c in ((k, f"{k}_se") if se else (k,))], "count"])
-        for name, r in results.items():
-            row: list = [name]
-            for k, _, se in METRIC_COLUMNS:
-                row += [f"{r[k][0]:.6g}", f"{r[k][1]:.6g}"] if se else [f"{r[k]:.6g}"]
-            w.writerow(row + [r["count"]])
+    write_text(csv_path, buf.getvalue())
     js = out / "metrics.json"
-    js.write_text(json.dumps({"title": title, "results": results}, indent=1) + "\n")
-    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    write_bytes(js, (json.dumps(json_safe({"title": title, "results": results, **(extra or {})}), indent=1) + "\n").encode())
+    fig, ax = plt.subplots(figsize=(4.8, 4.8))
     ax.plot([0, 1], [1, 0], "k--", lw=1, label="calibrated")
     for name, r in results.items():
         tau, y = r["calibration"]
-        ax.plot(tau, y, lw=2, label=f"{name} (ECE {r['ECE']:.3f})")
+        ax.plot(tau, y, lw=1.5, ls="--" if name.endswith("+calibrated") else "-", label=f"{name} (ECE {r['ECE']:.3f})")
     ax.set_xlabel("probability level τ")
     ax.set_ylabel("fraction of ground-truth points with level ≥ τ")
     ax.set_title("\n".join(textwrap.wrap(title, 60)), fontsize=8)
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     png = out / "calibration.png"
-    fig.savefig(png, dpi=120)
+    atomic_write(png, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
     plt.close(fig)
     return {"markdown": md, "csv": csv_path, "json": js, "plot": png}

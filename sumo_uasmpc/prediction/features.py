@@ -196,11 +196,18 @@ class TrajectoryBatch:
         )
 
     def save_npz(self, path: Path) -> None:
-        """Write the batch as a compressed ``.npz`` (float32/bool arrays; ~1 kB per sample)."""
+        """Write the batch as a compressed ``.npz`` (float32/bool arrays; ~1 kB per sample),
+        atomically (``sumo_uasmpc.files``: readers never see a partial file)."""
+        from sumo_uasmpc.files import atomic_write
+
         arrays = {n: getattr(self, n) for n in self.ARRAYS}
-        np.savez_compressed(
-            Path(path), **arrays, hist_dt=np.float64(self.hist_dt), future_dt=np.float64(self.future_dt)
-        )
+
+        def write(tmp: Path) -> None:
+            with open(tmp, "wb") as fh:  # a file object: numpy appends no '.npz' to the name
+                np.savez_compressed(fh, **arrays, hist_dt=np.float64(self.hist_dt),
+                                    future_dt=np.float64(self.future_dt))
+
+        atomic_write(Path(path), write)
 
     @staticmethod
     def load_npz(path: Path) -> "TrajectoryBatch":
@@ -275,7 +282,6 @@ def build_features(
     vel, acc, theta = _world_kinematics(positions, valid, headings, cfg)
     origin = positions[:, -1].astype(np.float64)  # (A, 2)
     c, s = np.cos(headings), np.sin(headings)
-    rot = np.stack([np.stack([c, s], -1), np.stack([-s, c], -1)], -2)  # (A, 2, 2) world -> frame
 
     # neighbours: nearest other candidates within the radius
     cand = np.ones(a, bool) if candidates is None else np.asarray(candidates, bool)
@@ -286,12 +292,18 @@ def build_features(
     nbr_idx = np.full((a, m), -1, dtype=np.int64)
     nbr_idx[:, : order.shape[1]] = np.where(order_ok, order, -1)
 
+    cf, sf = c[:, None, None, None], s[:, None, None, None]
+
+    def to_frame(v: np.ndarray) -> np.ndarray:  # (A, K, L, 2) world vectors -> the frames (R = rot)
+        x, y = v[..., 0:1], v[..., 1:2]
+        return np.concatenate([cf * x + sf * y, cf * y - sf * x], -1)
+
     def in_frames(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """States (A, K, L, D) of agents idx (A, K) in the frames of agents 0..A-1, and validity."""
         safe = np.maximum(idx, 0)
-        pos = np.einsum("aij,aktj->akti", rot, positions[safe] - origin[:, None, None])
-        v = np.einsum("aij,aktj->akti", rot, vel[safe])
-        ac = np.einsum("aij,aktj->akti", rot, acc[safe])
+        pos = to_frame(positions[safe] - origin[:, None, None])
+        v = to_frame(vel[safe])
+        ac = to_frame(acc[safe])
         rel = theta[safe] - headings[:, None, None]
         st = np.concatenate([pos, v, ac, np.sin(rel)[..., None], np.cos(rel)[..., None]], -1)
         vmask = valid[safe] & (idx >= 0)[..., None]
@@ -508,15 +520,22 @@ class ObservationBuffer:
         self._last_seen.clear()
         self._ego.clear()
 
-    def class_probs(self, agent_id: str, times: np.ndarray) -> np.ndarray:
-        """Class probabilities (len(times), C) of ``agent_id`` at ``times`` [s]."""
+    def class_probs(self, agent_id: str, times: np.ndarray, ticks: Optional[np.ndarray] = None) -> np.ndarray:
+        """Class probabilities (len(times), C) of ``agent_id`` at ``times`` [s] (``ticks``: the
+        same times as :meth:`ticks`, to compute them once for many agents)."""
         rec = self._probs.get(agent_id)
         if not rec:
             raise KeyError(f"no class probabilities recorded for agent {agent_id!r}")
-        keys = np.array(sorted(rec))
-        ticks = np.array([self._tick(t) for t in times])
+        keys = np.fromiter(rec, dtype=np.int64, count=len(rec))
+        keys.sort()
+        ticks = self.ticks(times) if ticks is None else ticks
         pos = np.maximum(np.searchsorted(keys, ticks, side="right") - 1, 0)  # latest record <= tick
-        return np.stack([rec[int(keys[p])] for p in pos])
+        return np.stack([rec[int(k)] for k in keys[pos]])
+
+    @classmethod
+    def ticks(cls, times: np.ndarray) -> np.ndarray:
+        """Integer keys [ms] of ``times`` [s]."""
+        return np.rint(np.asarray(times, dtype=float) * 1000.0).astype(np.int64)
 
     def ego_positions(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ego positions (len(times), 2) [m] and validity (len(times),) at ``times`` [s]."""
@@ -555,6 +574,7 @@ def features_from_observation(
     val = np.zeros((n, l), bool)
     probs = np.zeros((n, l, NUM_CLASSES))
     times = obs.time - cfg.hist_dt * np.arange(l - 1, -1, -1)
+    ticks = ObservationBuffer.ticks(times)
     for i, ag in enumerate(agents):
         if ag.history is not None:
             rows = len(ag.history) - 1 - stride * np.arange(l - 1, -1, -1)  # (L,)
@@ -562,7 +582,7 @@ def features_from_observation(
             pos[i] = ag.history[rows_c]
             val[i] = (rows >= 0) & ag.history_valid[rows_c]
         pos[i, -1], val[i, -1] = ag.position, True  # the current position is always known
-        probs[i] = ag.class_probs if buffer is None else buffer.class_probs(ag.agent_id, times)
+        probs[i] = ag.class_probs if buffer is None else buffer.class_probs(ag.agent_id, times, ticks)
     headings = [ag.heading for ag in agents]
     if cfg.ego_as_neighbour:
         if buffer is not None:

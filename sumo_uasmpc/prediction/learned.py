@@ -4,17 +4,25 @@
 ``predict(obs, horizon)`` call, builds the agent-centric features of every agent of ``obs``
 (``features.features_from_observation``), runs all agents in one forward pass, and maps the
 agent-frame GMMs back to the world frame (means rotated and translated, covariances
-``R Sigma R^T``). One ``GMMPrediction`` per agent, K modes (the latent values) with weights
-p(z | x).
+``R Sigma R^T``). Then, in this order:
+
+1. the mode rule (``modes.ModeRule``, default :data:`DEFAULT_MODE_RULE`) decides which of the K
+   latent modes reach the planner and renormalises their weights;
+2. with ``calibration='fitted'`` every covariance of future step t is multiplied by the
+   checkpoint's fitted factor s_t (``calibration.Calibration``, written by
+   ``sumo-uasmpc calibrate``), so the planner's ``alpha`` stays "a scale on top of what the
+   predictor says".
 
 The predictor is stateful: it keeps each agent's perceived class probabilities and the ego's
 positions of the last ~2.5 s (``features.ObservationBuffer``) because an ``Observation``
-carries only the current class vector and no ego history, while the model reads 2 s of both. Call it at every simulation
-step (or accept that unrecorded steps repeat the nearest recorded vector) and ``reset()`` it
-between episodes.
+carries only the current class vector and no ego history, while the model reads 2 s of both.
+Call it at every simulation step (or accept that unrecorded steps repeat the nearest recorded
+vector) and ``reset()`` it between episodes.
 
 ``checkpoint=None`` uses the default checkpoints ``DEFAULT_CHECKPOINT_DIR / f"{name}_{short|long}.pt"``
-chosen by the requested horizon (3 s at 0.3 s or 8 s at 0.8 s) and loaded on first use.
+chosen by the requested horizon (3 s at 0.3 s or 8 s at 0.8 s), loaded on first use or, when
+``horizon`` is given, at construction (so a missing, mismatched or uncalibrated checkpoint is
+an error before an episode starts).
 """
 
 from __future__ import annotations
@@ -23,33 +31,47 @@ import logging
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 import numpy as np
+import torch
 
+from sumo_uasmpc.prediction.calibration import Calibration
 from sumo_uasmpc.prediction.cvae import CVAE, batch_to_tensors
 from sumo_uasmpc.prediction.features import ObservationBuffer, TrajectoryBatch, features_from_observation
+from sumo_uasmpc.prediction.modes import ModeRule
 from sumo_uasmpc.prediction.training import Checkpoint, load_checkpoint
 from sumo_uasmpc.types import GMMPrediction, Horizon, Observation
 
-__all__ = ["DEFAULT_CHECKPOINT_DIR", "VARIANTS", "LearnedPredictor", "default_checkpoint", "gmm_predictions"]
+
+__all__ = ["DEFAULT_CHECKPOINT_DIR", "DEFAULT_MODE_RULE", "VARIANTS", "LearnedPredictor", "default_checkpoint",
+           "gmm_arrays", "gmm_predictions"]
 
 log = logging.getLogger(__name__)
 
 #: Where the committed default checkpoints live.
 DEFAULT_CHECKPOINT_DIR: Path = Path(__file__).resolve().parent / "checkpoints"
-#: Predictor name -> whether its model reads class probabilities.
-VARIANTS: dict[str, bool] = {"trajectron": False, "haicu": True}
+#: Predictor name -> the model's class input (``ModelConfig.class_input``).
+VARIANTS: dict[str, str] = {"trajectron": "argmax", "haicu": "probs"}
+#: Which modes reach the planner by default (see docs/learned_predictors.md, "Low-weight modes").
+DEFAULT_MODE_RULE: ModeRule = ModeRule(mass=1.0, max_modes=3, min_weight=0.05)
+
+CalibrationMode = Literal["none", "fitted"]
 
 
 def default_checkpoint(name: str, horizon: Horizon) -> Path:
     """The default checkpoint path of predictor ``name`` for the paper's short or long horizon."""
+    return DEFAULT_CHECKPOINT_DIR / f"{name}_{horizon_name(horizon)}.pt"
+
+
+def horizon_name(horizon: Horizon) -> str:
+    """'short' | 'long' for the paper's horizons; ValueError for any other."""
     for hname in ("short", "long"):
         h = Horizon.named(hname)
         if h.steps == horizon.steps and math.isclose(h.dt, horizon.dt, abs_tol=1e-9):
-            return DEFAULT_CHECKPOINT_DIR / f"{name}_{hname}.pt"
+            return hname
     raise ValueError(
-        f"no default {name} checkpoint for a horizon of {horizon.steps} steps at {horizon.dt} s "
+        f"no default checkpoint for a horizon of {horizon.steps} steps at {horizon.dt} s "
         "(defaults exist for 10 x 0.3 s and 10 x 0.8 s); pass checkpoint="
     )
 
@@ -58,29 +80,56 @@ class LearnedPredictor:
     """A trained CVAE as a ``Predictor`` (see the module docstring).
 
     checkpoint: a checkpoint file (loaded now: a missing or mismatched file raises here,
-    naming it) or None for the per-horizon defaults; name: 'trajectron' (state histories only)
-    or 'haicu' (plus class probabilities); the checkpoint must be of that variant.
+    naming it) or None for the per-horizon defaults; name: 'trajectron' (argmax class) or
+    'haicu' (class probabilities); the checkpoint must be of that variant; mode_rule: which
+    modes reach the planner; calibration: 'none' or 'fitted' (the checkpoint's per-step
+    covariance factors; ValueError naming the file if it has none, or if they were fitted
+    under another mode rule); horizon: load and check the checkpoint for it now.
     """
 
-    def __init__(self, checkpoint: Optional[Path] = None, name: str = "trajectron", device: str = "cpu") -> None:
+    def __init__(self, checkpoint: Optional[Path] = None, name: str = "trajectron", device: str = "cpu",
+                 mode_rule: ModeRule = DEFAULT_MODE_RULE, calibration: CalibrationMode = "none",
+                 horizon: Optional[Horizon] = None) -> None:
         if name not in VARIANTS:
             raise ValueError(f"LearnedPredictor.name must be one of {sorted(VARIANTS)}, got {name!r}")
+        if calibration not in ("none", "fitted"):
+            raise ValueError(f"LearnedPredictor.calibration must be 'none' or 'fitted', got {calibration!r}")
         self.name = name
         self.device = device
+        self.mode_rule = mode_rule
+        self.calibration = calibration
         self._fixed: Optional[Checkpoint] = None
         self._defaults: dict[Path, Checkpoint] = {}
+        self._scales: dict[Path, Optional[np.ndarray]] = {}
         self._buffer = ObservationBuffer()
         if checkpoint is not None:
             self._fixed = self._load(Path(checkpoint))
+        if horizon is not None:
+            self.checkpoint_for(horizon)
 
     def _load(self, path: Path) -> Checkpoint:
         ck = load_checkpoint(path, self.device)
-        if ck.model_config.use_class_probs != VARIANTS[self.name]:
-            other = "haicu" if ck.model_config.use_class_probs else "trajectron"
+        if ck.model_config.class_input != VARIANTS[self.name]:
+            other = {v: k for k, v in VARIANTS.items()}.get(ck.model_config.class_input, ck.model_config.class_input)
             raise ValueError(f"{path}: is a {other}-style checkpoint, not {self.name}")
+        self._scales[ck.path] = self._fitted_scales(ck) if self.calibration == "fitted" else None
         log.info("loaded %s checkpoint %s (horizon %d x %.2f s)", self.name, path,
                  ck.model_config.future_steps, ck.model_config.future_dt)
         return ck
+
+    def _fitted_scales(self, ck: Checkpoint) -> np.ndarray:
+        if not ck.calibration:
+            raise ValueError(f"{ck.path}: has no fitted calibration; run `sumo-uasmpc calibrate` on it "
+                             "or use predictor.calibration: none")
+        cal = Calibration.from_dict(ck.calibration, str(ck.path))
+        mc = ck.model_config
+        if not cal.matches(mc.future_steps, mc.future_dt):
+            raise ValueError(f"{ck.path}: its calibration is for {cal.steps} x {cal.dt} s, the model for "
+                             f"{mc.future_steps} x {mc.future_dt} s")
+        if ModeRule.from_dict(cal.mode_rule) != self.mode_rule:
+            raise ValueError(f"{ck.path}: its calibration was fitted with mode rule {cal.mode_rule}, this predictor "
+                             f"uses {self.mode_rule.to_dict()}; fit it again with that rule")
+        return np.asarray(cal.scales)
 
     def checkpoint_for(self, horizon: Horizon) -> Checkpoint:
         """The checkpoint used for ``horizon``; ValueError if its horizon differs."""
@@ -100,50 +149,103 @@ class LearnedPredictor:
             )
         return ck
 
+    def scales_for(self, horizon: Horizon) -> Optional[np.ndarray]:
+        """The per-step covariance factors applied at ``horizon`` (None without calibration)."""
+        return self._scales[self.checkpoint_for(horizon).path]
+
     def reset(self) -> None:
         """Forget the buffered class probabilities and ego positions (new episode)."""
         self._buffer.reset()
 
     def predict(self, obs: Observation, horizon: Horizon) -> tuple[GMMPrediction, ...]:
-        """One K-mode ``GMMPrediction`` per ``obs.agents`` (same order), world frame, with
-        ``horizon.steps`` steps ``horizon.dt`` apart. All agents go through one forward pass."""
+        """One ``GMMPrediction`` per ``obs.agents`` (same order), world frame, with
+        ``horizon.steps`` steps ``horizon.dt`` apart, after the mode rule and the calibration.
+        All agents go through one forward pass."""
         ck = self.checkpoint_for(horizon)
         self._buffer.update(obs)
         if not obs.agents:
             return ()
         batch = features_from_observation(obs, self._buffer, ck.feature_config, horizon.dt, horizon.steps)
-        return gmm_predictions(ck.model, batch, [ag.agent_id for ag in obs.agents], self.device)
+        return gmm_predictions(ck.model, batch, [ag.agent_id for ag in obs.agents], self.device,
+                               mode_rule=self.mode_rule, scales=self._scales[ck.path])
 
-    def predict_batch(self, batch: TrajectoryBatch, agent_ids: Optional[Sequence[str]] = None) -> tuple[GMMPrediction, ...]:
+    def predict_batch(self, batch: TrajectoryBatch, agent_ids: Optional[Sequence[str]] = None,
+                      mode_rule: Optional[ModeRule] = None, calibrated: Optional[bool] = None,
+                      ) -> tuple[GMMPrediction, ...]:
         """World-frame forecasts of the samples of a dataset batch (for evaluation), one per
-        sample; ``agent_ids`` default to ``'sample<i>'``. The batch must match the horizon."""
+        sample, as :meth:`predict` makes them; ``mode_rule`` / ``calibrated`` override the
+        predictor's own; ``agent_ids`` default to ``'sample<i>'``."""
         ck = self.checkpoint_for(Horizon(batch.future_dt, batch.future_steps))
         ck.model_config.check_batch(batch)
         ids = [f"sample{i}" for i in range(len(batch))] if agent_ids is None else list(agent_ids)
-        return gmm_predictions(ck.model, batch, ids, self.device)
+        use = self.calibration == "fitted" if calibrated is None else calibrated
+        scales = (self._scales[ck.path] if self._scales[ck.path] is not None else self._fitted_scales(ck)) if use else None
+        return gmm_predictions(ck.model, batch, ids, self.device, mode_rule=mode_rule or self.mode_rule, scales=scales)
+
+
+def _to_world(means: np.ndarray, covs: np.ndarray, heading: np.ndarray, origin: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Agent-frame means (B, K, T, 2) and covariances (B, K, T, 2, 2) to the world: rotated by
+    heading (B,) [rad] and shifted by origin (B, 2) [m]; covariances R S R^T written out
+    elementwise (exactly symmetric; a 3-operand einsum was a third of the inference time)."""
+    c, s = np.cos(heading)[:, None, None], np.sin(heading)[:, None, None]
+    mx, my = means[..., 0], means[..., 1]
+    out_m = np.stack([c * mx - s * my + origin[:, None, None, 0], s * mx + c * my + origin[:, None, None, 1]], -1)
+    a, b, d = covs[..., 0, 0], covs[..., 0, 1], covs[..., 1, 1]
+    cc, ss, cs = c * c, s * s, c * s
+    xx = cc * a - 2.0 * cs * b + ss * d
+    yy = ss * a + 2.0 * cs * b + cc * d
+    xy = cs * (a - d) + (cc - ss) * b
+    out_c = np.stack([np.stack([xx, xy], -1), np.stack([xy, yy], -1)], -2)
+    return out_m, out_c
+
+
+def gmm_arrays(model: CVAE, batch: TrajectoryBatch, device: str = "cpu", chunk: int = 1024,
+               top: Optional[int] = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Run ``model`` on ``batch`` in chunks: weights (B, K) of every mode (renormalised), the
+    indices (B, M) of the decoded modes (``top``: the M most probable, in order of decreasing
+    weight, ties by index; None: all K in index order), and their world-frame means
+    (B, M, T, 2) [m] and covariances (B, M, T, 2, 2) [m^2], float64."""
+    k = model.cfg.latent_k
+
+    def select(w: torch.Tensor) -> np.ndarray:
+        if top is None or top >= k:
+            return np.broadcast_to(np.arange(k), w.shape).copy()
+        return np.argsort(-w.double().numpy(), axis=-1, kind="stable")[:, :top]
+
+    ws, idxs, ms, cs = [], [], [], []
+    for start in range(0, len(batch), chunk):
+        part = batch.select(slice(start, start + chunk))
+        w, idx, means, covs = model.predict_modes(batch_to_tensors(part, device), select)
+        w = w.double().cpu().numpy()
+        m, c = _to_world(means.double().cpu().numpy(), covs.double().cpu().numpy(), part.heading, part.origin)
+        ws.append(w / w.sum(-1, keepdims=True))
+        idxs.append(idx.cpu().numpy())
+        ms.append(m)
+        cs.append(c)
+    return np.concatenate(ws), np.concatenate(idxs), np.concatenate(ms), np.concatenate(cs)
 
 
 def gmm_predictions(
-    model: CVAE, batch: TrajectoryBatch, agent_ids: Sequence[str], device: str = "cpu", chunk: int = 1024
+    model: CVAE, batch: TrajectoryBatch, agent_ids: Sequence[str], device: str = "cpu", chunk: int = 1024,
+    mode_rule: ModeRule = ModeRule(), scales: Optional[np.ndarray] = None,
 ) -> tuple[GMMPrediction, ...]:
-    """Run ``model`` on ``batch`` (in chunks of ``chunk`` samples) and return one world-frame
-    ``GMMPrediction`` per sample: means rotated by the frame heading and shifted by its origin,
-    covariances ``R Sigma R^T`` (re-symmetrised), weights renormalised in float64."""
+    """One world-frame ``GMMPrediction`` per sample of ``batch`` (:func:`gmm_arrays`), with
+    ``mode_rule`` applied (default: every mode, in index order; otherwise the kept modes in
+    order of decreasing weight, only those decoded) and step t's covariances times ``scales[t]``."""
     if len(agent_ids) != len(batch):
         raise ValueError(f"{len(agent_ids)} agent ids for {len(batch)} samples")
-    out: list[GMMPrediction] = []
-    for start in range(0, len(batch), chunk):
-        part = batch.select(slice(start, start + chunk))
-        w, means, covs = model.predict(batch_to_tensors(part, device))
-        w = w.double().cpu().numpy()
-        means = means.double().cpu().numpy()  # (B, K, T, 2) agent frames
-        covs = covs.double().cpu().numpy()
-        c, s = np.cos(part.heading), np.sin(part.heading)
-        rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (B, 2, 2) frame -> world
-        means_w = np.einsum("bij,bktj->bkti", rot, means) + part.origin[:, None, None, :]
-        covs_w = np.einsum("bij,bktjl,bml->bktim", rot, covs, rot)
-        covs_w = 0.5 * (covs_w + np.swapaxes(covs_w, -1, -2))
-        w = w / w.sum(-1, keepdims=True)
-        out += [GMMPrediction(agent_ids[start + i], w[i], means_w[i], covs_w[i], part.future_dt)
-                for i in range(len(part))]
+    if len(batch) == 0:
+        return ()
+    w, idx, means, covs = gmm_arrays(model, batch, device, chunk, None if mode_rule.keeps_all else mode_rule.max_modes)
+    if scales is not None:
+        covs = covs * np.asarray(scales, dtype=float)[None, None, :, None, None]
+    if mode_rule.keeps_all:
+        return tuple(GMMPrediction(agent_ids[i], w[i], means[i], covs[i], batch.future_dt) for i in range(len(batch)))
+    keep = np.take_along_axis(mode_rule.mask(w), idx, -1)  # (B, M): the kept ones among the decoded
+    out = []
+    for i in range(len(batch)):
+        sel = np.flatnonzero(keep[i])  # already in order of decreasing weight
+        wi = w[i, idx[i, sel]]
+        out.append(GMMPrediction(agent_ids[i], wi / wi.sum(), means[i, sel], covs[i, sel], batch.future_dt))
     return tuple(out)

@@ -13,21 +13,25 @@ from typing import Callable, Optional
 
 from sumo_uasmpc.prediction.base import Predictor
 from sumo_uasmpc.prediction.constant_velocity import ConstantVelocityPredictor
+from sumo_uasmpc.types import Horizon
 
 
-def _trajectron(checkpoint: Optional[Path] = None, device: str = "cpu") -> Predictor:
-    """Trajectron++-style CVAE (``prediction.learned``; torch is imported on first use).
-    ``checkpoint=None``: the default checkpoint of the requested horizon."""
+def _trajectron(checkpoint: Optional[Path] = None, device: str = "cpu", calibration: str = "none",
+                horizon: Optional[Horizon] = None) -> Predictor:
+    """Trajectron++-style CVAE (``prediction.learned``; torch is imported on first use), the
+    most likely perceived class as its class input. ``checkpoint=None``: the default checkpoint
+    of the requested horizon; calibration: 'none' | 'fitted'; horizon: check now."""
     from sumo_uasmpc.prediction.learned import LearnedPredictor
 
-    return LearnedPredictor(checkpoint, name="trajectron", device=device)
+    return LearnedPredictor(checkpoint, name="trajectron", device=device, calibration=calibration, horizon=horizon)
 
 
-def _haicu(checkpoint: Optional[Path] = None, device: str = "cpu") -> Predictor:
+def _haicu(checkpoint: Optional[Path] = None, device: str = "cpu", calibration: str = "none",
+           horizon: Optional[Horizon] = None) -> Predictor:
     """HAICU-style CVAE (class probabilities in the histories); arguments as ``_trajectron``."""
     from sumo_uasmpc.prediction.learned import LearnedPredictor
 
-    return LearnedPredictor(checkpoint, name="haicu", device=device)
+    return LearnedPredictor(checkpoint, name="haicu", device=device, calibration=calibration, horizon=horizon)
 
 
 PREDICTORS: dict[str, Callable[..., Predictor]] = {

@@ -1,16 +1,24 @@
-"""Training of the CVAE predictors, and checkpoints.
+"""Training of the CVAE predictors to convergence, and checkpoints.
 
-``train(config, train_data, val_data, out_path)`` optimises the ELBO of ``cvae.CVAE`` with Adam,
-KL annealing (Trajectron++'s sigmoid schedule over iterations), gradient clipping and an
-exponential learning-rate decay; it evaluates the validation NLL (the ``metrics.prediction.nll``
-definition, under p(z | x)) after every epoch and keeps the best epoch's checkpoint at
-``out_path``. Seeded: the same config and data give the same weights on the same machine.
+``train(config, train_data, val_data, out_path)`` optimises the Trajectron++ loss of
+``cvae.CVAE`` with Adam, an exponential learning-rate decay per iteration (floored at
+``min_lr``), gradient-norm clipping, the sigmoid KL-weight schedule and the annealed latent
+logit clip of Trajectron++. Every ``eval_every`` iterations it measures the validation NLL (the
+``metrics.prediction.nll`` definition, under p(z | x)) and keeps the best model at
+``out_path``; it stops when the NLL has not improved by ``min_delta`` for ``patience``
+evaluations in a row (early stopping), or at ``max_iterations``. The rule is the same for every
+variant, so the two predictors get the same budget whatever the machine's speed. Seeded: the
+same config and data give the same weights on the same machine.
+
+The training data are turned into tensors once; each iteration gathers a random batch by
+index (an epoch is one random permutation), so the per-iteration cost is the model's.
 
 A checkpoint (``torch.save`` of plain data, loaded with ``weights_only=True``) holds:
 ``format_version``, ``schema_hash`` (of the ``ModelConfig``/``FeatureConfig`` field names and
 types and the format version), ``model_config``, ``feature_config``, ``train_config``,
-``val_metrics`` and ``state_dict``. :func:`load_checkpoint` raises ``FileNotFoundError`` or
-``ValueError`` naming the file when it is missing, corrupted or written by incompatible code.
+``val_metrics``, ``state_dict`` and, once fitted, ``calibration`` (``prediction.calibration``).
+:func:`load_checkpoint` raises ``FileNotFoundError`` or ``ValueError`` naming the file when it is
+missing, corrupted or written by incompatible code.
 """
 
 from __future__ import annotations
@@ -19,64 +27,97 @@ import dataclasses
 import hashlib
 import logging
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
 import torch
 
+from sumo_uasmpc.files import atomic_write
 from sumo_uasmpc.prediction.cvae import CVAE, ModelConfig, batch_to_tensors
 from sumo_uasmpc.prediction.features import FeatureConfig, TrajectoryBatch
 
 __all__ = ["FORMAT_VERSION", "Checkpoint", "TrainConfig", "evaluate", "kl_weight", "load_checkpoint",
-           "save_checkpoint", "schema_hash", "train"]
+           "logit_clip", "read_checkpoint_data", "save_checkpoint", "schema_hash", "set_threads", "train",
+           "update_checkpoint"]
 
 log = logging.getLogger(__name__)
 
 #: Checkpoint layout version; bump when the stored structure changes.
-FORMAT_VERSION: int = 1
+FORMAT_VERSION: int = 2
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Training settings. ``model`` fixes the architecture (its future_steps/dt must match the
-    data); epochs; batch_size; lr (Adam) with ``lr_decay`` per iteration; grad_clip (norm);
-    KL weight schedule ``kl_start + (kl_max - kl_start) * sigmoid((it - kl_crossover) /
-    kl_divisor)`` over iterations ``it``; mi_weight: weight of the mutual-information bonus
-    (0 = off); seed; feature: the feature config the data was built with (stored for inference);
-    max_seconds [s]: wall-time budget of the optimisation (0 = none): when it is spent the
-    current epoch stops early, is validated like any other, and training ends.
+    """Training settings.
+
+    model: the architecture (its future_steps/dt must match the data); batch_size; lr (Adam)
+    with ``lr_decay`` per iteration down to ``min_lr``; grad_clip (norm, 0 = off);
+    KL weight ``kl_start + (kl_max - kl_start) sigmoid((it - kl_crossover) / kl_divisor)``
+    over iterations ``it`` and free bits ``kl_min`` [nats] (Trajectron++: 0 -> 100, crossover
+    400, 100 iterations per unit of the sigmoid, 0.07); mi_weight: weight of I_p(x; z)
+    (Trajectron++: 1); latent logit clip ``clip_start -> clip_final`` by the same sigmoid
+    (``clip_crossover``, ``clip_divisor``); max_iterations; eval_every [iterations] between
+    validations; patience [validations] without an improvement of at least ``min_delta``
+    [nats] before stopping; max_val_batches: validation batch size; seed; feature: the feature
+    config the data was built with (stored for inference); max_seconds [s]: a safety cap on
+    the wall time (0 = none; the stopping rule is ``patience``, not this).
     """
 
     model: ModelConfig
-    epochs: int = 20
-    batch_size: int = 64
+    batch_size: int = 256
     lr: float = 3e-3
     lr_decay: float = 0.9999
+    min_lr: float = 1e-5
     grad_clip: float = 1.0
     kl_start: float = 0.0
-    kl_max: float = 1.0
+    kl_max: float = 100.0
     kl_crossover: float = 400.0
-    kl_divisor: float = 40.0
-    mi_weight: float = 0.0
+    kl_divisor: float = 100.0
+    kl_min: float = 0.07
+    mi_weight: float = 1.0
+    clip_start: float = 0.05
+    clip_final: float = 5.0
+    clip_crossover: float = 300.0
+    clip_divisor: float = 60.0
+    max_iterations: int = 60_000
+    eval_every: int = 500
+    patience: int = 8
+    min_delta: float = 0.005
     seed: int = 0
     feature: FeatureConfig = field(default_factory=FeatureConfig)
     max_seconds: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0 or not self.kl_divisor > 0:
-            raise ValueError("TrainConfig: epochs, batch_size, lr and kl_divisor must be positive")
+        if self.batch_size < 1 or not self.lr > 0 or not self.kl_divisor > 0 or not self.clip_divisor > 0:
+            raise ValueError("TrainConfig: batch_size, lr, kl_divisor and clip_divisor must be positive")
+        if self.max_iterations < 1 or self.eval_every < 1 or self.patience < 1 or self.min_delta < 0:
+            raise ValueError("TrainConfig: max_iterations, eval_every, patience must be >= 1, min_delta >= 0")
         if not self.max_seconds >= 0:
             raise ValueError(f"TrainConfig.max_seconds must be >= 0, got {self.max_seconds}")
 
 
+def set_threads(threads: int) -> str:
+    """``torch.set_num_threads(threads)``; returns torch's version (for the training record).
+    The CLI goes through this so that torch stays inside ``prediction/``."""
+    torch.set_num_threads(int(threads))
+    return torch.__version__
+
+
+def _sigmoid_schedule(start: float, final: float, crossover: float, divisor: float, iteration: int) -> float:
+    return start + (final - start) / (1.0 + math.exp(-(iteration - crossover) / divisor))
+
+
 def kl_weight(cfg: TrainConfig, iteration: int) -> float:
     """The annealed KL weight at ``iteration`` (Trajectron++'s sigmoid schedule)."""
-    s = 1.0 / (1.0 + math.exp(-(iteration - cfg.kl_crossover) / cfg.kl_divisor))
-    return cfg.kl_start + (cfg.kl_max - cfg.kl_start) * s
+    return _sigmoid_schedule(cfg.kl_start, cfg.kl_max, cfg.kl_crossover, cfg.kl_divisor, iteration)
+
+
+def logit_clip(cfg: TrainConfig, iteration: int) -> float:
+    """The annealed bound of the latent logits at ``iteration`` (Trajectron++)."""
+    return _sigmoid_schedule(cfg.clip_start, cfg.clip_final, cfg.clip_crossover, cfg.clip_divisor, iteration)
 
 
 def _type_name(tp: Any) -> str:
@@ -93,7 +134,8 @@ def schema_hash() -> str:
 
 @dataclass(frozen=True)
 class Checkpoint:
-    """A loaded checkpoint: the model (eval mode, gradients off) and what it was trained with."""
+    """A loaded checkpoint: the model (eval mode, gradients off), what it was trained with and
+    its fitted calibration record (None when ``calibrate`` has not been run on it)."""
 
     path: Path
     model: CVAE
@@ -101,12 +143,15 @@ class Checkpoint:
     feature_config: FeatureConfig
     train_config: dict
     val_metrics: dict
+    calibration: Optional[dict] = None
+
+
+def _torch_save(path: Path, payload: dict) -> None:
+    atomic_write(Path(path), lambda tmp: torch.save(payload, tmp))
 
 
 def save_checkpoint(path: Path, model: CVAE, cfg: TrainConfig, val_metrics: dict) -> None:
-    """Write a checkpoint atomically (temporary file, then ``os.replace``)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write a checkpoint atomically (``sumo_uasmpc.files.atomic_write``)."""
     payload = {
         "format_version": FORMAT_VERSION,
         "schema_hash": schema_hash(),
@@ -116,9 +161,33 @@ def save_checkpoint(path: Path, model: CVAE, cfg: TrainConfig, val_metrics: dict
         "val_metrics": dict(val_metrics),
         "state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},
     }
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    _torch_save(path, payload)
+
+
+def read_checkpoint_data(path: Path) -> dict:
+    """The raw payload of a checkpoint file (ValueError naming the file if unreadable)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"predictor checkpoint not found: {path}")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types (with long messages) for a damaged file
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise ValueError(f"{path}: not a readable predictor checkpoint ({type(exc).__name__}: {first})") from None
+    if not isinstance(data, dict) or "format_version" not in data:
+        raise ValueError(f"{path}: not a sumo-uasmpc predictor checkpoint")
+    return data
+
+
+def update_checkpoint(path: Path, **records: Any) -> None:
+    """Add or replace plain-data records (e.g. ``training=``, ``calibration=``) of a checkpoint,
+    atomically. Values must be JSON-like (they are loaded with ``weights_only=True``)."""
+    import json
+
+    data = read_checkpoint_data(path)
+    for key, value in records.items():
+        data[key] = json.loads(json.dumps(value))
+    _torch_save(path, data)
 
 
 def load_checkpoint(path: Path, device: str = "cpu") -> Checkpoint:
@@ -129,14 +198,7 @@ def load_checkpoint(path: Path, device: str = "cpu") -> Checkpoint:
     not fit the model its config describes.
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"predictor checkpoint not found: {path}")
-    try:
-        data = torch.load(path, map_location=device, weights_only=True)
-    except Exception as exc:  # torch raises many types for a damaged file
-        raise ValueError(f"{path}: not a readable predictor checkpoint ({type(exc).__name__}: {exc})") from None
-    if not isinstance(data, dict) or "format_version" not in data:
-        raise ValueError(f"{path}: not a sumo-uasmpc predictor checkpoint")
+    data = read_checkpoint_data(path)
     if data["format_version"] != FORMAT_VERSION:
         raise ValueError(
             f"{path}: checkpoint format version {data['format_version']} does not match this code's "
@@ -155,30 +217,39 @@ def load_checkpoint(path: Path, device: str = "cpu") -> Checkpoint:
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise ValueError(f"{path}: checkpoint does not match the model code ({exc})") from None
     model.eval().requires_grad_(False)  # an inference model; re-enable gradients to fine-tune
-    return Checkpoint(path, model, mcfg, fcfg, data.get("train_config", {}), data.get("val_metrics", {}))
+    return Checkpoint(path, model, mcfg, fcfg, data.get("train_config", {}), data.get("val_metrics", {}),
+                      data.get("calibration"))
+
+
+def _select(tensors: dict[str, torch.Tensor], idx: torch.Tensor) -> dict[str, torch.Tensor]:
+    return {k: v.index_select(0, idx) for k, v in tensors.items()}
 
 
 @torch.no_grad()
-def evaluate(model: CVAE, data: TrajectoryBatch, kl: float = 1.0, batch_size: int = 512) -> dict[str, float]:
-    """Validation metrics of ``model`` on ``data``: ``nll`` (mean over samples with a valid
-    future step of the per-sample p(z|x) mixture NLL, clamped per step at -20), ``nll_se`` (its
-    standard error), ``loss`` (the ELBO loss at KL weight ``kl``), ``count``."""
+def evaluate(model: CVAE, data: TrajectoryBatch | dict[str, torch.Tensor], kl: float = 1.0,
+             batch_size: int = 1024) -> dict[str, float]:
+    """Validation metrics of ``model`` on ``data`` (a batch or its tensors): ``nll`` (mean over
+    samples with a valid future step of the per-sample p(z|x) mixture NLL, clamped per step at
+    -20), ``nll_se`` (its standard error), ``loss`` (the training loss at KL weight ``kl``,
+    without the logit clip), ``count``."""
+    tensors = batch_to_tensors(data) if isinstance(data, TrajectoryBatch) else data
+    n = len(tensors["node_hist"])
     was_training = model.training
     model.eval()
     nlls, losses, weights = [], [], []
-    for start in range(0, len(data), batch_size):
-        part = data.select(slice(start, start + batch_size))
-        loss, terms = model.losses(batch_to_tensors(part), kl)
+    for start in range(0, n, batch_size):
+        part = {k: v[start:start + batch_size] for k, v in tensors.items()}
+        loss, terms = model.losses(part, kl)
         nlls.append(terms["nll"][terms["nll_valid"]].numpy())
-        losses.append(float(loss) * len(part))
-        weights.append(len(part))
+        losses.append(float(loss) * len(part["node_hist"]))
+        weights.append(len(part["node_hist"]))
     model.train(was_training)
     v = np.concatenate(nlls) if nlls else np.zeros(0)
-    n = max(sum(weights), 1)
+    total = max(sum(weights), 1)
     return {
         "nll": float(v.mean()) if v.size else math.nan,
         "nll_se": float(v.std(ddof=1) / math.sqrt(v.size)) if v.size > 1 else math.nan,
-        "loss": sum(losses) / n,
+        "loss": sum(losses) / total,
         "count": int(v.size),
     }
 
@@ -190,12 +261,14 @@ def train(
     out_path: Path,
     progress: bool = True,
 ) -> dict:
-    """Train a CVAE and keep the best checkpoint (lowest validation NLL) at ``out_path``.
+    """Train a CVAE until early stopping and keep the best checkpoint (lowest validation NLL)
+    at ``out_path``.
 
-    Returns ``{'checkpoint', 'best_epoch', 'best_val', 'history', 'initial_val', 'train_seconds',
-    'parameters'}``: ``history`` is one dict per epoch (``epoch``, ``train_loss``, ``kl_weight``,
-    ``val_nll``, ``val_loss``), ``initial_val`` the validation metrics before training;
-    ``stopped_early`` is True when ``config.max_seconds`` ended training before ``epochs``.
+    Returns ``{'checkpoint', 'best_iteration', 'best_val', 'history', 'initial_val',
+    'train_seconds', 'iterations', 'samples_per_second', 'parameters', 'stopped_by'}``:
+    ``history`` holds one dict per validation (``iteration``, ``epoch``, ``train_loss`` (mean
+    since the previous validation), ``kl_weight``, ``val_nll``, ``val_loss``, ``seconds``);
+    ``stopped_by`` is 'patience', 'max_iterations' or 'max_seconds'.
     """
     from tqdm.auto import tqdm
 
@@ -204,60 +277,78 @@ def train(
     if len(train_data) == 0 or len(val_data) == 0:
         raise ValueError("train: training and validation data must not be empty")
     torch.manual_seed(config.seed)
-    rng = np.random.default_rng(config.seed)
+    gen = torch.Generator().manual_seed(config.seed)
     model = CVAE(config.model)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
-    sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=config.lr_decay)
+    floor = config.min_lr / config.lr
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda it: max(config.lr_decay ** it, floor))
     n_params = sum(p.numel() for p in model.parameters())
-    initial = evaluate(model, val_data, config.kl_max)
-    log.info("training %s-style CVAE (%d parameters) on %d samples, validating on %d; initial val NLL %.3f",
-             "haicu" if config.model.use_class_probs else "trajectron", n_params, len(train_data),
-             len(val_data), initial["nll"])
-    history, best, best_epoch, it, out_of_time = [], math.inf, -1, 0, False
+    tensors = batch_to_tensors(train_data)
+    val_tensors = batch_to_tensors(val_data)
+    n = len(train_data)
+    initial = evaluate(model, val_tensors, config.kl_max)
+    log.info("training %s CVAE (%d parameters) on %d samples, validating on %d; initial val NLL %.3f",
+             config.model.class_input, n_params, n, len(val_data), initial["nll"])
+    history: list[dict] = []
+    best, best_it, stale, it, stopped_by = math.inf, -1, 0, 0, "max_iterations"
+    order, pos, epoch = torch.randperm(n, generator=gen), 0, 0
+    total, count = 0.0, 0
     t0 = time.perf_counter()
-    n_batches = math.ceil(len(train_data) / config.batch_size)
-    bar = tqdm(total=config.epochs * n_batches, disable=not progress, desc="train", unit="it")
+    opt_seconds = 0.0  # optimisation only (without validation), for samples per second
+    bar = tqdm(total=config.max_iterations, disable=not progress, desc="train", unit="it")
+    model.train()
     try:
-        for epoch in range(config.epochs):
-            model.train()
-            order = rng.permutation(len(train_data))
-            total, count = 0.0, 0
-            for start in range(0, len(order), config.batch_size):
-                idx = order[start : start + config.batch_size]
-                beta = kl_weight(config, it)
-                loss, _ = model.losses(batch_to_tensors(train_data.select(idx)), beta, config.mi_weight)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if config.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-                opt.step()
-                sched.step()
-                total += float(loss.detach()) * len(idx)
-                count += len(idx)
-                it += 1
-                bar.update(1)
-                if config.max_seconds > 0 and time.perf_counter() - t0 > config.max_seconds:
-                    out_of_time = True
+        while it < config.max_iterations:
+            if pos >= n:
+                order, pos, epoch = torch.randperm(n, generator=gen), 0, epoch + 1
+            idx = order[pos:pos + config.batch_size]
+            pos += config.batch_size
+            t_it = time.perf_counter()
+            beta = kl_weight(config, it)
+            loss, _ = model.losses(_select(tensors, idx), beta, config.mi_weight, config.kl_min,
+                                   logit_clip(config, it))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if config.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            opt.step()
+            sched.step()
+            opt_seconds += time.perf_counter() - t_it
+            total += float(loss.detach()) * len(idx)
+            count += len(idx)
+            it += 1
+            bar.update(1)
+            out_of_time = config.max_seconds > 0 and time.perf_counter() - t0 > config.max_seconds
+            if it % config.eval_every == 0 or it == config.max_iterations or out_of_time:
+                val = evaluate(model, val_tensors, config.kl_max)
+                row = {"iteration": it, "epoch": epoch, "train_loss": total / max(count, 1), "kl_weight": beta,
+                       "val_nll": val["nll"], "val_loss": val["loss"],
+                       "seconds": round(time.perf_counter() - t0, 1)}
+                history.append(row)
+                total, count = 0.0, 0
+                bar.set_postfix(val_nll=f"{val['nll']:.3f}", best=f"{min(best, val['nll']):.3f}")
+                log.info("iteration %d (epoch %d): train loss %.3f, val NLL %.3f", it, epoch, row["train_loss"],
+                         val["nll"])
+                if val["nll"] < best - config.min_delta:
+                    stale = 0
+                else:
+                    stale += 1
+                if val["nll"] < best:
+                    best, best_it = val["nll"], it
+                    save_checkpoint(out_path, model, config, {**val, "iteration": it})
+                if stale >= config.patience:
+                    stopped_by = "patience"
                     break
-            val = evaluate(model, val_data, config.kl_max)
-            row = {"epoch": epoch, "train_loss": total / count, "kl_weight": beta,
-                   "val_nll": val["nll"], "val_loss": val["loss"]}
-            history.append(row)
-            bar.set_postfix(val_nll=f"{val['nll']:.3f}")
-            log.info("epoch %d: train loss %.3f, val NLL %.3f", epoch, row["train_loss"], val["nll"])
-            if val["nll"] < best:
-                best, best_epoch = val["nll"], epoch
-                save_checkpoint(out_path, model, config, {**val, "epoch": epoch})
-            if out_of_time:
-                log.info("time budget of %.0f s spent after epoch %d", config.max_seconds, epoch)
-                break
+                if out_of_time:
+                    stopped_by = "max_seconds"
+                    break
     finally:
         bar.close()
-    if best_epoch < 0:  # every epoch gave NaN: still leave a checkpoint to inspect
-        save_checkpoint(out_path, model, config, {**val, "epoch": config.epochs - 1})
+    if best_it < 0:  # every validation gave NaN: still leave a checkpoint to inspect
+        save_checkpoint(out_path, model, config, {**val, "iteration": it})
     return {
-        "checkpoint": str(out_path), "best_epoch": best_epoch, "best_val": best, "history": history,
-        "initial_val": initial, "train_seconds": time.perf_counter() - t0, "parameters": n_params,
-        "stopped_early": out_of_time,
+        "checkpoint": str(out_path), "best_iteration": best_it, "best_val": best, "history": history,
+        "initial_val": initial, "train_seconds": time.perf_counter() - t0, "iterations": it,
+        "epochs": it * config.batch_size / n, "samples_per_second": it * config.batch_size / max(opt_seconds, 1e-9),
+        "parameters": n_params, "stopped_by": stopped_by,
     }
-

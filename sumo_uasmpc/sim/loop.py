@@ -135,7 +135,10 @@ def _make_predictor(cfg: RunConfig, horizon: Horizon):
 
     pc = cfg.predictor
     if pc.name == "constant_velocity":
-        return make_predictor(pc.name, sigma2=pc.sigma2)
+        try:
+            return make_predictor(pc.name, sigma2=pc.sigma2, calibration=pc.calibration, horizon=horizon)
+        except ValueError as exc:  # the calibration file, named in the message
+            raise ConfigError("predictor.calibration", "fitted", str(exc)) from None
     from sumo_uasmpc.prediction.learned import default_checkpoint
 
     checkpoint = pc.checkpoint or default_checkpoint(pc.name, horizon)
@@ -143,10 +146,13 @@ def _make_predictor(cfg: RunConfig, horizon: Horizon):
         raise ConfigError(str(checkpoint), "predictor.checkpoint", "checkpoint file not found")
     import torch
 
-    # A 50k-parameter model runs fastest on one thread (5 ms for 8 agents); torch's default of
-    # one thread per core made each step ~300 ms by contending with SUMO and IPOPT.
+    # A small model runs fastest on one thread; torch's default of one thread per core made
+    # each step ~300 ms by contending with SUMO and IPOPT.
     torch.set_num_threads(1)
-    return make_predictor(pc.name, checkpoint=Path(checkpoint))
+    try:
+        return make_predictor(pc.name, checkpoint=Path(checkpoint), calibration=pc.calibration, horizon=horizon)
+    except ValueError as exc:  # corrupt, mismatched or uncalibrated checkpoint
+        raise ConfigError(str(checkpoint), "predictor", str(exc).removeprefix(f"{checkpoint}: ")) from None
 
 
 def run_episode(

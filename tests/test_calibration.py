@@ -1,0 +1,218 @@
+"""Per-step covariance recalibration, the mode rule, and how both reach the planner."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from sumo_uasmpc.metrics.prediction import ece, nll_batch
+from sumo_uasmpc.prediction.calibration import (
+    Calibration,
+    MixtureArrays,
+    fit_step_scales,
+    mixture_levels,
+    scale_prediction,
+)
+from sumo_uasmpc.prediction.constant_velocity import ConstantVelocityPredictor
+from sumo_uasmpc.prediction.cvae import CVAE, ModelConfig
+from sumo_uasmpc.prediction.learned import DEFAULT_MODE_RULE, LearnedPredictor
+from sumo_uasmpc.prediction.modes import ModeRule
+from sumo_uasmpc.prediction.training import TrainConfig, save_checkpoint, update_checkpoint
+from sumo_uasmpc.types import CLASSES, AgentState, EgoState, GMMPrediction, Horizon, Observation
+
+torch.set_num_threads(1)
+T = 10
+#: The factor by which each step's forecast covariance is too small (> 1: over-confident).
+TRUE_FACTOR = np.array([0.4, 0.5, 0.7, 1.0, 1.3, 1.8, 2.4, 3.0, 3.5, 4.0])
+
+
+def _synthetic(n: int, seed: int, two_modes: bool):
+    """Forecasts whose step-t covariance is the truth divided by TRUE_FACTOR[t], and ground
+    truth drawn from the true distribution (a single Gaussian or two separated modes)."""
+    rng = np.random.default_rng(seed)
+    preds, gts = [], []
+    for i in range(n):
+        k = 2 if two_modes else 1
+        w = np.array([0.7, 0.3]) if two_modes else np.ones(1)
+        base = rng.uniform(-50, 50, 2)
+        means = base + np.stack([np.outer(np.arange(1, T + 1), rng.normal(0, 3, 2)) for _ in range(k)])
+        if two_modes:
+            means[1] += np.outer(np.arange(1, T + 1), [0.0, 4.0])  # the second mode turns away
+        a = rng.uniform(0.2, 2.0, (k, T))
+        b = rng.uniform(0.2, 2.0, (k, T))
+        th = rng.uniform(0, math.pi, (k, T))
+        rot = np.stack([np.stack([np.cos(th), -np.sin(th)], -1), np.stack([np.sin(th), np.cos(th)], -1)], -2)
+        true_cov = rot @ (np.stack([a, b], -1)[..., None] * np.eye(2)) @ np.swapaxes(rot, -1, -2)
+        comp = rng.choice(k, p=w)
+        gt = np.array([rng.multivariate_normal(means[comp, t], true_cov[comp, t]) for t in range(T)])
+        preds.append(GMMPrediction(f"s{i}", w, means, true_cov / TRUE_FACTOR[None, :, None, None], 0.3))
+        gts.append(gt)
+    return preds, np.stack(gts)
+
+
+@pytest.mark.parametrize("two_modes", [False, True])
+@pytest.mark.parametrize("objective", ["ece", "nll"])
+def test_fitted_factors_recover_a_known_miscalibration_and_lower_held_out_ece(two_modes, objective):
+    fit_preds, fit_gt = _synthetic(1500, seed=1, two_modes=two_modes)
+    scales, info = fit_step_scales(MixtureArrays.from_predictions(fit_preds), fit_gt, objective, samples=200)
+    np.testing.assert_allclose(scales, TRUE_FACTOR, rtol=0.10)
+    assert np.all(np.array(info["after"]) <= np.array(info["before"]) + 1e-12)
+    test_preds, test_gt = _synthetic(800, seed=2, two_modes=two_modes)
+    fixed = [scale_prediction(p, scales) for p in test_preds]
+    before = ece(test_preds, list(test_gt), samples=300)
+    after = ece(fixed, list(test_gt), samples=300)
+    assert before > 0.05 and after < 0.03, (before, after)
+    assert nll_batch(fixed, list(test_gt)).mean() < nll_batch(test_preds, list(test_gt)).mean()
+
+
+def test_vectorised_levels_agree_with_the_metrics_definition():
+    from sumo_uasmpc.metrics.prediction import hdr_levels
+
+    preds, gt = _synthetic(60, seed=3, two_modes=True)
+    mix = MixtureArrays.from_predictions(preds)
+    fast = mixture_levels(mix, gt, np.ones(T), samples=4000, seed=0)
+    ref = np.stack([hdr_levels(p, g, 4000, np.random.default_rng(1)) for p, g in zip(preds, gt)])
+    assert np.abs(fast - ref).max() < 0.05  # two independent 4000-draw estimates
+    single, gt1 = _synthetic(20, seed=4, two_modes=False)
+    exact = np.stack([hdr_levels(p, g, method="exact") for p, g in zip(single, gt1)])
+    np.testing.assert_allclose(mixture_levels(MixtureArrays.from_predictions(single), gt1, np.ones(T)), exact)
+
+
+def test_calibration_record_round_trip_and_bad_records():
+    cal = Calibration(tuple(TRUE_FACTOR), T, 0.3, "ece", DEFAULT_MODE_RULE.to_dict(), None, {"split": "val"}, {})
+    again = Calibration.from_dict(json.loads(json.dumps(cal.to_dict())))
+    assert again == cal and again.matches(10, 0.3) and not again.matches(10, 0.8)
+    with pytest.raises(ValueError, match="ckpt.pt: not a valid calibration record"):
+        Calibration.from_dict({"version": 1, "scales": [1.0] * 3, "steps": 10, "dt": 0.3, "objective": "ece"}, "ckpt.pt")
+    with pytest.raises(ValueError, match="positive"):
+        Calibration((1.0,) * 9 + (-1.0,), T, 0.3)
+
+
+# ----------------------------------------------------------------------------- mode rule
+
+
+def test_mode_rule_keeps_the_smallest_covering_set_caps_and_drops_light_modes():
+    w = np.array([[0.05, 0.6, 0.25, 0.1], [0.97, 0.01, 0.01, 0.01], [0.25, 0.25, 0.25, 0.25]])
+    np.testing.assert_array_equal(ModeRule(mass=0.8).mask(w),
+                                  [[False, True, True, False], [True, False, False, False], [True, True, True, True]])
+    np.testing.assert_array_equal(ModeRule(max_modes=2).mask(w)[0], [False, True, True, False])
+    np.testing.assert_array_equal(ModeRule(min_weight=0.2).mask(w)[1], [True, False, False, False])
+    kept = ModeRule(max_modes=3, min_weight=0.08).apply(w)
+    np.testing.assert_allclose(kept.sum(-1), 1.0)
+    np.testing.assert_allclose(kept[0], np.array([0.0, 0.6, 0.25, 0.1]) / 0.95)
+    assert ModeRule().keeps_all and (ModeRule().mask(w)).all()
+    with pytest.raises(ValueError):
+        ModeRule(mass=0.0)
+    assert ModeRule.from_dict(DEFAULT_MODE_RULE.to_dict()) == DEFAULT_MODE_RULE
+    for rule in (ModeRule(), DEFAULT_MODE_RULE, ModeRule(mass=0.9, max_modes=2)):
+        assert ModeRule.parse(rule.label()) == rule
+    with pytest.raises(ValueError, match="expected 'all'"):
+        ModeRule.parse("top=3")
+
+
+# ----------------------------------------------------------------------------- what the planner sees
+
+
+def _observation() -> Observation:
+    agents = []
+    for i, (cls, speed) in enumerate((("car", 8.0), ("pedestrian", 1.2), ("truck", 5.0))):
+        heading = 0.4 * i
+        d = np.array([math.cos(heading), math.sin(heading)])
+        hist = np.array([3.0 * i, -2.0 * i]) + speed * 0.1 * np.arange(21)[:, None] * d
+        agents.append(AgentState(f"a{i}", hist[-1], speed * d, heading, speed, 4.5, 1.8, vclass=cls,
+                                 class_probs=np.eye(len(CLASSES))[CLASSES.index(cls)], history=hist,
+                                 history_valid=np.ones(21, bool)))
+    return Observation(10.0, EgoState(np.array([2.0, -3.0]), np.array([6.0, 0.0]), 0.0, 6.0), tuple(agents))
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    torch.manual_seed(2)
+    cfg = ModelConfig(future_steps=10, future_dt=0.3, class_input="probs", latent_k=8, dec_hidden=16)
+    model = CVAE(cfg)
+    with torch.no_grad():
+        model.dec_out.weight.normal_(0, 0.3)
+        model.dec_out.bias.normal_(0, 0.3)
+    path = tmp_path_factory.mktemp("cal") / "haicu.pt"
+    save_checkpoint(path, model, TrainConfig(model=cfg), {"nll": 0.0})
+    return path
+
+
+def test_fitted_calibration_scales_what_the_planner_sees_by_exactly_the_factors(checkpoint, tmp_path):
+    path = tmp_path / "calibrated.pt"
+    path.write_bytes(checkpoint.read_bytes())
+    cal = Calibration(tuple(TRUE_FACTOR), T, 0.3, "ece", DEFAULT_MODE_RULE.to_dict())
+    update_checkpoint(path, calibration=cal.to_dict())
+    short = Horizon.named("short")
+    raw = LearnedPredictor(path, "haicu").predict(_observation(), short)
+    fitted = LearnedPredictor(path, "haicu", calibration="fitted", horizon=short).predict(_observation(), short)
+    for a, b in zip(raw, fitted):
+        assert a.num_modes <= DEFAULT_MODE_RULE.max_modes
+        np.testing.assert_array_equal(a.weights, b.weights)
+        np.testing.assert_array_equal(a.means, b.means)
+        np.testing.assert_allclose(b.covs, a.covs * TRUE_FACTOR[None, :, None, None], rtol=1e-12)
+    # through the closed loop's own factory
+    from sumo_uasmpc.config import load_config
+    from sumo_uasmpc.sim.loop import _make_predictor
+
+    cfg = load_config(None, ["predictor.name=haicu", f"predictor.checkpoint={path}", "predictor.calibration=fitted"])
+    loop_pred = _make_predictor(cfg, short)
+    for a, b in zip(fitted, loop_pred.predict(_observation(), short)):
+        np.testing.assert_array_equal(a.covs, b.covs)
+
+
+def test_fitted_without_a_calibration_is_a_clear_error_naming_the_file(checkpoint, tmp_path, capsys):
+    short = Horizon.named("short")
+    with pytest.raises(ValueError, match=rf"{checkpoint.name}: has no fitted calibration"):
+        LearnedPredictor(checkpoint, "haicu", calibration="fitted", horizon=short)
+    other_rule = tmp_path / "other_rule.pt"
+    other_rule.write_bytes(checkpoint.read_bytes())
+    update_checkpoint(other_rule, calibration=Calibration((1.0,) * T, T, 0.3, "ece", ModeRule().to_dict()).to_dict())
+    with pytest.raises(ValueError, match="other_rule.pt: its calibration was fitted with mode rule"):
+        LearnedPredictor(other_rule, "haicu", calibration="fitted", horizon=short)
+    # the run command: one line naming the file, exit status 2, before SUMO starts
+    from sumo_uasmpc.cli import EXIT_BAD_INPUT, main
+
+    code = main(["run", "--set", "predictor.name=haicu", "--set", f"predictor.checkpoint={checkpoint}",
+                 "--set", "predictor.calibration=fitted", "--out", str(tmp_path / "run"), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert code == EXIT_BAD_INPUT and len(err.splitlines()) == 1 and checkpoint.name in err, err
+    assert not (tmp_path / "run").exists()
+    # a corrupt checkpoint, too
+    bad = tmp_path / "corrupt.pt"
+    bad.write_bytes(b"not a checkpoint")
+    code = main(["run", "--set", "predictor.name=haicu", "--set", f"predictor.checkpoint={bad}",
+                 "--out", str(tmp_path / "run2"), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert code == EXIT_BAD_INPUT and "corrupt.pt" in err and len(err.splitlines()) == 1, err
+
+
+def test_constant_velocity_calibration_from_its_file(tmp_path):
+    short, long = Horizon.named("short"), Horizon.named("long")
+    path = tmp_path / "cv.json"
+    cal = Calibration(tuple(TRUE_FACTOR), T, 0.3, "ece", {}, 0.02)
+    path.write_text(json.dumps({"short": cal.to_dict()}))
+    obs = _observation()
+    raw = ConstantVelocityPredictor().predict(obs, short)
+    fitted = ConstantVelocityPredictor(calibration="fitted", calibration_file=path, horizon=short).predict(obs, short)
+    for a, b in zip(raw, fitted):
+        np.testing.assert_allclose(b.covs, a.covs * TRUE_FACTOR[None, :, None, None], rtol=1e-12)
+        np.testing.assert_array_equal(a.means, b.means)
+    with pytest.raises(ValueError, match="cv.json: no constant-velocity calibration for 10 x 0.8 s"):
+        ConstantVelocityPredictor(calibration="fitted", calibration_file=path, horizon=long)
+    with pytest.raises(ValueError, match="fitted for sigma2 = 0.02"):
+        ConstantVelocityPredictor(sigma2=0.05, calibration="fitted", calibration_file=path)
+    with pytest.raises(ValueError, match="missing.json: no constant-velocity calibration file"):
+        ConstantVelocityPredictor(calibration="fitted", calibration_file=tmp_path / "missing.json")
+
+
+def test_shipped_constant_velocity_calibration_covers_both_horizons():
+    for name in ("short", "long"):
+        pred = ConstantVelocityPredictor(calibration="fitted", horizon=Horizon.named(name))
+        scales = pred.scales_for(Horizon.named(name))
+        assert scales.shape == (10,) and np.all(scales > 0)
