@@ -122,23 +122,34 @@ def predictions_for(name: str, batch: TrajectoryBatch, checkpoints: Mapping[str,
 CHI2_95: float = -2.0 * math.log(0.05)
 
 
-def ellipse_and_fde(preds: Sequence[GMMPrediction], gts: Sequence[np.ndarray]) -> dict[str, float]:
+def ellipse_and_fde(preds: Sequence[GMMPrediction], gts: Sequence[np.ndarray],
+                    moving: Optional[np.ndarray] = None) -> dict[str, float]:
     """Size of the most likely mode's 95 % ellipse at the last step against the final errors:
     medians over forecasts of its semi-major axis [m], of the final displacement of the most
     likely mode's mean [m] and of the best of the top-5 means (minFDE_5) [m], and the ratios
-    semi-major / FDE."""
+    semi-major / FDE; with ``moving`` (N,) bool the same over the moving agents only (keys
+    ending in ``_moving``: most agents of a junction wait, which makes every median ~0)."""
     major, fde_ml = [], []
     for p, g in zip(preds, gts):
         top = int(np.argmax(p.weights))
         lam = np.linalg.eigvalsh(p.covs[top, -1])[-1]
         major.append(math.sqrt(CHI2_95 * lam))
         fde_ml.append(float(np.linalg.norm(p.means[top, -1] - g[-1])))
+    major, fde_ml = np.array(major), np.array(fde_ml)
     fde_best = min_fde_batch(preds, gts, 5)
-    out = {"semi_major_95_median": float(np.median(major)), "fde_most_likely_median": float(np.median(fde_ml)),
-           "fde_best_of_5_median": float(np.median(fde_best))}
-    out["ratio_to_most_likely"] = out["semi_major_95_median"] / max(out["fde_most_likely_median"], 1e-9)
-    out["ratio_to_best_of_5"] = out["semi_major_95_median"] / max(out["fde_best_of_5_median"], 1e-9)
+    out: dict[str, float] = {}
+    for suffix, rows in (("", np.ones(len(major), bool)), ("_moving", moving)):
+        if rows is None or not np.any(rows):
+            continue
+        m, f1, f5 = float(np.median(major[rows])), float(np.median(fde_ml[rows])), float(np.median(fde_best[rows]))
+        out.update({f"semi_major_95_median{suffix}": m, f"fde_most_likely_median{suffix}": f1,
+                    f"fde_best_of_5_median{suffix}": f5, f"ratio_to_most_likely{suffix}": m / max(f1, 1e-9),
+                    f"ratio_to_best_of_5{suffix}": m / max(f5, 1e-9), f"count{suffix}": int(np.sum(rows))})
     return out
+
+
+#: Current speed [m/s] from which an agent counts as moving in :func:`ellipse_and_fde`.
+MOVING_SPEED: float = 1.0
 
 
 def keep_out_area(preds: Sequence[GMMPrediction], gts: Optional[Sequence[np.ndarray]] = None,
@@ -225,7 +236,8 @@ def _metrics(preds, gts, batch: TrajectoryBatch, ece_samples: int, seed: int) ->
            "NLL": summarise(per), "Entropy": summarise(entropy_batch(preds)), "ECE": ece, "count": len(preds),
            "calibration": (tau.tolist(), y.tolist()),
            "ECE_by_step": [ece_from_levels(levels[:, t])[0] for t in range(levels.shape[1])],
-           "modes": float(np.mean([p.num_modes for p in preds])), "ellipse": ellipse_and_fde(preds, gts),
+           "modes": float(np.mean([p.num_modes for p in preds])),
+           "ellipse": ellipse_and_fde(preds, gts, np.linalg.norm(batch.node_hist[:, -1, 2:4], axis=-1) >= MOVING_SPEED),
            "keep_out_m2": keep_out_area(preds, gts)}
     res["NLL_by_class"] = {c: (float(per[batch.node_class == i].mean()), int((batch.node_class == i).sum()))
                            for i, c in enumerate(CLASSES) if np.any(batch.node_class == i)}
@@ -258,19 +270,22 @@ def write_report(results: Mapping[str, dict], out: Path, title: str, extra: Opti
     lines = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for name, r in results.items():
         cells = [name, *(_cell(r[k], se) for k, _, se in METRIC_COLUMNS), f"{r['modes']:.2f}",
-                 f"{r['keep_out_m2']['median']:.0f}", f"{r['keep_out_m2']['coverage']:.3f}", str(r["count"])]
+                 f"{r['keep_out_m2']['median']:.3g}", f"{r['keep_out_m2']['coverage']:.3f}", str(r["count"])]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "Mean ± standard error over samples; ECE over all predicted points; modes: mean number of "
               "modes handed to the planner; keep-out: median over forecasts of the summed 95 % ellipse areas "
               "of its modes at the last step; coverage: share of ground-truth points inside one of their "
               "forecast's 95 % ellipses. Lower is better, except entropy (lower = more confident).", "",
-              "| predictor | 95 % semi-major, last step [m] | FDE most likely mode [m] | minFDE_5 [m] | "
-              "ratio (most likely) | ratio (best of 5) |", "|---|---|---|---|---|---|"]
+              "| predictor | agents | 95 % semi-major, last step [m] | FDE most likely mode [m] | minFDE_5 [m] | "
+              "ratio (most likely) | ratio (best of 5) |", "|---|---|---|---|---|---|---|"]
     for name, r in results.items():
         e = r["ellipse"]
-        lines.append(f"| {name} | {e['semi_major_95_median']:.2f} | {e['fde_most_likely_median']:.2f} | "
-                     f"{e['fde_best_of_5_median']:.2f} | {e['ratio_to_most_likely']:.2f} | "
-                     f"{e['ratio_to_best_of_5']:.2f} |")
+        for suffix, label in (("", "all"), ("_moving", f"moving (≥ {MOVING_SPEED:g} m/s)")):
+            if f"semi_major_95_median{suffix}" not in e:
+                continue
+            lines.append(f"| {name} | {label} | {e['semi_major_95_median' + suffix]:.2f} | "
+                         f"{e['fde_most_likely_median' + suffix]:.2f} | {e['fde_best_of_5_median' + suffix]:.2f} | "
+                         f"{e['ratio_to_most_likely' + suffix]:.2f} | {e['ratio_to_best_of_5' + suffix]:.2f} |")
     lines += ["", "Medians over forecasts; the ellipse is the most likely mode's at the last step."]
     md = out / "table.md"
     write_text(md, "\n".join(lines) + "\n")
