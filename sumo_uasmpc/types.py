@@ -152,17 +152,54 @@ class AgentState:
         return self.vclass in VRU_CLASSES
 
 
+#: SUMO link states at which a driver gives way: permissive green, minor road, equal rank, stop
+#: sign, all-way stop, blinking signal. (Not a zipper merge, ``Z``: there vehicles take turns
+#: and the ego merges by its plan, as on a motorway no one stops at the merge point.)
+YIELD_LINK_STATES: frozenset[str] = frozenset("gm=swo")
+
+
+@dataclass(frozen=True)
+class LinkAhead:
+    """The next junction link on the ego's route, as SUMO's right-of-way sees it now.
+
+    via: the internal (junction) lane the ego will enter, ``''`` if the link has none; state:
+    SUMO's link state character (``G`` green, ``g`` permissive green, ``M`` major road,
+    ``m`` minor road, ``=`` equal rank, ``s`` stop sign, ``w`` all-way stop, ``Z`` zipper,
+    ``r``/``u`` red, ``y``/``Y`` yellow, ``o`` blinking, ``O`` off). Where the junction lies
+    on the route is geometry: ``planning.rules`` finds it from ``via``.
+    """
+
+    via: str
+    state: str
+
+    @property
+    def must_yield(self) -> bool:
+        """True where the ego's link is not a priority link (it must give way there)."""
+        return self.state in YIELD_LINK_STATES
+
+
 @dataclass(frozen=True)
 class Observation:
-    """What the ego controller sees at one simulation step.
+    """What the ego controller sees at one simulation step, all read at the same state.
 
     time [s] (simulation time); ego; agents: the nearest neighbours, nearest first, at most
     the bridge's ``a_max`` of them (the planner pads to its own A_max with a mask).
+    lane_id: the ego's SUMO lane (``''`` off every lane; ``':'``-prefixed ids are junction
+    lanes); speed_limit [m/s] of that lane (the last known limit while off-lane);
+    signal: (distance [m] from the front bumper to the stop line, SUMO signal state character)
+    of the next traffic light on the route, or None; link: the next junction link
+    (``LinkAhead``) or None; sumo_collisions: ids of the vehicles SUMO reported in collision
+    with the ego during the step that led to this state (a cross-check of the ground truth).
     """
 
     time: float
     ego: EgoState
     agents: tuple[AgentState, ...] = ()
+    lane_id: str = ""
+    speed_limit: float = float("inf")
+    signal: Optional[tuple[float, str]] = None
+    link: Optional[LinkAhead] = None
+    sumo_collisions: tuple[str, ...] = ()
 
 
 def _check_spd(name: str, covs: np.ndarray) -> None:
@@ -275,6 +312,11 @@ class PlannerInput:
                 raise ValueError(f"PlannerInput: prediction {p.agent_id!r} given for agent {a.agent_id!r}")
 
 
+#: The planner's per-step statuses (``Plan.status``); ``sumo_uasmpc.planning.status`` maps each
+#: solver's own codes onto them.
+PLAN_STATUSES: tuple[str, ...] = ("solved", "violation", "max_iter", "time_limit", "infeasible", "numerical_error")
+
+
 @dataclass(frozen=True)
 class Plan:
     """The planner's output at one step, world frame.
@@ -283,11 +325,19 @@ class Plan:
     positions: (Xi, N + 1, 2) [m] planned ego positions per mode (row 0 = current position);
     controls: (Xi, N, 2) [m/s] planned velocities per mode (identical first row);
     mode_weights: (Xi,) cost weights p^j used for the expectation;
-    status: the solver's return status (e.g. ``Solve_Succeeded``) or the reason for a fallback;
-    success: True when IPOPT returned an acceptable solution that was used;
+    status: one of ``PLAN_STATUSES``: 'solved'; 'violation' (the solver converged, but its best
+    plan violates a keep-out row: the least-violation plan of an infeasible step); 'max_iter',
+    'time_limit', 'infeasible', 'numerical_error' (the solver failed; see ``fallback``);
+    success: True when the solver converged and its plan is the one returned;
     fallback: ``'none'``, ``'shifted'`` (previous plan shifted by one step) or ``'brake'``;
-    iterations: IPOPT iterations; solve_time_ms: wall time of the solve [ms];
-    cost_terms: {'tracking', 'control', 'smoothness', 'total'} of the returned plan.
+    iterations: solver iterations; solve_time_ms: wall time of the solve [ms];
+    cost_terms: {'tracking', 'control', 'smoothness', 'total'} of the returned plan;
+    violation: the returned plan's largest keep-out violation, max over agents, modes and steps
+    of max(0, -margin) [Mahalanobis units] (0 for a plan that keeps out of every region);
+    solver_message: the solver's own status (e.g. ``Solve_Succeeded``) and notes;
+    reference_headings: (N,) [rad] the ego heading the 'path' keep-out rectangles of steps
+    1..N are aligned with (the reference's heading plus the ego's current heading error,
+    settling as it moves: ``planning.keepout.ego_headings``), or None.
     """
 
     control: np.ndarray
@@ -300,7 +350,14 @@ class Plan:
     iterations: int
     solve_time_ms: float
     cost_terms: dict = field(default_factory=dict)
+    violation: float = 0.0
+    solver_message: str = ""
+    reference_headings: Optional[np.ndarray] = None
 
     def __post_init__(self) -> None:
         if self.fallback not in ("none", "shifted", "brake"):
             raise ValueError(f"Plan.fallback must be none|shifted|brake, got {self.fallback!r}")
+        if self.status not in PLAN_STATUSES:
+            raise ValueError(f"Plan.status must be one of {'|'.join(PLAN_STATUSES)}, got {self.status!r}")
+        if not (np.isfinite(self.violation) and self.violation >= 0):
+            raise ValueError(f"Plan.violation must be finite and >= 0, got {self.violation}")

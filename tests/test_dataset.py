@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sumo_uasmpc.datasets.recording import DatasetConfig, build_dataset
+from sumo_uasmpc.datasets.recording import DatasetConfig, DatasetMismatch, build_dataset
 from sumo_uasmpc.datasets.sources import Source, assign_splits, sources_from_suite
 from sumo_uasmpc.datasets.store import HORIZONS, MANIFEST_NAME, load_manifest, load_split
 from sumo_uasmpc.prediction.features import FeatureConfig, TrajectoryBatch
@@ -49,6 +49,26 @@ def test_split_is_by_scenario_and_seed_never_by_sample():
     # scenarios rotate: not the same seed held out everywhere
     test_seeds = {s.scenario: s.seed for s in sources if split[s.name] == "test"}
     assert len(set(test_seeds.values())) > 1
+
+
+def test_dataset_config_numbers_are_finite_and_bounded():
+    for bad in ({"warmup": float("nan")}, {"sample_every": float("inf")}, {"duration": 1e9}, {"warmup": -1.0},
+                {"perception_noise": 1.5}, {"perception_noise": float("nan")}, {"perception_correlation": float("inf")},
+                {"val_fraction": float("nan")}, {"val_fraction": 0.6, "test_fraction": 0.5}):
+        with pytest.raises(ValueError, match="DatasetConfig"):
+            DatasetConfig(**bad)
+
+
+def test_a_damaged_or_foreign_manifest_is_one_error_naming_the_file(tmp_path):
+    path = tmp_path / MANIFEST_NAME
+    for text, needle in (("{not json", "not a readable dataset manifest"),
+                         (json.dumps({"format": 1, "sources": []}), "dataset format 1 is not this code's"),
+                         (json.dumps({"format": 2, "sources": "all"}), "not a dataset manifest"),
+                         (json.dumps({"sources": [], "config": {"feature": {}}}), "not a dataset manifest")):
+        path.write_text(text)
+        with pytest.raises(ValueError, match=needle) as info:
+            load_manifest(tmp_path)
+        assert str(path) in str(info.value) and "\n" not in str(info.value)
 
 
 # ----------------------------------------------------------------------------- SUMO
@@ -130,6 +150,27 @@ def test_dataset_resumes_and_rebuilds_only_missing_shards(dataset):
     rebuilt = TrajectoryBatch.load_npz(missing)
     assert len(rebuilt) == [e for e in after["sources"] if e["source"] == SOURCES[1].name][0]["samples"]["long"]
     assert not leftover.exists()  # cleaned up
+
+
+@pytest.mark.sumo
+def test_dataset_resume_recounts_a_damaged_manifest_rebuilds_a_damaged_shard_and_refuses_other_settings(dataset):
+    before = load_manifest(dataset)
+    damaged = dataset / "shards" / f"{SOURCES[2].name}.short.npz"
+    stamps = {p: p.stat().st_mtime_ns for p in (dataset / "shards").glob("*.npz")
+              if not p.name.startswith(SOURCES[2].name)}
+    damaged.write_bytes(b"PK\x03\x04 truncated")
+    (dataset / MANIFEST_NAME).write_text("{not json")
+    (dataset / ".work-killed-build").mkdir()  # what a killed build leaves
+    build_dataset(SOURCES, dataset, CFG, progress=False)
+    after = load_manifest(dataset)
+    assert after["counts"] == before["counts"] and after["complete"]
+    assert len(TrajectoryBatch.load_npz(damaged)) == before["sources"][2]["samples"]["short"]  # built again
+    for p, t in stamps.items():  # the others were recounted, not simulated again
+        assert p.stat().st_mtime_ns == t, f"{p.name} was rebuilt"
+    assert sorted(p.name for p in dataset.iterdir()) == [MANIFEST_NAME, "shards"]  # no lock, no work folder
+    with pytest.raises(DatasetMismatch, match="perception_noise"):
+        build_dataset(SOURCES, dataset, dataclasses.replace(CFG, perception_noise=0.0), progress=False)
+    assert load_manifest(dataset) == after
 
 
 @pytest.mark.sumo

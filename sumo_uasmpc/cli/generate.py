@@ -4,6 +4,7 @@
 
     sumo-uasmpc generate LAYOUT --maneuver M --density D [--seed S] [--out DIR] [--figure PNG]
     sumo-uasmpc generate --suite configs/suites/standard.yaml --out DIR
+    sumo-uasmpc generate --suite configs/suites/defaults.yaml --out networks --force   # the shipped defaults
 
 Bad parameters raise ScenarioError / BadInput (exit status 2) before any folder exists.
 """
@@ -37,8 +38,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
+    from sumo_uasmpc import scenarios
     from sumo_uasmpc.cli import BadInput
-    from sumo_uasmpc.scenarios import suite
+    from sumo_uasmpc.files import check_output_dir
 
     if args.suite is not None:
         single = [f for f, v in (("LAYOUT", args.layout), ("--maneuver", args.maneuver), ("--density", args.density),
@@ -48,26 +50,32 @@ def _cmd_generate(args: argparse.Namespace) -> int:
         if single:
             raise BadInput(f"--suite: cannot be combined with {', '.join(single)}")
         out = args.out or Path("scenarios") / args.suite.name.split(".")[0]
-        folders = suite.generate_suite(args.suite, out, overwrite=args.force, progress=True)
+        check_output_dir(out)  # also the default (``--out`` itself was checked before the command)
+        folders = scenarios.generate_suite(args.suite, out, overwrite=args.force, progress=True)
         print(f"wrote {len(folders)} scenarios to {out}/")
         return 0
     missing = [f for f, v in (("LAYOUT", args.layout), ("--maneuver", args.maneuver), ("--density", args.density))
                if v is None]
     if missing:
         raise BadInput(f"generate: {', '.join(missing)} required (or --suite FILE)")
+    from sumo_uasmpc.config.run import SEED_MAX
+
+    if not 0 <= args.seed <= SEED_MAX:  # the scenario's seed is the traffic's and, by convention, the run's
+        raise BadInput(f"--seed: must be an integer in [0, {SEED_MAX}] (got {args.seed})")
     density: object = args.density
     try:
         density = float(args.density)
     except ValueError:
         pass  # a level name; validated by the generator
-    spec = suite.ScenarioSpec(layout=args.layout, maneuver=args.maneuver, density=density, seed=args.seed,
+    spec = scenarios.ScenarioSpec(layout=args.layout, maneuver=args.maneuver, density=density, seed=args.seed,
                               lanes=args.lanes, speed=args.speed, approach_length=args.approach_length,
                               time_limit=args.time_limit)
     out = args.out or Path("scenarios") / spec.default_name()
-    sc = suite.generate_scenario(spec, out, overwrite=args.force)
+    check_output_dir(out)
+    sc = scenarios.generate_scenario(spec, out, overwrite=args.force)
     print(f"wrote {out}/: {sc.name}, ego {' -> '.join(sc.ego_route)}, depart {sc.ego_depart:g} s, "
           f"time limit {sc.time_limit:g} s, {sc.density_veh_h_lane:g} veh/h/lane")
     if args.figure is not None:
-        suite.plot_scenario(out, args.figure)
+        scenarios.plot_scenario(out, args.figure)
         print(f"wrote {args.figure}")
     return 0

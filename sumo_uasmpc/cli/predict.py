@@ -14,15 +14,22 @@
   --out DIR [--calibrated] [--all-modes] [--mode-rule RULE]`` writes the Table II analogue
   (``prediction.evaluation``).
 
-Bad input raises ``BadInput`` / ``ConfigError`` / ``ScenarioError`` (exit status 2). Heavy
-modules (libsumo, torch) are imported inside the handlers only, through their own packages.
+Bad input raises ``BadInput`` / ``ConfigError`` / ``ScenarioError`` (exit status 2): every
+number is finite and bounded (the limits below), a scenario name, density level or split name
+is checked before anything is simulated, and a damaged dataset (manifest, shard) is one line
+naming the file. ``dataset`` builds under a lock (one build per folder). ``train`` builds its
+checkpoint beside ``out`` and moves it into place only when training and its annotation are
+done, so a stopped training never replaces a checkpoint; ``calibrate`` checks the files it
+writes before it fits. Heavy modules (libsumo, torch) are imported inside the handlers only,
+through their own packages (torch through ``prediction.torch_runtime``).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
+import math
+import os
 import re
 from pathlib import Path
 from typing import Optional
@@ -31,34 +38,58 @@ log = logging.getLogger(__name__)
 
 __all__ = ["parse_int_list", "register"]
 
+#: (scenario, seed, density) sources of one dataset at most (each is a SUMO run of minutes).
+DATASET_SOURCES_MAX = 10_000
+#: Samples ``evaluate`` and ``calibrate`` draw from a split at most, and Monte-Carlo draws per
+#: step for ECE and for the calibration fit (memory grows with samples x draws x steps).
+EVAL_SAMPLES_MAX = 10_000_000
+ECE_SAMPLES_MAX = 100_000
+#: torch threads at most (as a training config's ``threads``).
+THREADS_MAX = 64
 
-def parse_int_list(text: str, what: str) -> list[int]:
-    """``'0,2,5-7'`` -> [0, 2, 5, 6, 7]; BadInput naming ``what`` otherwise."""
+PREDICTOR_NAMES: tuple[str, ...] = ("constant_velocity", "trajectron", "haicu")
+
+
+def parse_int_list(text: str, what: str, maximum: Optional[int] = None, max_count: Optional[int] = None) -> list[int]:
+    """``'0,2,5-7'`` -> [0, 2, 5, 6, 7]; BadInput naming ``what`` otherwise, also for a value
+    above ``maximum`` or more than ``max_count`` values (checked before a range is expanded)."""
     from sumo_uasmpc.cli import BadInput
 
-    out: list[int] = []
+    ranges: list[tuple[int, int]] = []
     for part in filter(None, (p.strip() for p in text.split(","))):
         m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
         if not m or (m.group(2) and int(m.group(2)) < int(m.group(1))):
             raise BadInput(f"{what}: expected integers like '0,1,3-5', got {text!r}")
-        out += list(range(int(m.group(1)), int(m.group(2) or m.group(1)) + 1))
-    if not out:
+        lo, hi = int(m.group(1)), int(m.group(2) or m.group(1))
+        if maximum is not None and hi > maximum:
+            raise BadInput(f"{what}: {hi} is above the largest allowed value {maximum}")
+        ranges.append((lo, hi))
+    if not ranges:
         raise BadInput(f"{what}: empty list")
-    return sorted(set(out))
+    if max_count is not None and sum(hi - lo + 1 for lo, hi in ranges) > max_count:
+        raise BadInput(f"{what}: more than {max_count} values")
+    return sorted({v for lo, hi in ranges for v in range(lo, hi + 1)})
 
 
 def _density_list(text: str) -> list:
-    """``'low,high,250'`` -> ['low', 'high', 250.0] (level names or veh/h/lane), order kept."""
+    """``'low,high,250'`` -> ['low', 'high', 250.0] (level names or veh/h/lane), order kept.
+    BadInput naming ``--densities`` for an unknown level name or a number that is not finite
+    and in (0, MAX_DENSITY] (which levels a layout offers is checked per scenario)."""
     from sumo_uasmpc.cli import BadInput
+    from sumo_uasmpc.scenarios.traffic import DENSITY_LEVELS, MAX_DENSITY
 
+    levels = sorted({lvl for family in DENSITY_LEVELS.values() for lvl in family})
     out: list = []
     for part in filter(None, (p.strip() for p in text.split(","))):
         try:
             value: object = float(part)
         except ValueError:
             value = part
-        if isinstance(value, float) and not (value > 0):
-            raise BadInput(f"--densities: expected level names or positive numbers, got {text!r}")
+        if isinstance(value, float) and not (math.isfinite(value) and 0 < value <= MAX_DENSITY):
+            raise BadInput(f"--densities: expected level names {levels} or numbers in (0, {MAX_DENSITY:g}] "
+                           f"veh/h/lane, got {part!r}")
+        if isinstance(value, str) and value not in levels:
+            raise BadInput(f"--densities: unknown level {value!r}; choose from {levels} or give veh/h/lane")
         if value not in out:
             out.append(value)
     if not out:
@@ -66,83 +97,168 @@ def _density_list(text: str) -> list:
     return out
 
 
+def _check_number(value: Optional[float], option: str, low: float, high: float, low_open: bool = False) -> None:
+    """BadInput unless ``value`` (None: not given) is finite and in [low, high] ((low, high]
+    with ``low_open``)."""
+    from sumo_uasmpc.cli import BadInput
+
+    if value is None:
+        return
+    ok = math.isfinite(value) and (value > low if low_open else value >= low) and value <= high
+    if not ok:
+        raise BadInput(f"{option}: must be a number in {'(' if low_open else '['}{low:g}, {high:g}] (got {value})")
+
+
+def _check_int(value: int, option: str, low: int, high: int) -> None:
+    from sumo_uasmpc.cli import BadInput
+
+    if not low <= value <= high:
+        raise BadInput(f"{option}: must be an integer in [{low}, {high}] (got {value})")
+
+
 # ------------------------------------------------------------------------------------ dataset
 
 
-def _dataset_sources(args: argparse.Namespace) -> tuple[list, Optional[dict], dict]:
-    """(sources, fixed split or None, DatasetConfig overrides from a --like dataset)."""
+def _check_sources_count(count: int, options: str) -> None:
     from sumo_uasmpc.cli import BadInput
-    from sumo_uasmpc.datasets.sources import Source, parse_scenario, sources_from_suite
+
+    if count > DATASET_SOURCES_MAX:
+        raise BadInput(f"{options}: {count} sources, at most {DATASET_SOURCES_MAX}")
+
+
+def _scenario_names(text: str) -> list[str]:
+    """The ``--scenarios`` list; BadInput for a name that is not ``LAYOUT:MANEUVER``."""
+    from sumo_uasmpc.cli import BadInput
+    from sumo_uasmpc.datasets.sources import parse_scenario
+
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise BadInput("--scenarios: empty list")
+    for n in names:
+        try:
+            parse_scenario(n)
+        except ValueError:
+            raise BadInput(f"--scenarios: unknown scenario {n!r}: expected LAYOUT:MANEUVER, e.g. "
+                           f"four_way_priority:left{_default_hint(n)}") from None
+    return names
+
+
+def _default_hint(name: str) -> str:
+    """For a default scenario's name: which LAYOUT:MANEUVER it is."""
+    from sumo_uasmpc.scenarios import DEFAULTS_SUITE, load_suite
+
+    for e in load_suite(DEFAULTS_SUITE):
+        if e.name == name:
+            return f" (the default scenario {name} is {e.spec.layout}:{e.spec.maneuver})"
+    return ""
+
+
+def _check_scenarios(sources) -> None:
+    """Each distinct (layout, manoeuvre, density) is one the scenario generator offers (the
+    layout exists, offers the manoeuvre, has the density level): BadInput naming the option,
+    before anything is simulated or written (nothing is generated here)."""
+    from sumo_uasmpc.cli import BadInput
+    from sumo_uasmpc.config.scenario_files import check_scenario_fields
+    from sumo_uasmpc.scenarios import ScenarioError
+
+    seen = set()
+    for src in sources:
+        key = (src.scenario, src.density)
+        if key in seen:
+            continue
+        seen.add(key)
+        try:
+            check_scenario_fields({"layout": src.layout, "maneuver": src.maneuver, "density": src.density,
+                                   "seed": src.seed}, "<dataset>")
+        except ScenarioError as exc:
+            option = "--densities" if exc.field == "density" else "--scenarios"
+            raise BadInput(f"{option}: scenario {src.scenario!r} at density {src.density!r}: "
+                           f"{exc.field}: {exc.message}") from None
+
+
+def _dataset_sources(args: argparse.Namespace) -> tuple[list, Optional[dict], dict]:
+    """(sources, fixed split or None, DatasetConfig of a --like dataset or {})."""
+    from sumo_uasmpc.cli import BadInput
+    from sumo_uasmpc.config.run import SEED_MAX
+    from sumo_uasmpc.datasets.sources import SPLITS, Source, sources_from_suite
 
     given = [bool(args.suite), bool(args.scenarios), bool(args.like)]
     if sum(given) != 1:
         raise BadInput("dataset: give exactly one of --suite FILE, --scenarios LAYOUT:MANEUVER[,...] or --like DIR")
+    if args.splits and not args.like:
+        raise BadInput("--splits: only valid together with --like")
     if args.like:
-        from sumo_uasmpc.datasets.store import load_manifest
+        from sumo_uasmpc.datasets.store import MANIFEST_NAME, load_manifest
 
         try:
             manifest = load_manifest(args.like)
         except (FileNotFoundError, ValueError) as exc:
             raise BadInput(f"--like: {exc}") from None
-        keep = set(args.splits.split(",")) if args.splits else {"train", "val", "test"}
+        keep = {s.strip() for s in args.splits.split(",") if s.strip()} if args.splits else set(SPLITS)
+        if not keep or not keep <= set(SPLITS):
+            raise BadInput(f"--splits: expected a comma list of {', '.join(SPLITS)}, got {args.splits!r}")
         entries = [e for e in manifest["sources"] if e["split"] in keep]
         if not entries:
             raise BadInput(f"--splits: no source of {args.like} is in {sorted(keep)}")
-        sources = [Source(e["scenario"], int(e["seed"]), e["density"]) for e in entries]
+        _check_sources_count(len(entries), "--like")
+        try:
+            sources = [Source(e["scenario"], e["seed"], e["density"]) for e in entries]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise BadInput(f"--like: {Path(args.like) / MANIFEST_NAME}: not a source list of "
+                           f"`sumo-uasmpc dataset` ({exc})") from None
         return sources, {s.name: e["split"] for s, e in zip(sources, entries)}, manifest["config"]
-    seeds = parse_int_list(args.seeds, "--seeds")
+    seeds = parse_int_list(args.seeds, "--seeds", maximum=SEED_MAX, max_count=DATASET_SOURCES_MAX)
     if args.suite:
         try:
             sources = sources_from_suite(args.suite, seeds)
         except ValueError as exc:
+            if hasattr(exc, "field"):  # a ScenarioError naming the suite file and field
+                raise
             raise BadInput(f"--seeds: {exc}") from None
+        _check_sources_count(len(sources), "--suite, --seeds")
         return sources, None, {}
-    names = [n.strip() for n in args.scenarios.split(",") if n.strip()]
-    for n in names:
-        try:
-            parse_scenario(n)
-        except ValueError as exc:
-            raise BadInput(f"--scenarios: {exc}") from None
+    names = _scenario_names(args.scenarios)
     densities = _density_list(args.densities)
+    _check_sources_count(len(names) * len(seeds) * len(densities), "--seeds, --densities")
     return [Source(n, s, d) for n in names for d in densities for s in seeds], None, {}
-
-
-def _check_scenarios(sources) -> None:
-    """Generate each distinct (layout, manoeuvre, density) once aside, so that an unknown name
-    or level is a ScenarioError (exit 2) before the output folder appears."""
-    import tempfile
-
-    from sumo_uasmpc.datasets.recording import scenario_for
-
-    seen = set()
-    with tempfile.TemporaryDirectory(prefix="uasmpc-ds-check-") as tmp:
-        for src in sources:
-            key = (src.scenario, src.density)
-            if key not in seen:
-                seen.add(key)
-                scenario_for(src, Path(tmp) / str(len(seen)))
 
 
 def _cmd_dataset(args: argparse.Namespace) -> int:
     import dataclasses
 
     from sumo_uasmpc.cli import BadInput
-    from sumo_uasmpc.datasets.recording import DatasetConfig, build_dataset
+    from sumo_uasmpc.config.run import DURATION_MAX
+    from sumo_uasmpc.datasets.recording import DatasetConfig, DatasetLocked, DatasetMismatch, build_dataset
 
     sources, splits, like_cfg = _dataset_sources(args)
-    try:
-        if like_cfg:
+    _check_number(args.perception_noise, "--perception-noise", 0, 1)
+    _check_number(args.duration, "--duration", 0, DURATION_MAX, low_open=True)
+    _check_number(args.warmup, "--warmup", 0, DURATION_MAX)
+    _check_number(args.sample_every, "--sample-every", 0, DURATION_MAX, low_open=True)
+    for value, option in ((args.val_fraction, "--val-fraction"), (args.test_fraction, "--test-fraction")):
+        if not (math.isfinite(value) and 0 <= value < 1):
+            raise BadInput(f"{option}: must be a number in [0, 1) (got {value})")
+    if like_cfg:
+        if args.like.resolve() == args.out.resolve():
+            raise BadInput(f"{args.out}: --out: is the --like dataset itself; give a new folder for the variant")
+        try:
             base = DatasetConfig.from_dict(like_cfg)
-            noise = base.perception_noise if args.perception_noise is None else args.perception_noise
-            cfg = dataclasses.replace(base, perception_noise=noise)
-        else:
+        except (ValueError, TypeError) as exc:
+            raise BadInput(f"--like: {args.like}: its dataset settings are not valid ({exc})") from None
+        noise = base.perception_noise if args.perception_noise is None else args.perception_noise
+        cfg = dataclasses.replace(base, perception_noise=noise)
+    else:
+        try:
             cfg = DatasetConfig(duration=args.duration, warmup=args.warmup, sample_every=args.sample_every,
                                 val_fraction=args.val_fraction, test_fraction=args.test_fraction,
                                 perception_noise=0.5 if args.perception_noise is None else args.perception_noise)
-    except (ValueError, TypeError) as exc:
-        raise BadInput(str(exc)) from None
+        except (ValueError, TypeError) as exc:
+            raise BadInput(str(exc)) from None
     _check_scenarios(sources)
-    manifest = build_dataset(sources, args.out, cfg, progress=not args.quiet, splits=splits)
+    try:
+        manifest = build_dataset(sources, args.out, cfg, progress=not args.quiet, splits=splits)
+    except (DatasetLocked, DatasetMismatch) as exc:
+        raise BadInput(str(exc)) from None
     c = manifest["counts"]
     print(f"wrote {args.out}/ ({len(sources)} sources, {manifest['build_seconds_total']:.0f} s of simulation)")
     for split in ("train", "val", "test"):
@@ -156,34 +272,80 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from sumo_uasmpc.config.training import load_train_config
+    from sumo_uasmpc.files import check_output_file
 
     cfg = load_train_config(args.config, {"data": args.data, "out": args.out})
+    if args.out is None:  # --out was checked before the command started; the config's out now
+        check_output_file(cfg.out, f"out of {args.config}")
 
     from sumo_uasmpc.cli import BadInput
-    from sumo_uasmpc.datasets.store import load_manifest, load_split
+    from sumo_uasmpc.datasets.store import MANIFEST_NAME, load_manifest, load_split
+    from sumo_uasmpc.prediction import torch_runtime
     from sumo_uasmpc.prediction.cvae import ModelConfig
     from sumo_uasmpc.prediction.features import FeatureConfig
     from sumo_uasmpc.prediction.learned import VARIANTS
-    from sumo_uasmpc.prediction.training import TrainConfig, set_threads, train, update_checkpoint
+    from sumo_uasmpc.prediction.training import TrainConfig, train
 
-    torch_version = set_threads(cfg.threads)
+    torch_runtime.set_threads(cfg.threads)
     try:
         manifest = load_manifest(cfg.data)
         train_data = load_split(cfg.data, "train", cfg.horizon, cfg.max_train_samples, cfg.train.seed)
         val_data = load_split(cfg.data, "val", cfg.horizon, cfg.max_val_samples, cfg.train.seed + 1)
     except (FileNotFoundError, ValueError) as exc:
         raise BadInput(f"{args.config}: data: {exc}") from None
-    sizes = {sp: sum(e["samples"][cfg.horizon] for e in manifest["sources"] if e["split"] == sp)
+    sizes = {f"{sp}_available": sum(e["samples"].get(cfg.horizon, 0) for e in manifest["sources"] if e["split"] == sp)
              for sp in ("train", "val")}
-    sizes = {"train_available": sizes["train"], "val_available": sizes["val"]}
-    feature = FeatureConfig(**manifest["config"]["feature"])
-    model = ModelConfig.for_data(train_data, VARIANTS[cfg.predictor], **cfg.model.model_dump())
+    try:
+        feature = FeatureConfig(**manifest["config"]["feature"])
+        model = ModelConfig.for_data(train_data, VARIANTS[cfg.predictor], **cfg.model.model_dump())
+    except (TypeError, ValueError) as exc:
+        raise BadInput(f"{args.config}: data: {Path(cfg.data) / MANIFEST_NAME}: does not fit this code's "
+                       f"features and model ({exc})") from None
     tcfg = TrainConfig(model=model, feature=feature, **cfg.train.model_dump())
     print(f"training {cfg.predictor} ({cfg.horizon}) on {len(train_data)} samples, validating on {len(val_data)}; "
           f"at most {tcfg.max_iterations} iterations, stopping after {tcfg.patience} validations "
           f"({tcfg.eval_every} iterations apart) without a gain of {tcfg.min_delta} nats")
-    result = train(tcfg, train_data, val_data, cfg.out, progress=not args.quiet)
-    update_checkpoint(cfg.out, training={
+    staging = _staging_checkpoint(cfg.out)
+    try:
+        result = train(tcfg, train_data, val_data, staging, progress=not args.quiet)
+        _annotate(staging, cfg, args, manifest, sizes, train_data, val_data, result)
+        os.replace(staging, cfg.out)  # the finished checkpoint, whole, or the old one untouched
+    finally:
+        staging.unlink(missing_ok=True)
+    print(f"best val NLL {result['best_val']:.3f} (iteration {result['best_iteration']} of {result['iterations']}, "
+          f"stopped by {result['stopped_by']}; initial {result['initial_val']['nll']:.3f}); "
+          f"{result['train_seconds']:.0f} s, {result['samples_per_second']:.0f} samples/s; wrote {cfg.out}")
+    return 0
+
+
+def _staging_checkpoint(out: Path) -> Path:
+    """Where ``train`` writes: ``.<name>.part-<pid>`` beside ``out`` (its folder created);
+    staging files of trainings whose process is gone are removed, with the temporary files
+    of their atomic writes (``..<name>.part-<pid>.*.tmp``)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for pattern in (f".{out.name}.part-*", f"..{out.name}.part-*"):
+        for left in out.parent.glob(pattern):
+            pid = left.name.rsplit(".part-", 1)[-1].split(".")[0]
+            if pid.isdigit() and not _alive(int(pid)):
+                left.unlink(missing_ok=True)
+    return out.with_name(f".{out.name}.part-{os.getpid()}")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def _annotate(path: Path, cfg, args, manifest: dict, sizes: dict, train_data, val_data, result: dict) -> None:
+    """The checkpoint's ``training`` record: what it was trained on, how, and how it went."""
+    from sumo_uasmpc.prediction import torch_runtime
+
+    torch_runtime.annotate_checkpoint(path, {
         "predictor": cfg.predictor, "horizon": cfg.horizon, "config_file": str(args.config),
         "data": str(cfg.data), "data_split": manifest["split"], **sizes,
         "train_samples": len(train_data), "val_samples": len(val_data),
@@ -191,12 +353,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         "epochs": round(result["epochs"], 2), "best_iteration": result["best_iteration"],
         "stopped_by": result["stopped_by"], "samples_per_second": round(result["samples_per_second"], 1),
         "initial_val_nll": result["initial_val"]["nll"], "history": result["history"],
-        "parameters": result["parameters"], "threads": cfg.threads, "torch": torch_version,
+        "parameters": result["parameters"], "threads": cfg.threads, "torch": torch_runtime.version(),
     })
-    print(f"best val NLL {result['best_val']:.3f} (iteration {result['best_iteration']} of {result['iterations']}, "
-          f"stopped by {result['stopped_by']}; initial {result['initial_val']['nll']:.3f}); "
-          f"{result['train_seconds']:.0f} s, {result['samples_per_second']:.0f} samples/s; wrote {cfg.out}")
-    return 0
 
 
 # ------------------------------------------------------------------------------------ evaluate
@@ -206,11 +364,10 @@ def _predictor_names(text: str) -> list[str]:
     from sumo_uasmpc.cli import BadInput
 
     names = [n.strip() for n in text.split(",") if n.strip()]
-    known = ("constant_velocity", "trajectron", "haicu")
-    bad = [n for n in names if n not in known]
+    bad = [n for n in names if n not in PREDICTOR_NAMES]
     if not names or bad:
-        raise BadInput(f"--predictors: unknown {bad or 'empty'}; choose from {', '.join(known)}")
-    return names
+        raise BadInput(f"--predictors: unknown {bad or 'empty'}; choose from {', '.join(PREDICTOR_NAMES)}")
+    return list(dict.fromkeys(names))
 
 
 def _horizon_name(text: str) -> str:
@@ -234,18 +391,35 @@ def _checkpoint_args(items: list[str]) -> dict[str, Path]:
     return out
 
 
+def _check_eval_numbers(args: argparse.Namespace, draws: tuple[tuple[int, str], ...]) -> None:
+    """The numbers ``evaluate`` and ``calibrate`` share, and their Monte-Carlo ``draws``
+    ((value, option), ...), finite and bounded."""
+    from sumo_uasmpc.config.run import SEED_MAX
+
+    _check_int(args.max_samples, "--max-samples", 1, EVAL_SAMPLES_MAX)
+    for value, option in draws:
+        _check_int(value, option, 1, ECE_SAMPLES_MAX)
+    _check_int(args.threads, "--threads", 1, THREADS_MAX)
+    _check_int(args.seed, "--seed", 0, SEED_MAX)
+
+
 def _load_eval_split(args: argparse.Namespace, split: str, horizon: str):
     from sumo_uasmpc.cli import BadInput
     from sumo_uasmpc.datasets.store import load_split
     from sumo_uasmpc.prediction.evaluation import complete_futures
 
-    if args.max_samples < 1:
-        raise BadInput(f"--max-samples: must be >= 1, got {args.max_samples}")
     try:
         batch = load_split(args.data, split, horizon)
     except (FileNotFoundError, ValueError) as exc:
         raise BadInput(f"--data: {exc}") from None
     return complete_futures(batch, args.max_samples, args.seed)
+
+
+def _torch_threads(names: list[str], threads: int) -> None:
+    if any(n != "constant_velocity" for n in names):
+        from sumo_uasmpc.prediction import torch_runtime
+
+        torch_runtime.set_threads(threads)
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
@@ -254,17 +428,20 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     names = _predictor_names(args.predictors)
     horizon = _horizon_name(args.horizon)
     checkpoints = _checkpoint_args(args.checkpoint)
+    _check_eval_numbers(args, ((args.ece_samples, "--ece-samples"),))
+    from sumo_uasmpc.prediction.modes import ModeRule
+
+    rules = []
+    for text in args.mode_rule:
+        try:
+            rules.append(ModeRule.parse(text))
+        except ValueError as exc:
+            raise BadInput(f"--mode-rule: {exc}") from None
     from sumo_uasmpc.prediction.evaluation import evaluate_predictors, write_report
 
     batch = _load_eval_split(args, args.split, horizon)
-    if any(n != "constant_velocity" for n in names):
-        from sumo_uasmpc.prediction.training import set_threads
-
-        set_threads(args.threads)
+    _torch_threads(names, args.threads)
     try:
-        from sumo_uasmpc.prediction.modes import ModeRule
-
-        rules = [ModeRule.parse(text) for text in args.mode_rule]
         results = evaluate_predictors(names, batch, checkpoints, args.ece_samples, args.seed, not args.quiet,
                                       calibrated=args.calibrated, all_modes=args.all_modes,
                                       cv_calibration=args.cv_calibration, mode_rules=rules)
@@ -281,6 +458,26 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------------------------ calibrate
 
 
+def _calibration_targets(names: list[str], horizon: str, checkpoints: dict[str, Path],
+                         cv_file: Optional[Path]) -> None:
+    """The files ``calibrate`` will rewrite (each learned predictor's checkpoint, constant
+    velocity's calibration file) can be written: checked before any fit (OutputPathError)."""
+    from sumo_uasmpc.cli import BadInput
+    from sumo_uasmpc.files import check_output_file
+    from sumo_uasmpc.prediction.constant_velocity import CALIBRATION_FILE
+    from sumo_uasmpc.prediction.learned import default_checkpoint
+    from sumo_uasmpc.types import Horizon
+
+    for name in names:
+        if name == "constant_velocity":
+            check_output_file(cv_file or CALIBRATION_FILE, "--cv-calibration")
+            continue
+        path = checkpoints.get(name) or default_checkpoint(name, Horizon.named(horizon))
+        if not Path(path).is_file():
+            raise BadInput(f"{path}: --checkpoint: checkpoint file not found")
+        check_output_file(path, "--checkpoint")
+
+
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from sumo_uasmpc.cli import BadInput
 
@@ -289,13 +486,12 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     checkpoints = _checkpoint_args(args.checkpoint)
     if args.objective not in ("ece", "nll"):
         raise BadInput(f"--objective: must be ece or nll, got {args.objective!r}")
+    _check_eval_numbers(args, ((args.samples, "--samples"),))
+    _calibration_targets(names, horizon, checkpoints, args.cv_calibration)
     from sumo_uasmpc.prediction.recalibrate import calibrate_predictor
 
     batch = _load_eval_split(args, "val", horizon)
-    if any(n != "constant_velocity" for n in names):
-        from sumo_uasmpc.prediction.training import set_threads
-
-        set_threads(args.threads)
+    _torch_threads(names, args.threads)
     for name in names:
         try:
             cal, where = calibrate_predictor(name, batch, checkpoints.get(name), args.objective, args.samples,

@@ -24,19 +24,24 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import Field, ValidationError
 
 from sumo_uasmpc.config import ConfigError
+from sumo_uasmpc.config.base import Strict, first_problem
+from sumo_uasmpc.config.run import SEED_MAX
 from sumo_uasmpc.config.yamlfile import read_mapping
 
 __all__ = ["ModelSection", "TrainFileConfig", "TrainSection", "load_train_config"]
 
+#: Bounds where a value could exhaust the machine (every number is also finite).
+ITERATIONS_MAX = 10_000_000
+BATCH_MAX = 65_536
+SAMPLES_MAX = 100_000_000
+#: [s] longest training budget: 30 days.
+BUDGET_MAX = 30 * 86_400.0
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
-
-class ModelSection(_Strict):
+class ModelSection(Strict):
     """Architecture overrides (``cvae.ModelConfig``; the shapes, dt and class input come from
     the data and the predictor)."""
 
@@ -47,18 +52,18 @@ class ModelSection(_Strict):
     p_hidden: int = Field(default=32, ge=4, le=512)
     dec_hidden: int = Field(default=32, ge=4, le=512)
     dec_input: int = Field(default=16, ge=1, le=512)
-    cov_floor: float = Field(default=5e-4, gt=0, description="[m^2]")
+    cov_floor: float = Field(default=5e-4, gt=0, le=100, description="[m^2]")
     rnn_dropout: float = Field(default=0.25, ge=0, lt=1)
     mlp_dropout: float = Field(default=0.1, ge=0, lt=1)
 
 
-class TrainSection(_Strict):
+class TrainSection(Strict):
     """Optimisation and stopping settings (``training.TrainConfig``)."""
 
-    batch_size: int = Field(default=256, ge=1, le=65536)
-    lr: float = Field(default=3e-3, gt=0)
+    batch_size: int = Field(default=256, ge=1, le=BATCH_MAX)
+    lr: float = Field(default=3e-3, gt=0, le=10)
     lr_decay: float = Field(default=0.9999, gt=0, le=1)
-    min_lr: float = Field(default=1e-5, gt=0)
+    min_lr: float = Field(default=1e-5, gt=0, le=10)
     grad_clip: float = Field(default=1.0, ge=0)
     kl_start: float = Field(default=0.0, ge=0)
     kl_max: float = Field(default=100.0, ge=0)
@@ -70,33 +75,27 @@ class TrainSection(_Strict):
     clip_final: float = Field(default=5.0, gt=0)
     clip_crossover: float = 300.0
     clip_divisor: float = Field(default=60.0, gt=0)
-    max_iterations: int = Field(default=60000, ge=1, le=10_000_000)
-    eval_every: int = Field(default=500, ge=1)
-    patience: int = Field(default=8, ge=1)
+    max_iterations: int = Field(default=60000, ge=1, le=ITERATIONS_MAX)
+    eval_every: int = Field(default=500, ge=1, le=ITERATIONS_MAX)
+    patience: int = Field(default=8, ge=1, le=ITERATIONS_MAX)
     min_delta: float = Field(default=0.005, ge=0, description="[nats]")
-    seed: int = Field(default=0, ge=0)
-    max_seconds: float = Field(default=0.0, ge=0, description="[s] safety cap on wall time, 0 = none")
+    seed: int = Field(default=0, ge=0, le=SEED_MAX)
+    max_seconds: float = Field(default=0.0, ge=0, le=BUDGET_MAX,
+                               description="[s] safety cap on wall time, 0 = none")
 
 
-class TrainFileConfig(_Strict):
+class TrainFileConfig(Strict):
     """A whole training config file (see the module docstring)."""
 
     predictor: Literal["trajectron", "haicu"]
     horizon: Literal["short", "long"]
     data: Path
     out: Path
-    max_train_samples: Optional[int] = Field(default=None, ge=1)
-    max_val_samples: Optional[int] = Field(default=None, ge=1)
+    max_train_samples: Optional[int] = Field(default=None, ge=1, le=SAMPLES_MAX)
+    max_val_samples: Optional[int] = Field(default=None, ge=1, le=SAMPLES_MAX)
     threads: int = Field(default=1, ge=1, le=64)
     model: ModelSection = ModelSection()
     train: TrainSection = TrainSection()
-
-
-def _loc(loc: tuple) -> str:
-    out = ""
-    for part in loc:
-        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
-    return out
 
 
 def load_train_config(path: Path, overrides: Optional[dict[str, Any]] = None) -> TrainFileConfig:
@@ -111,8 +110,4 @@ def load_train_config(path: Path, overrides: Optional[dict[str, Any]] = None) ->
     try:
         return TrainFileConfig.model_validate(data)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
-        if err["type"] != "extra_forbidden" and "input" in err and not isinstance(err["input"], dict):
-            msg = f"{msg} (got {err['input']!r})"
-        raise ConfigError(source, _loc(err["loc"]), msg) from None
+        raise ConfigError(source, *first_problem(exc)) from None

@@ -15,13 +15,24 @@ For each :class:`~sumo_uasmpc.datasets.sources.Source` :func:`build_source`
    ``<out>/shards/<source>.<short|long>.npz``.
 
 :func:`build_dataset` skips a source whose two shards exist, so an interrupted build resumes
-where it stopped, and rewrites ``manifest.json`` after every source (sources, split, seeds,
+where it stopped (a shard that cannot be read, or that does not match its manifest entry, is
+built again), and rewrites ``manifest.json`` after every source (sources, split, seeds,
 densities, sample counts per horizon and class, settings, build seconds).
+
+One writer at a time: a build holds the lock file ``<out>/.lock`` (a second build into the same
+folder is refused with :class:`DatasetLocked`). A source's temporary files (its generated
+scenario) live in ``<out>/.work-*``, never in the system's temporary folder, and what a killed
+build left there (and half-written shards) is removed on the next start. A damaged manifest or
+shard read by ``store.load_manifest`` / ``store.load_split`` is one ``ValueError`` naming the
+file; a damaged manifest found when resuming is recounted from the shards, and a folder built
+with other settings is refused (:class:`DatasetMismatch`) rather than mixed.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import json
 import logging
 import math
 import tempfile
@@ -29,10 +40,11 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Iterator, Optional
 
 import numpy as np
 
+from sumo_uasmpc.config.run import DURATION_MAX
 from sumo_uasmpc.datasets.sources import SPLITS, Source, assign_splits
 from sumo_uasmpc.datasets.store import (
     DATASET_FORMAT,
@@ -43,12 +55,18 @@ from sumo_uasmpc.datasets.store import (
     shard_path,
     write_manifest,
 )
+from sumo_uasmpc.files import FileLocked, release_lock, take_lock
 from sumo_uasmpc.prediction.features import FeatureConfig, SceneTracks, TrajectoryBatch, samples_from_tracks
 from sumo_uasmpc.types import CLASSES, AgentState, EgoState
 
-__all__ = ["DatasetConfig", "build_dataset", "build_source", "record_tracks", "scenario_for"]
+__all__ = ["DatasetConfig", "DatasetLocked", "DatasetMismatch", "build_dataset", "build_source", "record_tracks",
+           "scenario_for"]
 
 log = logging.getLogger(__name__)
+
+LOCK_NAME = ".lock"
+#: Prefix of a source's temporary folder inside the dataset folder.
+WORK_PREFIX = ".work-"
 
 
 @dataclass(frozen=True)
@@ -75,10 +93,16 @@ class DatasetConfig:
     feature: FeatureConfig = field(default_factory=FeatureConfig)
 
     def __post_init__(self) -> None:
-        if self.duration is not None and not (math.isfinite(self.duration) and 0 < self.duration <= 3600):
-            raise ValueError(f"DatasetConfig.duration must be in (0, 3600] s, got {self.duration}")
-        if not self.sample_every > 0 or self.warmup < 0 or self.min_future < 1:
-            raise ValueError("DatasetConfig: sample_every must be > 0, warmup >= 0, min_future >= 1")
+        numbers = (self.warmup, self.sample_every, self.val_fraction, self.test_fraction, self.perception_noise,
+                   self.perception_correlation, self.perception_bias_scale)
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in numbers):
+            raise ValueError("DatasetConfig: warmup, sample_every, the fractions and the perception settings "
+                             "must be finite numbers")
+        if self.duration is not None and not (math.isfinite(self.duration) and 0 < self.duration <= DURATION_MAX):
+            raise ValueError(f"DatasetConfig.duration must be in (0, {DURATION_MAX:g}] s, got {self.duration}")
+        if not (0 < self.sample_every <= DURATION_MAX and 0 <= self.warmup <= DURATION_MAX) or self.min_future < 1:
+            raise ValueError(f"DatasetConfig: sample_every must be in (0, {DURATION_MAX:g}] s, warmup in "
+                             f"[0, {DURATION_MAX:g}] s, min_future >= 1")
         if not 0 <= self.perception_noise <= 1:
             raise ValueError(f"DatasetConfig.perception_noise must be in [0, 1], got {self.perception_noise}")
         if not (0 <= self.val_fraction < 1 and 0 <= self.test_fraction < 1
@@ -157,7 +181,9 @@ def build_source(source: Source, out: Path, cfg: DatasetConfig) -> dict:
     """Simulate ``source`` and write its shards ``out/shards/<name>.<horizon>.npz`` (atomic).
     Returns the manifest entry (counts per horizon and class, agents, seconds)."""
     t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix=f"uasmpc-ds-{source.name}-") as tmp:
+    Path(out).mkdir(parents=True, exist_ok=True)
+    # temporary files inside the dataset folder, never in the system's (see the module docstring)
+    with tempfile.TemporaryDirectory(prefix=f"{WORK_PREFIX}{source.name}-", dir=out) as tmp:
         scenario = scenario_for(source, Path(tmp))
         duration = cfg.duration if cfg.duration is not None else scenario.ego_depart + scenario.time_limit
         tracks = record_tracks(scenario, source.seed, duration, cfg)
@@ -180,17 +206,90 @@ def build_source(source: Source, out: Path, cfg: DatasetConfig) -> dict:
 # ----------------------------------------------------------------------------- build
 
 
+class DatasetLocked(RuntimeError):
+    """Another ``dataset`` build writes into the same folder."""
+
+
+class DatasetMismatch(ValueError):
+    """The folder holds a dataset built with other settings."""
+
+
+@contextlib.contextmanager
+def _locked(out: Path) -> Iterator[None]:
+    """Hold the dataset folder's lock (``files.take_lock``: released if the holder dies)."""
+    try:
+        fd = take_lock(out / LOCK_NAME)
+    except FileLocked as exc:
+        raise DatasetLocked(f"{out}: --out: another `dataset` build (pid {exc.holder}) is writing "
+                            "into this folder") from None
+    try:
+        yield
+    finally:
+        release_lock(fd, out / LOCK_NAME)
+
+
+def _remove_leftovers(out: Path) -> None:
+    """What a killed build left (call with the lock held): work folders and temporary shards
+    (``files.atomic_write``'s ``.<name>.*.tmp``, and older builds' ``.<name>.tmp.npz``)."""
+    import shutil
+
+    for left in out.glob(f"{WORK_PREFIX}*"):
+        shutil.rmtree(left, ignore_errors=True)
+    for pattern in (f".{MANIFEST_NAME}.*.tmp", "shards/.*.tmp", "shards/.*.tmp.npz"):
+        for left in out.glob(pattern):
+            left.unlink(missing_ok=True)
+
+
+def _previous_entries(out: Path, cfg: DatasetConfig) -> dict[str, dict]:
+    """Source name -> manifest entry of the previous build ({} if there is none or it is damaged:
+    the entries are then recounted from the shards). DatasetMismatch if it was built with other
+    settings (its shards would be mixed with new ones)."""
+    path = out / MANIFEST_NAME
+    if not path.is_file():
+        return {}
+    try:
+        manifest = load_manifest(out)
+    except ValueError as exc:
+        log.warning("%s is damaged (%s): recounting the finished sources from their shards", path, exc)
+        return {}
+    settings = json.loads(json.dumps(dataclasses.asdict(cfg)))
+    if manifest["config"] != settings:
+        before = manifest["config"]
+        differ = sorted(k for k in set(settings) | set(before) if settings.get(k) != before.get(k))
+        raise DatasetMismatch(f"{out}: --out: holds a dataset built with other settings ({', '.join(differ)}); "
+                              "resume it with the same settings or give another folder")
+    return {e["source"]: e for e in manifest["sources"]}
+
+
+def _verified(entry: Optional[dict], src: Source, files: Sequence[Path]) -> Optional[dict]:
+    """The previous manifest entry of ``src`` if it is the same run (scenario, seed, density)
+    and its shards hold the samples it counts (read lazily: one array per shard), else None."""
+    import zipfile
+
+    if not entry or (entry.get("scenario"), entry.get("seed"), entry.get("density")) != \
+            (src.scenario, src.seed, src.density):
+        return None
+    try:
+        for h, f in zip(HORIZONS, files):
+            with np.load(f, allow_pickle=False) as z:
+                if len(z["future"]) != entry["samples"][h]:
+                    return None
+    except (KeyError, TypeError, ValueError, OSError, EOFError, zipfile.BadZipFile):
+        return None
+    return entry
+
+
 def build_dataset(sources: Sequence[Source], out: Path, cfg: DatasetConfig = DatasetConfig(),
                   progress: bool = True, splits: Optional[Mapping[str, str]] = None) -> dict:
     """Build (or resume) the dataset of ``sources`` in ``out`` and write ``manifest.json``.
 
     ``splits``: source name -> split to use instead of :func:`assign_splits` (a perception
     variant of another dataset keeps that dataset's split). A source whose two shards exist
-    already is skipped (its manifest entry is kept from the previous manifest, or recounted
-    from the shards). Returns the manifest.
+    already is skipped (its manifest entry is kept from the previous manifest when it matches
+    the shards, or recounted from them; a shard that cannot be read is built again). Raises
+    :class:`DatasetLocked` while another build holds the folder, :class:`DatasetMismatch` if
+    it holds a dataset built with other settings. Returns the manifest.
     """
-    from tqdm.auto import tqdm
-
     out = Path(out)
     names = [s.name for s in sources]
     if len(set(names)) != len(names):
@@ -200,24 +299,31 @@ def build_dataset(sources: Sequence[Source], out: Path, cfg: DatasetConfig = Dat
     if missing:
         raise ValueError(f"no split for sources {missing[:3]}")
     out.mkdir(parents=True, exist_ok=True)
-    for stale in (out / "shards").glob(".*.tmp"):  # a write that a killed build left behind
-        stale.unlink(missing_ok=True)
-    previous = {}
-    if (out / MANIFEST_NAME).is_file():
-        try:
-            previous = {e["source"]: e for e in load_manifest(out).get("sources", [])}
-        except ValueError:
-            previous = {}
+    with _locked(out):
+        _remove_leftovers(out)
+        return _build(sources, out, cfg, progress, split_of)
+
+
+def _build(sources: Sequence[Source], out: Path, cfg: DatasetConfig, progress: bool,
+           split_of: Mapping[str, str]) -> dict:
+    """``build_dataset`` with the lock held."""
+    from tqdm.auto import tqdm
+
+    previous = _previous_entries(out, cfg)
     entries = []
     t0 = time.perf_counter()
     bar = tqdm(sources, desc="dataset", unit="run", disable=not progress)
     for src in bar:
         bar.set_postfix_str(src.name)
         files = [shard_path(out, src.name, h) for h in HORIZONS]
+        entry = None
         if all(f.is_file() for f in files):
-            entry = previous.get(src.name) or _recount(src, files)
-            log.info("skipping %s (shards present)", src.name)
-        else:
+            try:
+                entry = _verified(previous.get(src.name), src, files) or _recount(src, files)
+                log.info("skipping %s (shards present)", src.name)
+            except ValueError as exc:
+                log.warning("%s: building it again", exc)
+        if entry is None:
             entry = build_source(src, out, cfg)
         entries.append({**entry, "split": split_of[src.name]})
         _write(out, entries, cfg, sources, time.perf_counter() - t0)

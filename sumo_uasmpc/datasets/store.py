@@ -1,6 +1,9 @@
 """A dataset folder on disk: ``shards/<source>.<horizon>.npz`` and ``manifest.json``.
 
 No SUMO here: training, evaluation and calibration read datasets through this module only.
+Shards and the manifest are written atomically (a temporary file beside them, then a rename);
+a damaged manifest or shard read by :func:`load_manifest` / :func:`load_split` is one
+``ValueError`` naming the file.
 """
 
 from __future__ import annotations
@@ -41,19 +44,33 @@ def write_manifest(out: Path, manifest: dict) -> dict:
 
 
 def load_manifest(data_dir: Path) -> dict:
-    """The manifest of a dataset folder; FileNotFoundError naming it if absent, ValueError if
-    it is not a manifest of this format."""
+    """The manifest of a dataset folder. FileNotFoundError naming it if absent; ValueError
+    naming it if it is not readable JSON, not a manifest written by ``sumo-uasmpc dataset``
+    (the fields training, evaluation and resuming read are checked), or of another format."""
     path = Path(data_dir) / MANIFEST_NAME
     if not path.is_file():
         raise FileNotFoundError(f"no dataset manifest at {path} (build it with `sumo-uasmpc dataset`)")
     try:
         manifest = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{path}: not a readable dataset manifest ({exc})") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != DATASET_FORMAT:
-        got = manifest.get("format") if isinstance(manifest, dict) else None
+    except (OSError, ValueError) as exc:  # ValueError: bad JSON or bad UTF-8
+        raise ValueError(f"{path}: not a readable dataset manifest ({' '.join(str(exc).split())[:200]})") from None
+    got = manifest.get("format") if isinstance(manifest, dict) else None
+    if isinstance(got, int) and not isinstance(got, bool) and got != DATASET_FORMAT:
         raise ValueError(f"{path}: dataset format {got} is not this code's {DATASET_FORMAT}; rebuild the dataset")
+    if not (got == DATASET_FORMAT and _well_formed(manifest)):
+        raise ValueError(f"{path}: not a dataset manifest written by `sumo-uasmpc dataset`")
     return manifest
+
+
+def _well_formed(manifest: dict) -> bool:
+    """The fields every reader of a manifest relies on have their types."""
+    def entry_ok(e: object) -> bool:
+        return (isinstance(e, dict) and isinstance(e.get("source"), str) and e.get("split") in SPLITS
+                and isinstance(e.get("samples"), dict)
+                and all(isinstance(v, int) and not isinstance(v, bool) for v in e["samples"].values()))
+
+    return (isinstance(manifest.get("sources"), list) and isinstance(manifest.get("config"), dict)
+            and isinstance(manifest["config"].get("feature"), dict) and all(entry_ok(e) for e in manifest["sources"]))
 
 
 def load_split(data_dir: Path, split: str, horizon: str, max_samples: Optional[int] = None,
@@ -66,7 +83,7 @@ def load_split(data_dir: Path, split: str, horizon: str, max_samples: Optional[i
         raise ValueError(f"split must be one of {SPLITS} and horizon one of {tuple(HORIZONS)}, "
                          f"got {split!r}, {horizon!r}")
     manifest = load_manifest(data_dir)
-    entries = [e for e in manifest["sources"] if e["split"] == split and e["samples"][horizon] > 0]
+    entries = [e for e in manifest["sources"] if e["split"] == split and e["samples"].get(horizon, 0) > 0]
     if not entries:
         raise ValueError(f"{data_dir}: no {split} samples for the {horizon} horizon")
     total = sum(e["samples"][horizon] for e in entries)
@@ -76,6 +93,7 @@ def load_split(data_dir: Path, split: str, horizon: str, max_samples: Optional[i
     for e in entries:
         batch = TrajectoryBatch.load_npz(shard_path(data_dir, e["source"], horizon))
         if share < 1.0:
-            batch = batch.select(np.sort(rng.choice(len(batch), int(round(share * len(batch))), replace=False)))
+            keep = min(len(batch), int(round(share * len(batch))))
+            batch = batch.select(np.sort(rng.choice(len(batch), keep, replace=False)))
         parts.append(batch)
     return TrajectoryBatch.concat(parts)

@@ -63,12 +63,16 @@ class RunLog:
     def modes(self) -> int:
         return int(self.config.get("planner", {}).get("modes", 3))
 
+    @property
+    def keepout_frame(self) -> str:
+        return str(self.config.get("planner", {}).get("keepout_frame", "path"))
+
 
 def _lanes(net_file: Optional[str]) -> tuple:
     if not net_file or not Path(net_file).is_file():
         log.warning("network %s not found: drawing without lanes", net_file)
         return ()
-    from sumo_uasmpc.scenarios.defaults import load_network
+    from sumo_uasmpc.scenarios import load_network
 
     net = load_network(net_file)
     out = []
@@ -80,30 +84,67 @@ def _lanes(net_file: Optional[str]) -> tuple:
     return tuple(out)
 
 
-def load_run(folder: Path | str) -> RunLog:
-    """Read a run folder; raises ``RenderError`` if ``steps.parquet`` or ``config.yaml`` is missing."""
-    import yaml
+#: Columns ``draw_scene`` reads from a run's tables.
+_NEEDED = {"steps.parquet": ("t", "x", "y", "heading", "speed", "length", "width"),
+           "agents.parquet": ("t", "agent_id", "x", "y", "heading", "length", "width", "vclass"),
+           "predictions.parquet": ("t", "agent_id", "modes", "steps", "dt", "weights", "means", "covs"),
+           "plans.parquet": ("t", "modes", "points", "positions")}
 
+
+def _table(path: Path) -> pd.DataFrame:
+    """A run's Parquet table; ``RenderError`` naming the file if it is damaged or lacks a column."""
+    try:
+        frame = pd.read_parquet(path)
+    except Exception as exc:  # noqa: BLE001 - pyarrow raises many types for a damaged file
+        raise RenderError(f"{path}: not a readable Parquet table ({type(exc).__name__}: "
+                          f"{' '.join(str(exc).split())[:200]})") from None
+    missing = [c for c in _NEEDED.get(path.name, ()) if c not in frame.columns]
+    if missing:
+        raise RenderError(f"{path}: column {missing[0]} missing: not a table written by `run`")
+    return frame
+
+
+def _mapping(path: Path) -> dict:
+    """A run's YAML file as a mapping ({} if absent); ``RenderError`` naming it if damaged."""
+    from sumo_uasmpc.config.yamlfile import read_mapping
+
+    if not path.is_file():
+        return {}
+    return read_mapping(path, lambda msg: RenderError(f"{path}: {msg}"))
+
+
+def load_run(folder: Path | str) -> RunLog:
+    """Read a run folder; raises ``RenderError`` (one line naming the file) if ``steps.parquet``,
+    ``agents.parquet`` or ``config.yaml`` is missing, or any file is damaged."""
     folder = Path(folder)
     for name in ("steps.parquet", "agents.parquet", "config.yaml"):
         if not (folder / name).is_file():
             raise RenderError(f"{folder / name}: missing (not a run folder written by `run` or `sweep`)")
-    cfg = yaml.safe_load((folder / "config.yaml").read_text()) or {}
+    cfg = _mapping(folder / "config.yaml")
+    # the resolved scenario: scenario.yaml; folders of earlier versions kept it in config.yaml
+    scenario = _mapping(folder / "scenario.yaml") or cfg.get("resolved_scenario") or {}
     preds = folder / "predictions.parquet"
     plans = folder / "plans.parquet"
     if not preds.is_file():
         log.warning("%s: no predictions.parquet (logging.predictions was off): drawing without forecasts", folder)
-    steps = pd.read_parquet(folder / "steps.parquet")
+    steps = _table(folder / "steps.parquet")
     if steps.empty:
         raise RenderError(f"{folder / 'steps.parquet'}: the run recorded no step")
+    for section, key in (("planner", "alpha"), ("planner", "p"), ("planner", "modes")):
+        try:
+            value = cfg.get(section, {}).get(key, 1)
+            if not math.isfinite(float(value)):
+                raise ValueError(value)
+        except (AttributeError, TypeError, ValueError):
+            raise RenderError(f"{folder / 'config.yaml'}: {section}.{key}: not a number") from None
     return RunLog(
         folder=folder,
         steps=steps,
-        agents=pd.read_parquet(folder / "agents.parquet"),
-        predictions=pd.read_parquet(preds) if preds.is_file() else None,
-        plans=pd.read_parquet(plans) if plans.is_file() else None,
+        agents=_table(folder / "agents.parquet"),
+        predictions=_table(preds) if preds.is_file() else None,
+        plans=_table(plans) if plans.is_file() else None,
         config=cfg,
-        lanes=_lanes(cfg.get("resolved_scenario", {}).get("net_file")),
+        lanes=_lanes(scenario.get("net_file") if isinstance(scenario, dict) else None),
     )
 
 
@@ -115,15 +156,16 @@ def ellipse_points(mean: np.ndarray, cov: np.ndarray, radius: float, n: int = 48
 
 
 def keepout_polygon(mean: np.ndarray, cov: np.ndarray, radius: float, half: tuple[float, float],
-                    ego_heading: float, n: int = 48) -> np.ndarray:
+                    angle: float, n: int = 48) -> np.ndarray:
     """(M, 2) [m] convex boundary of the keep-out region ``E (+) R`` around one predicted agent
     position: E the level-p ellipse (``radius = sqrt(chi2.ppf(p, 2))``), R the overlap rectangle
-    of half-extents ``half`` [m], axis-aligned in the ego frame (``ego_heading`` [rad]). Both
-    are convex, so the Minkowski sum is the convex hull of the pairwise vertex sums."""
+    of half-extents ``half`` [m] whose axes point at ``angle`` [rad] (``planning.keepout``:
+    the reference's heading at that step, or the ego's current one). Both are convex, so the
+    Minkowski sum is the convex hull of the pairwise vertex sums."""
     from scipy.spatial import ConvexHull
 
     ell = ellipse_points(mean, cov, radius, n)
-    c, s = math.cos(ego_heading), math.sin(ego_heading)
+    c, s = math.cos(angle), math.sin(angle)
     rot = np.array([[c, -s], [s, c]])
     corners = np.array([[sx * half[0], sy * half[1]] for sx in (-1, 1) for sy in (-1, 1)]) @ rot.T
     pts = (ell[:, None, :] + corners[None, :, :]).reshape(-1, 2)
@@ -142,7 +184,8 @@ def draw_scene(ax: Any, run: RunLog, step: int) -> list:
     from matplotlib.patches import Ellipse, Polygon as MplPolygon
 
     from sumo_uasmpc.metrics.geometry import footprint_corners
-    from sumo_uasmpc.planning.collision import chi2_radius, overlap_half_extents
+    from sumo_uasmpc.planning.collision import chi2_radius
+    from sumo_uasmpc.planning.keepout import overlap_geometry
 
     ego = run.steps.iloc[step]
     t = float(ego["t"])
@@ -154,6 +197,11 @@ def draw_scene(ax: Any, run: RunLog, step: int) -> list:
 
     preds = _rows_at(run.predictions, t)
     by_agent = {a.agent_id: a for a in agents.itertuples()}
+    plan = _rows_at(run.plans, t)
+    ego_heading = float(ego["heading"])
+    ref_headings = None
+    if not plan.empty and "reference_headings" in plan.columns and len(plan.iloc[0]["reference_headings"]):
+        ref_headings = np.asarray(plan.iloc[0]["reference_headings"], dtype=float)
     for row in preds.itertuples():
         k, n = int(row.modes), int(row.steps)
         w = np.asarray(row.weights, dtype=float)
@@ -161,6 +209,11 @@ def draw_scene(ax: Any, run: RunLog, step: int) -> list:
         covs = run.alpha * np.asarray(row.covs, dtype=float).reshape(k, n, 2, 2)
         agent = by_agent.get(row.agent_id)
         top = set(np.argsort(-w, kind="stable")[: run.modes].tolist())
+        if agent is not None:  # the planner's overlap rectangles (planning.keepout), world frame
+            frame = run.keepout_frame if ref_headings is not None and len(ref_headings) == n else "current"
+            half, rect_angle = overlap_geometry(frame, float(ego["length"]), float(ego["width"]), ego_heading,
+                                           ref_headings, agent.length, agent.width, agent.heading,
+                                           np.array([agent.x, agent.y]), means, float(row.dt))
         for j in range(k):
             start = np.array([[agent.x, agent.y]]) if agent is not None else means[j, :1]
             path = np.vstack([start, means[j]])
@@ -174,9 +227,7 @@ def draw_scene(ax: Any, run: RunLog, step: int) -> list:
                 ax.add_patch(e)
                 artists.append(e)
                 if j in top and agent is not None:
-                    half = overlap_half_extents(float(ego["length"]), float(ego["width"]), agent.length,
-                                                agent.width, agent.heading - float(ego["heading"]))
-                    poly = keepout_polygon(means[j, kk], covs[j, kk], radius, half, float(ego["heading"]))
+                    poly = keepout_polygon(means[j, kk], covs[j, kk], radius, half[j, kk], float(rect_angle[j, kk]))
                     patch = MplPolygon(poly, closed=True, fc=KEEPOUT_COLOR, ec="none", alpha=0.07, zorder=2)
                     ax.add_patch(patch)
                     artists.append(patch)
@@ -188,7 +239,6 @@ def draw_scene(ax: Any, run: RunLog, step: int) -> list:
         ax.add_patch(patch)
         artists.append(patch)
 
-    plan = _rows_at(run.plans, t)
     for row in plan.itertuples():
         pos = np.asarray(row.positions, dtype=float).reshape(int(row.modes), int(row.points), 2)
         for j in range(pos.shape[0]):
@@ -266,16 +316,27 @@ def _check_step(run: RunLog, step: Optional[int]) -> int:
     return step % n
 
 
+def _draw_checked(ax: Any, run: RunLog, step: int) -> list:
+    """``draw_scene``, with tables that do not fit together (a damaged or edited run folder:
+    array lengths that do not match their shapes, missing values) as one ``RenderError``."""
+    try:
+        return draw_scene(ax, run, step)
+    except (ValueError, KeyError, IndexError, TypeError) as exc:
+        raise RenderError(f"{run.folder}: its tables do not fit together at step {step} "
+                          f"({type(exc).__name__}: {' '.join(str(exc).split())[:200]})") from None
+
+
 def render_run(folder: Path | str, step: Optional[int] = None, out: Optional[Path | str] = None) -> Path:
     """Write a PNG of step ``step`` (default: the middle; negative counts from the end) to
     ``out`` (default ``FOLDER/render/step_<step>.png``) and return its path."""
-    from sumo_uasmpc.files import atomic_write
+    from sumo_uasmpc.files import atomic_write, check_output_file
 
     run = load_run(folder)
     step = _check_step(run, step)
     out = Path(out) if out is not None else run.folder / "render" / f"step_{step:05d}.png"
+    check_output_file(out)
     fig, ax = _figure(run)
-    draw_scene(ax, run, step)
+    _draw_checked(ax, run, step)
     fig.tight_layout()
     atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
     import matplotlib.pyplot as plt
@@ -291,10 +352,13 @@ def animate_run(folder: Path | str, out: Optional[Path | str] = None, stride: in
     import matplotlib.pyplot as plt
     from matplotlib.animation import FuncAnimation, PillowWriter
 
+    from sumo_uasmpc.files import check_output_file
+
     run = load_run(folder)
     out = Path(out) if out is not None else run.folder / "render" / "episode.gif"
     if out.suffix.lower() != ".gif":
         raise RenderError(f"{out}: --animate writes a GIF (give a .gif file)")
+    check_output_file(out)
     frames = list(range(0, len(run.steps), stride))
     fig, ax = _figure(run)
     fig.tight_layout()
@@ -303,7 +367,7 @@ def animate_run(folder: Path | str, out: Optional[Path | str] = None, stride: in
     def update(step: int) -> list:
         for artist in current:
             artist.remove()
-        current[:] = [a for a in draw_scene(ax, run, step) if a is not ax.title]
+        current[:] = [a for a in _draw_checked(ax, run, step) if a is not ax.title]
         return current
 
     anim = FuncAnimation(fig, update, frames=frames, blit=False)

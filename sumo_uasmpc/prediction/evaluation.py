@@ -254,7 +254,8 @@ def _cell(value, with_se: bool, digits: int = 3) -> str:
 def write_report(results: Mapping[str, dict], out: Path, title: str, extra: Optional[dict] = None) -> dict[str, Path]:
     """Write ``table.md`` (Markdown: the metrics, then the ellipse-vs-FDE check), ``table.csv``
     (mean and se columns), ``metrics.json`` (everything, calibration curves included, plus
-    ``extra``) and ``calibration.png`` into ``out``, each atomically."""
+    ``extra``) and ``calibration.png`` into ``out``. All four are made before any is written,
+    and each is written atomically (``files``): a stop leaves no half-written file."""
     import io
 
     import matplotlib
@@ -262,10 +263,9 @@ def write_report(results: Mapping[str, dict], out: Path, title: str, extra: Opti
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from sumo_uasmpc.files import atomic_write, json_safe, write_bytes, write_text
+    from sumo_uasmpc.files import json_safe, write_bytes, write_text
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     header = ["predictor", *(h for _, h, _ in METRIC_COLUMNS), "modes", "keep-out [m²]", "coverage", "N"]
     lines = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for name, r in results.items():
@@ -287,20 +287,15 @@ def write_report(results: Mapping[str, dict], out: Path, title: str, extra: Opti
                          f"{e['fde_most_likely_median' + suffix]:.2f} | {e['fde_best_of_5_median' + suffix]:.2f} | "
                          f"{e['ratio_to_most_likely' + suffix]:.2f} | {e['ratio_to_best_of_5' + suffix]:.2f} |")
     lines += ["", "Medians over forecasts; the ellipse is the most likely mode's at the last step."]
-    md = out / "table.md"
-    write_text(md, "\n".join(lines) + "\n")
-    buf = io.StringIO()
-    w = csv.writer(buf)
+    table = io.StringIO(newline="")
+    w = csv.writer(table)
     w.writerow(["predictor", *[c for k, _, se in METRIC_COLUMNS for c in ((k, f"{k}_se") if se else (k,))], "count"])
     for name, r in results.items():
         row: list = [name]
         for k, _, se in METRIC_COLUMNS:
             row += [f"{r[k][0]:.6g}", f"{r[k][1]:.6g}"] if se else [f"{r[k]:.6g}"]
         w.writerow(row + [r["count"]])
-    csv_path = out / "table.csv"
-    write_text(csv_path, buf.getvalue())
-    js = out / "metrics.json"
-    write_bytes(js, (json.dumps(json_safe({"title": title, "results": results, **(extra or {})}), indent=1) + "\n").encode())
+    js_text = json.dumps(json_safe({"title": title, "results": results, **(extra or {})}), indent=1) + "\n"
     fig, ax = plt.subplots(figsize=(4.8, 4.8))
     ax.plot([0, 1], [1, 0], "k--", lw=1, label="calibrated")
     for name, r in results.items():
@@ -313,7 +308,12 @@ def write_report(results: Mapping[str, dict], out: Path, title: str, extra: Opti
     ax.set_ylim(0, 1)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    png = out / "calibration.png"
-    atomic_write(png, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    png_bytes = io.BytesIO()
+    fig.savefig(png_bytes, dpi=120, format="png")
     plt.close(fig)
+    md, csv_path, js, png = out / "table.md", out / "table.csv", out / "metrics.json", out / "calibration.png"
+    write_text(md, "\n".join(lines) + "\n")
+    write_text(csv_path, table.getvalue())
+    write_text(js, js_text)
+    write_bytes(png, png_bytes.getvalue())
     return {"markdown": md, "csv": csv_path, "json": js, "plot": png}

@@ -29,6 +29,7 @@ within ``neighbour_radius``.
 
 from __future__ import annotations
 
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -219,7 +220,7 @@ class TrajectoryBatch:
             with np.load(path, allow_pickle=False) as z:
                 data = {n: z[n] for n in TrajectoryBatch.ARRAYS}
                 hist_dt, future_dt = float(z["hist_dt"]), float(z["future_dt"])
-        except (KeyError, ValueError, OSError) as exc:
+        except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:  # truncated, damaged, foreign
             raise ValueError(f"{path}: not a TrajectoryBatch file ({exc})") from None
         return TrajectoryBatch(**data, hist_dt=hist_dt, future_dt=future_dt)
 

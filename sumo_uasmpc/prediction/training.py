@@ -40,8 +40,7 @@ from sumo_uasmpc.prediction.cvae import CVAE, ModelConfig, batch_to_tensors
 from sumo_uasmpc.prediction.features import FeatureConfig, TrajectoryBatch
 
 __all__ = ["FORMAT_VERSION", "Checkpoint", "TrainConfig", "evaluate", "kl_weight", "load_checkpoint",
-           "logit_clip", "read_checkpoint_data", "save_checkpoint", "schema_hash", "set_threads", "train",
-           "update_checkpoint"]
+           "logit_clip", "read_checkpoint_data", "save_checkpoint", "schema_hash", "train", "update_checkpoint"]
 
 log = logging.getLogger(__name__)
 
@@ -97,13 +96,6 @@ class TrainConfig:
             raise ValueError("TrainConfig: max_iterations, eval_every, patience must be >= 1, min_delta >= 0")
         if not self.max_seconds >= 0:
             raise ValueError(f"TrainConfig.max_seconds must be >= 0, got {self.max_seconds}")
-
-
-def set_threads(threads: int) -> str:
-    """``torch.set_num_threads(threads)``; returns torch's version (for the training record).
-    The CLI goes through this so that torch stays inside ``prediction/``."""
-    torch.set_num_threads(int(threads))
-    return torch.__version__
 
 
 def _sigmoid_schedule(start: float, final: float, crossover: float, divisor: float, iteration: int) -> float:

@@ -2,7 +2,9 @@
 
 One ``SumoBridge`` runs one headless SUMO simulation in this process: it inserts the ego,
 observes its neighbours, moves the ego where the planner says (``inject``) and steps SUMO, whose
-drivers react to the ego like to any other vehicle.
+drivers react to the ego like to any other vehicle. Given ``gui=GuiOptions(...)`` it runs the same
+simulation in sumo-gui instead, driven through ``traci`` (the same API), and ``show_plan``
+draws the planner's layers there (``sumo.gui``, the only module with sumo-gui specifics).
 
 libsumo facts this module is built around (SUMO 1.28):
 
@@ -44,7 +46,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Optional
+from typing import TYPE_CHECKING, Any, Iterator, Optional
 
 import numpy as np
 
@@ -57,7 +59,10 @@ from sumo_uasmpc.sumo.angles import (
 )
 from sumo_uasmpc.sumo.classes import class_of, one_hot
 from sumo_uasmpc.sumo.runtime import safety_arguments, sumo_binary
-from sumo_uasmpc.types import AgentState, EgoState, Observation
+from sumo_uasmpc.types import AgentState, EgoState, LinkAhead, Observation
+
+if TYPE_CHECKING:
+    from sumo_uasmpc.sumo.gui import GuiOptions, LiveView
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +82,10 @@ class SumoError(RuntimeError):
     def __init__(self, reason: str) -> None:
         super().__init__(reason)
         self.reason = reason
+
+
+class GuiClosed(SumoError):
+    """The user closed the sumo-gui window: the episode ends (termination ``closed``)."""
 
 
 def _libsumo() -> Any:
@@ -182,6 +191,8 @@ class SumoBridge:
     last ``history_steps + 1`` centre positions, ``history_stride`` simulation steps apart
     (history is recorded every step for every agent within ``radius``).
 
+    gui: run in sumo-gui through TraCI (``sumo.gui.GuiOptions``) instead of headless libsumo.
+
     Use as a context manager; ``__enter__`` does not start SUMO, ``__exit__`` always closes it.
     """
 
@@ -195,6 +206,7 @@ class SumoBridge:
         a_max: int = 16,
         history_steps: int = 20,
         history_stride: int = 1,
+        gui: Optional["GuiOptions"] = None,
     ) -> None:
         if not radius > 0:
             raise ValueError(f"radius must be > 0, got {radius}")
@@ -222,10 +234,14 @@ class SumoBridge:
         self._history: dict[str, deque[tuple[int, float, float]]] = {}
         self._last_seen: dict[str, int] = {}
         self._type_size: dict[str, tuple[float, float, str]] = {}
-        self._route_cache: Optional[tuple[tuple[str, ...], np.ndarray]] = None
         self._lane_cache: Optional[list[tuple[str, np.ndarray, float]]] = None
         self._last_speed_limit = float("nan")
         self._first_lane_index = 0
+        self._view: Optional["LiveView"] = None
+        if gui is not None:
+            from sumo_uasmpc.sumo.gui import LiveView
+
+            self._view = LiveView(gui)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -243,6 +259,8 @@ class SumoBridge:
         except SumoError:
             raise
         except Exception as exc:  # libsumo raises TraCIException, FatalTraCIError, RuntimeError
+            if self._view is not None and self._view.window_closed(exc):
+                raise GuiClosed(f"the sumo-gui window was closed at t={self._time:.2f} s") from exc
             raise SumoError(f"{what} failed at t={self._time:.2f} s: {exc}") from exc
 
     def start(self) -> None:
@@ -265,9 +283,15 @@ class SumoBridge:
         for path in (self.run.net_file, *self.run.route_files, *self.run.additional_files):
             if not Path(path).is_file():
                 raise SumoError(f"SUMO input file not found: {path}")
-        self._ls = _libsumo()
-        with self._call("starting SUMO"):
-            self._ls.start(self.run.command())
+        if self._view is None:
+            self._ls = _libsumo()
+            with self._call("starting SUMO"):
+                self._ls.start(self.run.command())
+        else:
+            try:
+                self._ls = self._view.launch(self.run.command())
+            except RuntimeError as exc:
+                raise SumoError(str(exc)) from exc
         _ACTIVE = self
         self._started = True
         try:
@@ -329,6 +353,8 @@ class SumoBridge:
             )
             self._first_lane_index = int(ls.vehicle.getLaneIndex(vid))
             self._last_speed_limit = float(ls.lane.getMaxSpeed(ls.vehicle.getLaneID(vid)))
+            if self._view is not None:
+                self._view.follow(ls, vid)
         # populate the neighbours of the insertion step without advancing time
         self._refresh_agents()
 
@@ -337,7 +363,10 @@ class SumoBridge:
         global _ACTIVE
         if self._started:
             try:
-                self._ls.close()
+                if self._view is not None:
+                    self._view.close(self._ls)
+                else:
+                    self._ls.close()
             except Exception as exc:  # a dead simulation may refuse to close; it is gone anyway
                 log.debug("libsumo.close(): %s", exc)
             self._started = False
@@ -389,6 +418,8 @@ class SumoBridge:
                 _collision_dict(c) for c in ls.simulation.getCollisions()
                 if vid in (c.collider, c.victim)
             ]
+            if self._view is not None:
+                self._view.stepped()
         if self._ego_in and not self._ego_arrived:
             self._refresh_agents()
 
@@ -446,10 +477,6 @@ class SumoBridge:
         """True while the ego is in the network (inserted and not yet arrived)."""
         return self._started and self._ego_in and not self._ego_arrived
 
-    def ego_arrived(self) -> bool:
-        """True once the ego has reached the end of its route."""
-        return self._ego_arrived
-
     def _require_ego(self) -> None:
         self._require()
         if not self.ego_present():
@@ -472,8 +499,11 @@ class SumoBridge:
         )
 
     def observe(self) -> Observation:
-        """The ego and its nearest ``a_max`` agents within ``radius`` (nearest first, by
-        centre-to-centre distance), true classes, one-hot ``class_probs``.
+        """Everything the loop needs from SUMO at the current state, read once: the ego, its
+        nearest ``a_max`` agents within ``radius`` (nearest first, by centre-to-centre
+        distance; true classes, one-hot ``class_probs``), the ego's lane and its speed limit,
+        the next traffic light and junction link on the route, and SUMO's collision reports
+        of the last step.
 
         Each agent's ``history`` is (history_steps + 1, 2) centre positions [m], oldest first,
         rows ``history_stride`` steps apart, last row = current position; rows before the agent
@@ -481,8 +511,15 @@ class SumoBridge:
         the nearest later valid position so that the array stays finite.
         """
         ego = self.ego_state()
+        lane, limit, signal, link = self._road_context()
+        collided = tuple(sorted({c["victim"] if c["collider"] == self.ego_spec.vehicle_id else c["collider"]
+                                 for c in self._collisions}))
+        return Observation(time=self._time, ego=ego, agents=self._nearest_agents(ego), lane_id=lane,
+                           speed_limit=limit, signal=signal, link=link, sumo_collisions=collided)
+
+    def _nearest_agents(self, ego: EgoState) -> tuple[AgentState, ...]:
         if not self._agents or self.a_max == 0:
-            return Observation(time=self._time, ego=ego, agents=())
+            return ()
         ids = list(self._agents)
         centres = np.array([self._agents[a].centre for a in ids])
         dist = np.linalg.norm(centres - ego.position, axis=1)
@@ -498,7 +535,21 @@ class SumoBridge:
                     vclass=a.cls, class_probs=one_hot(a.cls), history=hist, history_valid=valid,
                 )
             )
-        return Observation(time=self._time, ego=ego, agents=tuple(agents))
+        return tuple(agents)
+
+    def _road_context(self) -> tuple[str, float, Optional[tuple[float, str]], Optional[LinkAhead]]:
+        """(lane id, speed limit [m/s], next traffic light, next junction link) of the ego now."""
+        ls, vid = self._ls, self.ego_spec.vehicle_id
+        with self._call("reading the ego's road context"):
+            lane = str(ls.vehicle.getLaneID(vid))
+            if lane:
+                self._last_speed_limit = float(ls.lane.getMaxSpeed(lane))
+            tls = ls.vehicle.getNextTLS(vid)
+            links = ls.vehicle.getNextLinks(vid)
+        signal = (float(tls[0][2]), str(tls[0][3])) if tls else None
+        # getNextLinks: (lane, hasPrio, isOpen, hasFoe, via, state, direction, length), route order
+        link = LinkAhead(via=str(links[0][4]), state=str(links[0][5])) if links else None
+        return lane, self._last_speed_limit, signal, link
 
     def all_agents(self) -> tuple[AgentState, ...]:
         """Every vehicle (the ego excluded) and every walking person in the network now, in
@@ -567,35 +618,19 @@ class SumoBridge:
                 keepRoute=3,
             )
 
+    def show_plan(self, obs: Observation, agents: tuple[AgentState, ...], predictions: tuple,
+                  plan: Any, planner: Any) -> None:
+        """Draw one step's forecasts, keep-out regions and plan in sumo-gui (``sumo.gui``);
+        nothing headless. ``agents`` and ``predictions`` are the ones the planner planned
+        with, ``planner`` carries its ``p``, ``alpha`` and ``modes``. Takes effect at the next
+        ``step()``, which is what sumo-gui displays (and screenshots)."""
+        if self._view is None:
+            return
+        self._require()
+        with self._call("drawing in sumo-gui"):
+            self._view.draw(self._ls, obs, agents, predictions, plan, planner)
+
     # ------------------------------------------------------------------ road geometry
-
-    def ego_lane(self) -> str:
-        """The ego's current lane id ('' if it is off every lane or not in the network)."""
-        if not self.ego_present():
-            return ""
-        with self._call("reading the ego lane"):
-            return str(self._ls.vehicle.getLaneID(self.ego_spec.vehicle_id))
-
-    def speed_limit(self) -> float:
-        """Speed limit [m/s] of the ego's current lane (the last known one while off lanes)."""
-        lane = self.ego_lane()
-        if lane:
-            with self._call("reading the speed limit"):
-                self._last_speed_limit = float(self._ls.lane.getMaxSpeed(lane))
-        return self._last_speed_limit
-
-    def next_signal(self) -> Optional[tuple[float, str]]:
-        """The next traffic light on the ego's route: (distance [m] from the ego's front bumper
-        to its stop line, signal state of the ego's link: one of SUMO's 'rRyYgGuos'), or None
-        when no traffic light lies ahead on the route."""
-        if not self.ego_present():
-            return None
-        with self._call("reading the next traffic light"):
-            tls = self._ls.vehicle.getNextTLS(self.ego_spec.vehicle_id)
-        if not tls:
-            return None
-        _tls_id, _index, dist, state = tls[0]
-        return float(dist), str(state)
 
     def lane_shapes(self, vclass: Optional[str] = "passenger") -> list[tuple[str, np.ndarray, float]]:
         """(lane id, shape (P, 2) [m], width [m]) of every lane of the network, internal
@@ -685,29 +720,7 @@ class SumoBridge:
                 out.append((lane, shape, float(self._ls.lane.getMaxSpeed(lane))))
         return out
 
-    def route_polyline(self) -> np.ndarray:
-        """(M, 2) [m] world centreline of the ego route: the shapes of ``route_lanes()``
-        (internal junction lanes included) concatenated, consecutive duplicates removed."""
-        self._require()
-        route = tuple(self.route_lanes())
-        if self._route_cache is not None and self._route_cache[0] == route:
-            return self._route_cache[1].copy()
-        with self._call("reading route lane shapes"):
-            shapes = [np.array(self._ls.lane.getShape(lane), dtype=float)[:, :2] for lane in route]
-        pts = np.concatenate(shapes)
-        keep = np.ones(len(pts), dtype=bool)
-        keep[1:] = np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-3
-        poly = pts[keep]
-        self._route_cache = (route, poly)
-        return poly.copy()
-
     # ------------------------------------------------------------------ safety reports
-
-    def ego_collisions(self) -> list[dict]:
-        """SUMO's collisions of the last step involving the ego: dicts with collider, victim,
-        collider_type, victim_type, collider_speed, victim_speed [m/s], type ('collision',
-        'frontal', 'junction', ...), lane, pos [m along lane]."""
-        return list(self._collisions)
 
     def teleports(self) -> int:
         """Number of vehicles that started a teleport so far (0 with --time-to-teleport -1
