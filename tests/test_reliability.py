@@ -14,6 +14,7 @@ what they read.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -30,6 +31,8 @@ import pytest
 import yaml
 
 from sumo_uasmpc.cli import EXIT_BAD_INPUT, OUTPUT_OPTIONS, _build_parser, main
+from sumo_uasmpc.datasets.recording import DatasetConfig
+from sumo_uasmpc.datasets.store import DATASET_FORMAT
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT = str(ROOT / "configs" / "default.yaml")
@@ -71,8 +74,9 @@ def bad(tmp_path_factory) -> Path:
     (b / "text.yaml").write_text("just: [unclosed\n")
     (b / "list.yaml").write_text("- 1\n- 2\n")
     (b / "old_config.yaml").write_text(yaml.safe_dump({"seed": 0, "resolved_scenario": {"name": "x"}}))
-    (b / "train_bad_epochs.yaml").write_text(yaml.safe_dump(
-        {"predictor": "haicu", "horizon": "short", "data": str(b), "out": str(b / "c.pt"), "train": {"epochs": 0}}))
+    (b / "train_bad_iterations.yaml").write_text(yaml.safe_dump(
+        {"predictor": "haicu", "horizon": "short", "data": str(b), "out": str(b / "c.pt"),
+         "train": {"max_iterations": 0}}))
     (b / "train_ok.yaml").write_text(yaml.safe_dump(
         {"predictor": "haicu", "horizon": "short", "data": str(b / "nodata"), "out": str(b / "c.pt")}))
     real = (CHECKPOINTS / "trajectron_short.pt").read_bytes()
@@ -82,6 +86,11 @@ def bad(tmp_path_factory) -> Path:
     flipped = bytearray(real)
     flipped[len(real) // 2] ^= 0x10  # inside the weights: torch itself loads this without a word
     (b / "flip.pt").write_bytes(bytes(flipped))
+    import torch
+
+    data = torch.load(CHECKPOINTS / "trajectron_short.pt", map_location="cpu", weights_only=True)
+    data.pop("calibration", None)
+    torch.save(data, b / "uncalibrated.pt")  # a whole checkpoint without fitted factors
     (b / "broken.net.xml").write_text("<net><edge id='a'")
     (b / "empty.net.xml").write_text("")
     (b / "trunc.rou.xml").write_text('<routes>\n<vehicle id="a" depart="0"><route edges="1fi 2fo"/></vehicle>\n'
@@ -141,14 +150,24 @@ def _datasets(b: Path) -> None:
     shards.mkdir(parents=True)
     entries = [{"source": f"s_{split}", "split": split, "samples": {"short": 5, "long": 5}}
                for split in ("train", "val", "test")]
-    (b / "ds_trunc" / "manifest.json").write_text(json.dumps({"sources": entries, "config": {"feature": {}}}))
+    (b / "ds_trunc" / "manifest.json").write_text(
+        json.dumps({"format": DATASET_FORMAT, "sources": entries, "config": {"feature": {}}}))
+    like = b / "ds_like"  # a readable dataset of one (unbuilt) source, for `dataset --like`
+    like.mkdir()
+    (like / "manifest.json").write_text(json.dumps({
+        "format": DATASET_FORMAT, "config": json.loads(json.dumps(dataclasses.asdict(DatasetConfig()))),
+        "sources": [{"source": "x", "scenario": "four_way_priority:left", "seed": 1000, "density": "low",
+                     "split": "test", "samples": {"short": 1, "long": 1}}]}))
     for e in entries:
         for h in ("short", "long"):
             (shards / f"{e['source']}.{h}.npz").write_bytes(b"PK\x03\x04 truncated")
     base = {"predictor": "haicu", "horizon": "short", "out": str(b / "c.pt")}
     for name, data in (("ds_text", "ds_text"), ("ds_schema", "ds_schema"), ("ds_trunc", "ds_trunc")):
         (b / f"train_{name}.yaml").write_text(yaml.safe_dump({**base, "data": str(b / data)}))
-    for name, section in (("epochs", {"train": {"epochs": 10**12}}), ("batch", {"train": {"batch_size": 10**9}}),
+    for name, section in (("iterations", {"train": {"max_iterations": 10**12}}),
+                          ("eval_every", {"train": {"eval_every": 10**12}}),
+                          ("patience", {"train": {"patience": 10**12}}),
+                          ("batch", {"train": {"batch_size": 10**9}}),
                           ("lr", {"train": {"lr": float("inf")}}), ("seed", {"train": {"seed": 2**40}}),
                           ("budget", {"train": {"max_seconds": float("nan")}}),
                           ("samples", {"max_train_samples": 10**12}),
@@ -231,6 +250,12 @@ CASES: list[tuple[list[str], str]] = [
       "--out", "{out}"], "flip.pt: predictor.checkpoint: damaged (checksum mismatch"),
     (["run", DEFAULT, "--set", "predictor.name=trajectron", "--set",
       f"predictor.checkpoint={CHECKPOINTS / 'haicu_short.pt'}", "--out", "{out}"], "haicu_short.pt: predictor.checkpoint"),
+    (["run", DEFAULT, "--set", "predictor.name=trajectron", "--set", "planner.horizon=long", "--set",
+      f"predictor.checkpoint={CHECKPOINTS / 'trajectron_short.pt'}", "--out", "{out}"],
+     "trajectron_short.pt: predictor.checkpoint: the model predicts 10 steps at 0.3 s"),
+    (["run", DEFAULT, "--set", "predictor.name=trajectron", "--set", "predictor.checkpoint={bad}/uncalibrated.pt",
+      "--set", "predictor.calibration=fitted", "--out", "{out}"],
+     "uncalibrated.pt: predictor.calibration: has no fitted calibration"),
     # run: networks, routes, flags
     (["run", "--net", "{bad}/broken.net.xml", "--ego-from", "a", "--ego-to", "b", "--out", "{out}"], "broken.net.xml"),
     (["run", "--net", "{bad}/empty.net.xml", "--ego-from", "a", "--ego-to", "b", "--out", "{out}"], "empty.net.xml"),
@@ -305,15 +330,15 @@ CASES: list[tuple[list[str], str]] = [
     (["generate", "nowhere_layout", "--maneuver", "left", "--density", "100", "--out", "{out}"], "layout"),
     (["generate", "--suite", "{bad}/text.yaml", "--out", "{out}"], "text.yaml"),
     # dataset, train, evaluate: output paths (checked before the command starts) and inputs
-    (["dataset", "--scenarios", "four_way_priority", "--seeds", "0", "--out", "{bad}/afile"],
+    (["dataset", "--scenarios", "four_way_priority:left", "--seeds", "0", "--out", "{bad}/afile"],
      "afile: --out: is a file, not a folder"),
-    (["dataset", "--scenarios", "four_way_priority", "--seeds", "0", "--out", "{bad}/afile/ds"],
+    (["dataset", "--scenarios", "four_way_priority:left", "--seeds", "0", "--out", "{bad}/afile/ds"],
      "is a file, not a folder"),
     (["train", "{bad}/train_ok.yaml", "--out", "{bad}"], "--out: is a folder, not a file"),
     (["train", "{bad}/train_ok.yaml", "--out", "{bad}/afile/c.pt"], "afile is a file, not a folder"),
     (["train", "{bad}/text.yaml"], "text.yaml: not valid YAML"),
     (["train", "{bad}/missing.yaml"], "missing.yaml: training config file not found"),
-    (["train", "{bad}/train_bad_epochs.yaml"], "train.epochs"),
+    (["train", "{bad}/train_bad_iterations.yaml"], "train.max_iterations"),
     (["evaluate", "--horizon", "3", "--data", "{bad}/nowhere", "--out", "{bad}/afile"],
      "afile: --out: is a file, not a folder"),
     (["evaluate", "--horizon", "3", "--data", "{bad}/nowhere", "--out", "{out}"], "--data: no dataset manifest"),
@@ -326,24 +351,52 @@ CASES: list[tuple[list[str], str]] = [
     # sweep: a damaged checkpoint is found before any run starts
     (["sweep", "{bad}/sweep_trunc_ckpt.yaml", "--out", "{out}"], "trunc.pt: predictor.checkpoint"),
     # dataset: numbers
-    (["dataset", "--scenarios", "four_way_priority", "--seeds", "0-99999999999", "--out", "{out}"],
+    (["dataset", "--scenarios", "four_way_priority:left", "--seeds", "0-99999999999", "--out", "{out}"],
      "--seeds: 99999999999 is above the largest allowed value"),
-    (["dataset", "--scenarios", "four_way_priority", "--seeds", "0-20000", "--out", "{out}"],
+    (["dataset", "--scenarios", "four_way_priority:left", "--seeds", "0-20000", "--out", "{out}"],
      "--seeds: more than 10000 values"),
-    (["dataset", "--scenarios", "four_way_priority", "--seeds", "0-999", "--densities", "100,200,300,400,500,600,"
+    (["dataset", "--scenarios", "four_way_priority:left", "--seeds", "0-999", "--densities", "100,200,300,400,500,600,"
       "700,800,900,1000,1100", "--out", "{out}"], "sources, at most 10000"),
-    (["dataset", "--scenarios", "four_way_priority", "--seeds", "-1", "--out", "{out}"], "--seeds"),
-    (["dataset", "--scenarios", "four_way_priority", "--densities", "nan", "--out", "{out}"], "--densities"),
-    (["dataset", "--scenarios", "four_way_priority", "--densities", "inf", "--out", "{out}"], "--densities"),
-    (["dataset", "--scenarios", "four_way_priority", "--densities", "1e9", "--out", "{out}"], "--densities"),
-    (["dataset", "--scenarios", "four_way_priority", "--duration", "nan", "--out", "{out}"], "--duration"),
-    (["dataset", "--scenarios", "four_way_priority", "--duration", "1e9", "--out", "{out}"], "--duration"),
-    (["dataset", "--scenarios", "four_way_priority", "--warmup", "-1", "--out", "{out}"], "--warmup"),
-    (["dataset", "--scenarios", "four_way_priority", "--sample-every", "inf", "--out", "{out}"], "--sample-every"),
-    (["dataset", "--scenarios", "four_way_priority", "--val-fraction", "nan", "--out", "{out}"], "--val-fraction"),
+    (["dataset", "--scenarios", "four_way_priority:left", "--seeds", "-1", "--out", "{out}"], "--seeds"),
+    (["dataset", "--scenarios", "four_way_priority:left", "--densities", "nan", "--out", "{out}"], "--densities"),
+    (["dataset", "--scenarios", "four_way_priority:left", "--densities", "inf", "--out", "{out}"], "--densities"),
+    (["dataset", "--scenarios", "four_way_priority:left", "--densities", "1e9", "--out", "{out}"], "--densities"),
+    (["dataset", "--scenarios", "four_way_priority:left", "--duration", "nan", "--out", "{out}"], "--duration"),
+    (["dataset", "--scenarios", "four_way_priority:left", "--duration", "1e9", "--out", "{out}"], "--duration"),
+    (["dataset", "--scenarios", "four_way_priority:left", "--warmup", "-1", "--out", "{out}"], "--warmup"),
+    (["dataset", "--scenarios", "four_way_priority:left", "--sample-every", "inf", "--out", "{out}"], "--sample-every"),
+    (["dataset", "--scenarios", "four_way_priority:left", "--val-fraction", "nan", "--out", "{out}"], "--val-fraction"),
     (["dataset", "--scenarios", "nowhere", "--out", "{out}"], "--scenarios: unknown scenario 'nowhere'"),
+    (["dataset", "--scenarios", "four_way_priority", "--out", "{out}"],
+     "the default scenario four_way_priority is four_way_priority:left"),
+    (["dataset", "--scenarios", "nowhere:left", "--out", "{out}"], "layout: unknown layout 'nowhere'"),
+    (["dataset", "--scenarios", "four_way_priority:fly", "--out", "{out}"], "maneuver: unknown manoeuvre 'fly'"),
+    (["dataset", "--scenarios", "four_way_priority:left", "--densities", "extreme", "--out", "{out}"],
+     "--densities: unknown level 'extreme'"),
+    (["dataset", "--scenarios", "four_way_priority:left", "--densities", "0", "--out", "{out}"], "--densities"),
+    (["dataset", "--scenarios", "four_way_priority:left", "--perception-noise", "2", "--out", "{out}"],
+     "--perception-noise"),
+    (["dataset", "--scenarios", "four_way_priority:left", "--perception-noise", "nan", "--out", "{out}"],
+     "--perception-noise"),
+    (["dataset", "--scenarios", "four_way_priority:left", "--splits", "test", "--out", "{out}"],
+     "--splits: only valid together with --like"),
+    (["dataset", "--suite", str(ROOT / "configs" / "suites" / "standard.yaml"), "--seeds", "101", "--out", "{out}"],
+     "--seeds: seeds [101] are scenario seeds"),
+    (["dataset", "--suite", str(ROOT / "configs" / "suites" / "standard.yaml"), "--seeds", "1000-1300",
+      "--out", "{out}"], "--suite, --seeds: 14448 sources, at most 10000"),
+    (["dataset", "--suite", "{bad}/text.yaml", "--out", "{out}"], "text.yaml"),
+    (["dataset", "--like", "{bad}/nowhere", "--out", "{out}"], "--like: no dataset manifest"),
+    (["dataset", "--like", "{bad}/ds_text", "--out", "{out}"],
+     "ds_text/manifest.json: not a readable dataset manifest"),
+    (["dataset", "--like", "{bad}/ds_trunc", "--out", "{out}"], "ds_trunc/manifest.json: not a source list"),
+    (["dataset", "--like", "{bad}/ds_like", "--splits", "tset", "--out", "{out}"], "--splits: expected"),
+    (["dataset", "--like", "{bad}/ds_like", "--splits", "val", "--out", "{out}"], "--splits: no source"),
+    (["dataset", "--like", "{bad}/ds_like", "--perception-noise", "-1", "--out", "{out}"], "--perception-noise"),
+    (["dataset", "--like", "{bad}/ds_like", "--out", "{bad}/ds_like"], "is the --like dataset itself"),
     # train: numbers, the config's own out, damaged datasets
-    (["train", "{bad}/train_epochs.yaml"], "train.epochs"),
+    (["train", "{bad}/train_iterations.yaml"], "train.max_iterations"),
+    (["train", "{bad}/train_eval_every.yaml"], "train.eval_every"),
+    (["train", "{bad}/train_patience.yaml"], "train.patience"),
     (["train", "{bad}/train_batch.yaml"], "train.batch_size"),
     (["train", "{bad}/train_lr.yaml"], "train.lr"),
     (["train", "{bad}/train_seed.yaml"], "train.seed"),
@@ -367,6 +420,24 @@ CASES: list[tuple[list[str], str]] = [
      "s_test.short.npz: not a TrajectoryBatch file"),
     (["evaluate", "--horizon", "3", "--data", "{bad}/ds_trunc", "--checkpoint", "haicu={bad}/trunc.pt",
       "--predictors", "haicu", "--out", "{out}"], "s_test.short.npz"),
+    (["evaluate", "--horizon", "3", "--data", "{bad}/ds_trunc", "--mode-rule", "mass=nan", "--out", "{out}"],
+     "--mode-rule"),
+    (["evaluate", "--horizon", "3", "--data", "{bad}/ds_trunc", "--mode-rule", "max=two", "--out", "{out}"],
+     "--mode-rule"),
+    # calibrate: numbers, the files it would write, damaged datasets (it has no --out)
+    (["calibrate", "--horizon", "3", "--data", "{bad}/ds_trunc", "--samples", "0"], "--samples"),
+    (["calibrate", "--horizon", "3", "--data", "{bad}/ds_trunc", "--samples", "1000000000"], "--samples"),
+    (["calibrate", "--horizon", "3", "--data", "{bad}/ds_trunc", "--max-samples", "0"], "--max-samples"),
+    (["calibrate", "--horizon", "3", "--data", "{bad}/ds_trunc", "--threads", "1000"], "--threads"),
+    (["calibrate", "--horizon", "3", "--data", "{bad}/ds_trunc", "--seed", str(2**40)], "--seed"),
+    (["calibrate", "--horizon", "3", "--data", "{bad}/ds_trunc", "--objective", "mse"], "--objective"),
+    (["calibrate", "--horizon", "5", "--data", "{bad}/ds_trunc"], "--horizon"),
+    (["calibrate", "--horizon", "3", "--data", "{bad}/ds_trunc", "--predictors", "constant_velocity",
+      "--cv-calibration", "{bad}"], "--cv-calibration: is a folder, not a file"),
+    (["calibrate", "--horizon", "3", "--data", "{bad}/ds_trunc", "--predictors", "haicu",
+      "--checkpoint", "haicu={bad}/nowhere.pt"], "nowhere.pt: --checkpoint: checkpoint file not found"),
+    (["calibrate", "--horizon", "3", "--data", "{bad}/ds_trunc", "--predictors", "constant_velocity",
+      "--cv-calibration", "{out}/cv.json"], "s_val.short.npz: not a TrajectoryBatch file"),
 ]
 
 
@@ -671,7 +742,7 @@ def test_two_dataset_builds_into_one_folder(tmp_path, capsys):
     out.mkdir()
     fd = take_lock(out / ".lock")  # a build in progress (this process holds its lock)
     try:
-        code = main(["dataset", "--scenarios", "four_way_priority", "--seeds", "0", "--quiet", "--out", str(out)])
+        code = main(["dataset", "--scenarios", "four_way_priority:left", "--seeds", "0", "--quiet", "--out", str(out)])
     finally:
         release_lock(fd, out / ".lock")
     err = capsys.readouterr().err

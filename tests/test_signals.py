@@ -218,12 +218,12 @@ def test_sigint_mid_dataset_exits_130_and_leaves_no_temporary_files(tmp_path):
     out = tmp_path / "data"
     env = dict(os.environ, TMPDIR=str(tmp_path / "systmp"))
     (tmp_path / "systmp").mkdir()
-    proc = subprocess.Popen([sys.executable, "-m", "sumo_uasmpc", "dataset", "--scenarios", "four_way_priority",
+    proc = subprocess.Popen([sys.executable, "-m", "sumo_uasmpc", "dataset", "--scenarios", "four_way_priority:left",
                              "--seeds", "0-1", "--densities", "400", "--duration", "60", "--quiet", "--out", str(out)],
                             cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        # once the first source is being simulated (its temporary folder holds its traffic)
-        _wait_for(lambda: list(out.glob(".work-*/*.rou.xml")), 120, "the first source's traffic", proc)
+        # once the first source is being simulated (its temporary folder holds its generated scenario)
+        _wait_for(lambda: list(out.glob(".work-*/**/*.rou.xml")), 120, "the first source's traffic", proc)
         time.sleep(0.5)
         proc.send_signal(signal.SIGINT)
         _, stderr = proc.communicate(timeout=120)

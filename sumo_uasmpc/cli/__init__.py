@@ -2,7 +2,7 @@
 
 One module per command group, each with a ``register(subparsers)`` that adds its parsers and
 sets ``handler=fn(args) -> int``: ``run`` (episodes), ``generate`` (scenarios), ``predict``
-(datasets, training, evaluation), ``experiments`` (sweeps, reports, renderings). Command
+(datasets, training, calibration, evaluation), ``experiments`` (sweeps, reports, renderings). Command
 modules import nothing heavy at module level (no libsumo, torch or CasADi).
 
 What every command gets from ``main``:

@@ -139,20 +139,28 @@ def _checkpoint_damage(path: Path) -> str | None:
 
 def check_predictor(cfg) -> None:
     """Load a shipped learned predictor's checkpoint before anything starts: a missing,
-    truncated, empty, bit-flipped or foreign file is one line naming it (``ConfigError``), not
-    a traceback mid-setup or a silently changed model."""
+    truncated, empty, bit-flipped, foreign or other-horizon file is one line naming it
+    (``ConfigError``), not a traceback mid-setup or a silently changed model. With
+    ``predictor.calibration: fitted`` its fitted factors (constant velocity: its calibration
+    file) must be there too."""
     from sumo_uasmpc.config import ConfigError
     from sumo_uasmpc.prediction.registry import LEARNED_PREDICTORS, make_predictor
+    from sumo_uasmpc.types import Horizon
 
     pc = cfg.predictor
+    horizon = Horizon.named(cfg.planner.horizon)
+    if pc.name == "constant_velocity" and pc.calibration == "fitted":
+        try:
+            make_predictor(pc.name, sigma2=pc.sigma2, calibration=pc.calibration, horizon=horizon)
+        except ValueError as exc:  # the calibration file, named in the message
+            raise ConfigError("<config>", "predictor.calibration", str(exc)) from None
     if pc.name not in LEARNED_PREDICTORS:  # constant velocity, or a user's: its factory checks its input
         return
     from sumo_uasmpc.prediction import torch_runtime
     from sumo_uasmpc.prediction.learned import default_checkpoint
-    from sumo_uasmpc.types import Horizon
 
     try:
-        path = Path(pc.checkpoint or default_checkpoint(pc.name, Horizon.named(cfg.planner.horizon)))
+        path = Path(pc.checkpoint or default_checkpoint(pc.name, horizon))
     except ValueError as exc:
         raise ConfigError("<config>", "predictor.checkpoint", str(exc)) from None
     if not path.is_file():
@@ -162,10 +170,15 @@ def check_predictor(cfg) -> None:
         raise ConfigError(str(path), "predictor.checkpoint", damage)
     torch_runtime.one_thread()
     try:
-        make_predictor(pc.name, checkpoint=path)
+        make_predictor(pc.name, checkpoint=path, horizon=horizon)
     except (ValueError, OSError) as exc:
         message = str(exc).removeprefix(f"{path}: ")
         raise ConfigError(str(path), "predictor.checkpoint", message) from None
+    if pc.calibration == "fitted":
+        try:
+            make_predictor(pc.name, checkpoint=path, calibration=pc.calibration, horizon=horizon)
+        except ValueError as exc:  # no fitted factors, or fitted for another mode rule
+            raise ConfigError(str(path), "predictor.calibration", str(exc).removeprefix(f"{path}: ")) from None
 
 
 def _check_route_files(cfg) -> None:

@@ -113,11 +113,14 @@ class PredictorConfig(Strict):
     ``prediction.registry`` (the shipped 'constant_velocity', 'trajectron', 'haicu', or one
     added with ``register_predictor``); ``sigma2`` [m^2] is the constant-velocity model's fixed
     per-step variance (the paper's 0.02); ``checkpoint`` a learned model's file (None: the
-    shipped default of the horizon)."""
+    shipped default of the horizon); ``calibration: fitted`` multiplies the predictor's step-t
+    covariances by the factors ``sumo-uasmpc calibrate`` fitted (before the planner's alpha),
+    ``none`` uses them as the predictor gives them."""
 
     name: str = "constant_velocity"
     sigma2: float = Field(default=0.02, ge=SIGMA2_MIN, le=SIGMA2_MAX)
     checkpoint: Optional[Path] = None
+    calibration: Literal["none", "fitted"] = "none"
 
     @field_validator("name")
     @classmethod

@@ -6,8 +6,6 @@ torch is imported inside each function, so importing this module never loads it,
 
 from __future__ import annotations
 
-import json
-import os
 import sys
 from pathlib import Path
 
@@ -43,13 +41,9 @@ def version() -> str:
 
 
 def annotate_checkpoint(path: Path | str, info: dict) -> None:
-    """Add a plain-data ``training`` record to checkpoint ``path`` (atomic rewrite: a temporary
-    file beside it, then ``os.replace``)."""
-    import torch
+    """Add a plain-data ``training`` record to checkpoint ``path`` (``training.update_checkpoint``:
+    an atomic rewrite through a temporary file beside it; ValueError naming the file if it is
+    not a readable checkpoint)."""
+    from sumo_uasmpc.prediction.training import update_checkpoint
 
-    path = Path(path)
-    data = torch.load(path, map_location="cpu", weights_only=True)
-    data["training"] = json.loads(json.dumps(info))  # plain JSON types only (weights_only loading)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(data, tmp)
-    os.replace(tmp, path)
+    update_checkpoint(Path(path), training=info)

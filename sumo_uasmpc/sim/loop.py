@@ -101,9 +101,18 @@ def _make_predictor(cfg: RunConfig, horizon: Horizon):
 
     pc = cfg.predictor
     if pc.name == "constant_velocity":
-        return make_predictor(pc.name, sigma2=pc.sigma2)
+        try:
+            return make_predictor(pc.name, sigma2=pc.sigma2, calibration=pc.calibration, horizon=horizon)
+        except ValueError as exc:  # the calibration file, named in the message
+            raise ConfigError("predictor.calibration", "fitted", str(exc)) from None
     if pc.name not in LEARNED_PREDICTORS:  # registered by the user: it takes what it declares
-        return make_predictor(pc.name, **({"checkpoint": Path(pc.checkpoint)} if pc.checkpoint else {}))
+        kwargs: dict = {"checkpoint": Path(pc.checkpoint)} if pc.checkpoint else {}
+        if pc.calibration != "none":  # never dropped silently: a factory without it is refused
+            kwargs["calibration"] = pc.calibration
+        try:
+            return make_predictor(pc.name, **kwargs)
+        except ValueError as exc:
+            raise ConfigError("<config>", "predictor", str(exc)) from None
     from sumo_uasmpc.prediction.learned import default_checkpoint
 
     checkpoint = pc.checkpoint or default_checkpoint(pc.name, horizon)
@@ -112,7 +121,10 @@ def _make_predictor(cfg: RunConfig, horizon: Horizon):
     from sumo_uasmpc.prediction import torch_runtime
 
     torch_runtime.one_thread()
-    return make_predictor(pc.name, checkpoint=Path(checkpoint))
+    try:
+        return make_predictor(pc.name, checkpoint=Path(checkpoint), calibration=pc.calibration, horizon=horizon)
+    except ValueError as exc:  # corrupt, mismatched or uncalibrated checkpoint
+        raise ConfigError(str(checkpoint), "predictor", str(exc).removeprefix(f"{checkpoint}: ")) from None
 
 
 def run_episode(
