@@ -216,3 +216,23 @@ def test_shipped_constant_velocity_calibration_covers_both_horizons():
         pred = ConstantVelocityPredictor(calibration="fitted", horizon=Horizon.named(name))
         scales = pred.scales_for(Horizon.named(name))
         assert scales.shape == (10,) and np.all(scales > 0)
+
+
+def test_ece_by_alpha_is_lowest_at_the_factor_the_covariances_are_too_small_by():
+    """Forecasts whose covariances are half the truth's at every step: scaling them by 2 makes
+    them calibrated, so the ECE curve over alpha is lowest at 2 and is near 0 there (the
+    single-mode levels are exact); the curve does not depend on the order of the alphas."""
+    from sumo_uasmpc.prediction.evaluation import ece_by_alpha
+
+    rng = np.random.default_rng(5)
+    preds, gts = [], []
+    for i in range(800):
+        mean = np.cumsum(rng.normal(1.0, 0.2, size=(T, 2)), axis=0)
+        a = rng.uniform(0.2, 1.5, size=T)
+        true = np.stack([np.diag([s, 0.5 * s]) for s in a])  # (T, 2, 2)
+        gts.append(np.stack([rng.multivariate_normal(mean[t], true[t]) for t in range(T)]))
+        preds.append(GMMPrediction(f"a{i}", np.ones(1), mean[None], (true / 2.0)[None], 0.3))
+    curve = ece_by_alpha(preds, gts, [0.5, 1.0, 2.0, 4.0])
+    assert min(curve, key=curve.get) == 2.0 and curve[2.0] < 0.03
+    assert curve[1.0] > 0.08 and curve[4.0] > 0.05
+    assert ece_by_alpha(preds, gts, [4.0, 2.0]) == {4.0: curve[4.0], 2.0: curve[2.0]}

@@ -27,6 +27,7 @@ through their own packages (torch through ``prediction.torch_runtime``).
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import math
 import os
@@ -437,6 +438,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             rules.append(ModeRule.parse(text))
         except ValueError as exc:
             raise BadInput(f"--mode-rule: {exc}") from None
+    alphas = _alpha_list(args.alphas) if args.alphas else []
+    if args.ece_alpha is not None:
+        if not alphas:
+            raise BadInput("--ece-alpha: needs --alphas (the covariance scales to evaluate)")
+        previous = _read_ece_alpha(args.ece_alpha)
     from sumo_uasmpc.prediction.evaluation import evaluate_predictors, write_report
 
     batch = _load_eval_split(args, args.split, horizon)
@@ -444,7 +450,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     try:
         results = evaluate_predictors(names, batch, checkpoints, args.ece_samples, args.seed, not args.quiet,
                                       calibrated=args.calibrated, all_modes=args.all_modes,
-                                      cv_calibration=args.cv_calibration, mode_rules=rules)
+                                      cv_calibration=args.cv_calibration, mode_rules=rules, alphas=alphas)
     except (FileNotFoundError, ValueError) as exc:
         raise BadInput(str(exc)) from None
     dur = {"short": "3 s (10 x 0.3 s)", "long": "8 s (10 x 0.8 s)"}[horizon]
@@ -452,7 +458,52 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     files = write_report(results, args.out, title, {"data": str(args.data), "split": args.split, "horizon": horizon})
     print(files["markdown"].read_text())
     print(f"wrote {', '.join(str(p) for p in files.values())}")
+    if alphas:
+        curves = {n: {f"{a:.12g}": results[n]["ECE_by_alpha"][a] for a in alphas} for n in names}
+        for n, curve in curves.items():
+            best = min(curve, key=curve.get)
+            print(f"ECE by alpha, {n}: " + ", ".join(f"{a} {v:.3f}" for a, v in curve.items()) + f" (lowest at {best})")
+        if args.ece_alpha is not None:
+            from sumo_uasmpc.files import write_text
+
+            previous.setdefault(horizon, {}).update(curves)
+            write_text(args.ece_alpha, json.dumps(previous, indent=1, sort_keys=True) + "\n")
+            print(f"wrote {args.ece_alpha} ({horizon})")
     return 0
+
+
+def _alpha_list(text: str) -> list[float]:
+    """``--alphas 0.25,1,4`` -> [0.25, 1.0, 4.0] (sorted, unique), each a valid planner alpha."""
+    from sumo_uasmpc.cli import BadInput
+    from sumo_uasmpc.config.run import ALPHA_MAX, ALPHA_MIN
+
+    try:
+        vals = sorted({float(p) for p in text.split(",") if p.strip()})
+    except ValueError:
+        raise BadInput(f"--alphas: expected numbers like '0.25,1,4', got {text!r}") from None
+    if not vals or any(not (math.isfinite(v) and ALPHA_MIN <= v <= ALPHA_MAX) for v in vals):
+        raise BadInput(f"--alphas: expected numbers in [{ALPHA_MIN:g}, {ALPHA_MAX:g}], got {text!r}")
+    if len(vals) > 64:
+        raise BadInput(f"--alphas: at most 64 values (got {len(vals)})")
+    return vals
+
+
+def _read_ece_alpha(path: Path) -> dict:
+    """The ECE-by-alpha record to update ({horizon: {predictor: {alpha: ece}}}); {} if absent.
+    Checked writable before any evaluation starts."""
+    from sumo_uasmpc.cli import BadInput
+    from sumo_uasmpc.files import check_output_file
+
+    check_output_file(path, "--ece-alpha")
+    if not path.exists():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise BadInput(f"{path}: --ece-alpha: not a readable JSON file ({exc})") from None
+    if not isinstance(data, dict) or not all(isinstance(v, dict) for v in data.values()):
+        raise BadInput(f"{path}: --ece-alpha: expected {{horizon: {{predictor: {{alpha: ece}}}}}}")
+    return data
 
 
 # ------------------------------------------------------------------------------------ calibrate
@@ -547,6 +598,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--mode-rule", action="append", default=[], metavar="RULE",
                     help="also rows <predictor>[RULE] with another mode rule: 'all' or mass=F,max=N,min=F (repeatable)")
     ev.add_argument("--ece-samples", type=int, default=1000, help="Monte-Carlo draws per step for ECE")
+    ev.add_argument("--alphas", help="also ECE with the covariances scaled by each alpha, e.g. 0.25,0.5,1,2,4")
+    ev.add_argument("--ece-alpha", type=Path, metavar="FILE",
+                    help="with --alphas: add this horizon's ECE-by-alpha curves to FILE (JSON, created or updated)")
     ev.set_defaults(handler=_cmd_evaluate)
 
     ca = subparsers.add_parser("calibrate", help="fit per-step covariance factors on the validation split")

@@ -172,6 +172,21 @@ def keep_out_area(preds: Sequence[GMMPrediction], gts: Optional[Sequence[np.ndar
     return out
 
 
+def ece_by_alpha(preds: Sequence[GMMPrediction], gts: Sequence[np.ndarray], alphas: Sequence[float],
+                 samples: int = 1000, seed: int = 0) -> dict[float, float]:
+    """ECE of the forecasts with every covariance multiplied by alpha (the planner's
+    Sigma -> alpha Sigma), one value per alpha: ground-truth HDR levels from
+    ``calibration.mixture_levels`` (exact for one-mode forecasts, else ``samples`` draws per
+    step with ``default_rng(seed)``, the same draws for every alpha) and ``ece_from_levels``.
+    The alpha whose ECE is lowest is the one that makes the forecasts calibrated."""
+    from sumo_uasmpc.prediction.calibration import MixtureArrays, mixture_levels
+
+    mix = MixtureArrays.from_predictions(preds)
+    gt = np.stack([np.asarray(g, dtype=float) for g in gts])  # (N, T, 2)
+    return {float(a): float(ece_from_levels(mixture_levels(mix, gt, np.full(mix.steps, float(a)), samples, seed))[0])
+            for a in alphas}
+
+
 def evaluate_predictors(
     names: Sequence[str],
     batch: TrajectoryBatch,
@@ -183,6 +198,7 @@ def evaluate_predictors(
     all_modes: bool = False,
     cv_calibration: Optional[Path] = None,
     mode_rules: Sequence = (),
+    alphas: Sequence[float] = (),
 ) -> dict[str, dict]:
     """Metrics of each predictor in ``names`` on ``batch`` (only complete futures are used;
     pass the output of :func:`complete_futures`). ``checkpoints``: predictor name -> file
@@ -197,7 +213,8 @@ def evaluate_predictors(
     ``minFDE_5``, ``NLL``, ``Entropy`` as (mean, se), ``ECE``, ``count``; ECE from
     ``ece_samples`` draws per step with ``default_rng(seed)``) plus ``'calibration': (tau, y)``
     lists, ``'NLL_by_class': {class: (mean, count)}``, ``'modes'`` (mean number of modes),
-    ``'ellipse'`` (:func:`ellipse_and_fde`) and, for calibrated rows, ``'scales'``.
+    ``'ellipse'`` (:func:`ellipse_and_fde`), for calibrated rows ``'scales'``, and with
+    ``alphas`` for every predictor's own row ``'ECE_by_alpha'`` (:func:`ece_by_alpha`).
     """
     from tqdm.auto import tqdm
 
@@ -220,6 +237,8 @@ def evaluate_predictors(
     for row, name, cal, rule in tqdm(rows, desc="evaluate", unit="row", disable=not progress):
         preds, scales = predictions_for(name, batch, checkpoints, cal, rule, cv_calibration)
         out[row] = _metrics(preds, gts, batch, ece_samples, seed)
+        if alphas and row == name:
+            out[row]["ECE_by_alpha"] = ece_by_alpha(preds, gts, alphas, ece_samples, seed)
         if scales is not None:
             out[row]["scales"] = [float(v) for v in scales]
         log.info("%s: NLL %.3f, ECE %.3f on %d samples", row, out[row]["NLL"][0], out[row]["ECE"], len(batch))
