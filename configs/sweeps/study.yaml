@@ -4,11 +4,11 @@
 #
 # Size: 48 suite scenarios x 5 seeds = 240 (scenario, seed) pairs; the same pairs for every
 # grid point. SE = SD / sqrt(240) <= 0.03 holds for a per-cell score SD up to 0.46; the SDs
-# measured in docs/results.md (study_core) are 0.1-0.45. Runs: 240 x 3 predictors x 2 horizons
+# measured in docs/results.md (study_core) are 0.12-0.45. Runs: 240 x 3 predictors x 2 horizons
 # x 8 alphas = 11,520, plus the fitted calibration at alpha 1 (240 x 3 x 2 = 1,440): 12,960.
-# Wall time on the 2-core machine of docs/results.md (measured means per run there: about 15 s
-# constant velocity, 60-100 s learned): about 110-120 h with 2 workers. It does NOT fit in 2 h
-# here; configs/sweeps/study_core.yaml is the part that does, and `make study` runs that one.
+# Wall time on the 2-core machine of docs/results.md (measured there: 9 s per constant-velocity
+# run, 17 s per learned run): about 52 worker-hours, 26 h with 2 workers. It does NOT fit in
+# 2 h here; configs/sweeps/study_core.yaml is the part that does, and `make study` runs that one.
 # On a Ray cluster:
 #
 #   sumo-uasmpc generate --suite configs/suites/standard.yaml --out scenarios/standard

@@ -442,7 +442,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.ece_alpha is not None:
         if not alphas:
             raise BadInput("--ece-alpha: needs --alphas (the covariance scales to evaluate)")
-        previous = _read_ece_alpha(args.ece_alpha)
+        _read_ece_alpha(args.ece_alpha)  # readable and writable before hours of evaluation
     from sumo_uasmpc.prediction.evaluation import evaluate_predictors, write_report
 
     batch = _load_eval_split(args, args.split, horizon)
@@ -466,8 +466,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         if args.ece_alpha is not None:
             from sumo_uasmpc.files import write_text
 
-            previous.setdefault(horizon, {}).update(curves)
-            write_text(args.ece_alpha, json.dumps(previous, indent=1, sort_keys=True) + "\n")
+            latest = _read_ece_alpha(args.ece_alpha)  # again: another horizon may have written it since
+            latest.setdefault(horizon, {}).update(curves)
+            write_text(args.ece_alpha, json.dumps(latest, indent=1, sort_keys=True) + "\n")
             print(f"wrote {args.ece_alpha} ({horizon})")
     return 0
 

@@ -222,7 +222,7 @@ def _table3(ok: pd.DataFrame) -> ResultBlock:
 
 def _sensitivity(ok: pd.DataFrame, t: pd.DataFrame, predictor: str, horizon: str) -> Optional[ResultBlock]:
     sel = ok[(ok[PRED] == predictor) & (ok[HOR] == horizon) & (ok[CAL] == "none")]
-    if sel.empty:
+    if sel[ALPHA].nunique() < 2:  # one alpha: nothing to compare (Table III has it)
         return None
     alphas = sorted(sel[ALPHA].unique())
     header = ["Metric"] + [f"α={_alpha(a)}" for a in alphas]
@@ -302,7 +302,7 @@ def best_alpha_interval(t: pd.DataFrame, n_boot: int = 2000, seed: int = 0) -> t
 
 
 def _best_alpha(t: pd.DataFrame, ece: Optional[Mapping[str, Any]]) -> ResultBlock:
-    header = ["Horizon", "Predictor", "best-score α [95 % CI]", "pairs", "lowest-ECE α (test split)",
+    header = ["Horizon", "Predictor", "best-score α [95 % CI]", "pairs", "lowest-ECE α of the swept grid (test split)",
               "ECE at α=1 / at its best α", "same α?"]
     rows = []
     for h in HORIZONS:
