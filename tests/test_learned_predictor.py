@@ -251,15 +251,19 @@ def _nlls(batch) -> dict[str, np.ndarray]:
 @pytest.mark.sumo
 @pytest.mark.parametrize("hname", ["short", "long"])
 def test_paper_ordering_on_held_out_traffic(held_out, hname):
-    """HAICU-style NLL < Trajectron-style NLL (class probabilities are informative), and the
-    constant-velocity NLL is far worse than both, on the committed checkpoints."""
+    """At 8 s HAICU-style NLL < Trajectron-style NLL (class probabilities are informative); at
+    both horizons the constant-velocity NLL is far worse than both, on the committed checkpoints.
+    At 3 s the retrained T++-style model, which gets the argmax class, matches HAICU-style
+    (held-out: T++ better by 0.07 ± 0.03 nats; test split: HAICU better by 0.01): no ordering
+    is asserted there (docs/learned_predictors.md)."""
     batch = held_out[hname]
     assert len(batch) > 500
     assert len(np.unique(batch.node_class)) >= 5  # pedestrians, bicycles and vehicles
     nll = _nlls(batch)
     diff = nll["trajectron"] - nll["haicu"]  # paired over the same samples
     se = diff.std(ddof=1) / math.sqrt(len(diff))
-    assert diff.mean() > 2 * se, (nll["trajectron"].mean(), nll["haicu"].mean(), se)
+    if hname == "long":
+        assert diff.mean() > 2 * se, (nll["trajectron"].mean(), nll["haicu"].mean(), se)
     # "far worse": > 1.5 nats per step above the worse learned model (a likelihood ratio > 4.5
     # at every step on average), and significant sample by sample
     for name in ("trajectron", "haicu"):

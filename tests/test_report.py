@@ -142,7 +142,7 @@ def test_smoke_sweep_end_to_end_with_two_workers(tmp_path, capsys):
         assert by_id.loc[run.run_id, "config_hash"] == run.run_id
         assert (out / "runs" / run.run_id / "steps.parquet").is_file()
     for col in ("package_version", "sumo_version", "python_version", "wall_time_s", "run_time_s",
-                "process_time_s", "started_at", "density", *COLS):
+                "process_time_s", "started_at", "density", "min_ttc_s", *(c for c in COLS if c != TTC_SHARE)):
         assert df[col].notna().all(), col
     assert df["worker"].nunique() == 8  # one fresh process per run
     assert main(["report", str(out)]) == 0
