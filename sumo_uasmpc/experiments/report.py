@@ -165,7 +165,8 @@ def aggregate(ok: pd.DataFrame, by: Sequence[str]) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=[*by, "metric", "mean", "sem", "n"])
 
 
-def _fmt_alpha(a: float) -> str:
+def format_alpha(a: float) -> str:
+    """Alpha as the paper writes it: '1/3', '1/4', else '%g' ('1', '3')."""
     for den in (2, 3, 4, 5, 8):
         if abs(a * den - round(a * den)) < 1e-3 and a < 1:
             return f"{round(a * den)}/{den}"
@@ -178,7 +179,7 @@ def _col_name(key: str, value) -> str:
     if key == "horizon":
         return HORIZON_NAMES.get(value, str(value))
     if key == "alpha":
-        return f"α={_fmt_alpha(float(value))}"
+        return f"α={format_alpha(float(value))}"
     if key == "density":
         return f"density {value}"
     return str(value)
@@ -328,7 +329,7 @@ def _plots(ok: pd.DataFrame, out: Path) -> list[Path]:
                                 capsize=3, color=colors[p], label=PREDICTOR_NAMES.get(p, p))
                 ax.set_xscale("log")
                 alphas = _order(ok["alpha"], "alpha")
-                ax.set_xticks(alphas, [_fmt_alpha(a) for a in alphas])
+                ax.set_xticks(alphas, [format_alpha(a) for a in alphas])
                 ax.minorticks_off()
                 ax.set_title(f"{HORIZON_NAMES.get(h, h)}, density {d}", fontsize=9)
                 ax.set_xlabel("alpha (covariance scale)")
@@ -354,7 +355,7 @@ def _plots(ok: pd.DataFrame, out: Path) -> list[Path]:
                         marker=markers[h], linestyle="-", capsize=2, color=colors[p],
                         label=f"{PREDICTOR_NAMES.get(p, p)}, {h}")
             for a, x, y in zip(agg.index, agg[(TTC_SHARE, "mean")], agg[("ego_progress", "mean")]):
-                ax.annotate(_fmt_alpha(a), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+                ax.annotate(format_alpha(a), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
     ax.set_xlabel("share of episodes with a collision projected within 3 s (lower is safer)")
     ax.set_ylabel("Ego progress")
     ax.set_title("Progress-safety trade-off (labels: alpha)")

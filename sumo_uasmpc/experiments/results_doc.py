@@ -29,14 +29,13 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 import pandas as pd
 
+from sumo_uasmpc.experiments.report import format_alpha, with_ttc_share
 from sumo_uasmpc.experiments.statistics import (
-    TTC_WITHIN_S,
     add_density_columns,
     paired_differences,
     ttc_summary,
@@ -120,8 +119,7 @@ def normalise(df: pd.DataFrame) -> pd.DataFrame:
     if "scenario.dir" not in t.columns:
         t["scenario.dir"] = t["scenario"] if "scenario" in t.columns else "default"
     t[ALPHA] = t[ALPHA].astype(float)
-    ttc = pd.to_numeric(t.get("min_ttc_s"), errors="coerce")
-    t["ttc_under_3s"] = (ttc < TTC_WITHIN_S).astype(float).where(ttc.notna())
+    t = with_ttc_share(t)
     steps = pd.to_numeric(t.get("steps"), errors="coerce")
     # fallback_steps alone: with `infeasible: fallback` every infeasible ('violation') step is
     # also a fallback step, so adding violation_steps would count it twice
@@ -142,13 +140,6 @@ def _ms(values: pd.Series, digits: int = 2) -> str:
 
 def _paper(cell: Optional[tuple[float, float]]) -> str:
     return "-" if cell is None else f"{cell[0]:.2f} ± {cell[1]:.2f}"
-
-
-def _alpha(a: float) -> str:
-    for den in (2, 3, 4, 5, 8):
-        if a < 1 and abs(a * den - round(a * den)) < 1e-6:
-            return f"{round(a * den)}/{den}"
-    return f"{a:g}"
 
 
 def _diff(d) -> str:
@@ -191,7 +182,7 @@ def _design(t: pd.DataFrame) -> ResultBlock:
              f"{t['scenario.dir'].nunique()} scenarios x seeds {sorted(int(s) for s in t.seed.unique())}; "
              f"predictors {', '.join(NAMES.get(p, p) for p in PREDICTORS if p in set(t[PRED]))}; "
              f"horizons {', '.join(h for h in HORIZONS if h in set(t[HOR]))}; alpha "
-             f"{', '.join(_alpha(a) for a in sorted(t[ALPHA].unique()))}; calibration "
+             f"{', '.join(format_alpha(a) for a in sorted(t[ALPHA].unique()))}; calibration "
              f"{', '.join(sorted(t[CAL].unique()))}."]
     if "run_time_s" in t.columns:
         rt = pd.to_numeric(t.run_time_s, errors="coerce")
@@ -225,7 +216,7 @@ def _sensitivity(ok: pd.DataFrame, t: pd.DataFrame, predictor: str, horizon: str
     if sel[ALPHA].nunique() < 2:  # one alpha: nothing to compare (Table III has it)
         return None
     alphas = sorted(sel[ALPHA].unique())
-    header = ["Metric"] + [f"α={_alpha(a)}" for a in alphas]
+    header = ["Metric"] + [f"α={format_alpha(a)}" for a in alphas]
     rows = [[label] + [_ms(_cells(sel, {ALPHA: a})[col]) for a in alphas] for label, col in ROWS + EXTRA_ROWS]
     rows.insert(3, ["TTC median [↑]"] + [_ttc_median(_cells(sel, {ALPHA: a})) for a in alphas])
     every = t[(t[PRED] == predictor) & (t[HOR] == horizon) & (t[CAL] == "none")]
@@ -317,12 +308,12 @@ def _best_alpha(t: pd.DataFrame, ece: Optional[Mapping[str, Any]]) -> ResultBloc
             if on_grid:
                 a_ece = min(on_grid, key=on_grid.get)
                 e1 = next((v for a, v in on_grid.items() if abs(a - 1.0) < 1e-9), math.nan)
-                ece_txt, e_txt = _alpha(a_ece), f"{e1:.3f} / {on_grid[a_ece]:.3f}"
+                ece_txt, e_txt = format_alpha(a_ece), f"{e1:.3f} / {on_grid[a_ece]:.3f}"
                 inside = (not math.isnan(lo)) and lo - 1e-9 <= a_ece <= hi + 1e-9
                 same = "yes" if abs(a_ece - best) < 1e-9 else ("within the CI" if inside else "no")
             else:
                 ece_txt, e_txt, same = "-", "-", "-"
-            ci = "n < 2" if math.isnan(best) else f"{_alpha(best)} [{_alpha(lo)}, {_alpha(hi)}]"
+            ci = "n < 2" if math.isnan(best) else f"{format_alpha(best)} [{format_alpha(lo)}, {format_alpha(hi)}]"
             rows.append([HORIZONS[h], NAMES[p], ci, str(n), ece_txt, e_txt, same])
     return ResultBlock("best_alpha", _table(header, rows))
 
@@ -382,13 +373,3 @@ def update_doc(doc: str, blocks: Sequence[ResultBlock]) -> str:
         for b in extra:
             out += f"\n<!-- results:{b.slug} -->\n{b.text}<!-- /results -->\n"
     return out
-
-
-def read_ece(path: Optional[Path]) -> Optional[dict]:
-    """The ECE-by-alpha record (JSON) or None when ``path`` is None."""
-    if path is None:
-        return None
-    import json
-
-    return json.loads(Path(path).read_text())
-
