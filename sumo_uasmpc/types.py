@@ -18,6 +18,7 @@ before it reaches the solver.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from collections.abc import Sequence
 from typing import Optional
 
 import numpy as np
@@ -242,6 +243,46 @@ class GMMPrediction:
         object.__setattr__(self, "weights", w)
         object.__setattr__(self, "means", means)
         object.__setattr__(self, "covs", covs)
+
+    @classmethod
+    def batch(cls, agent_ids: Sequence[str], weights: np.ndarray, means: np.ndarray, covs: np.ndarray, dt: float,
+              keep: Optional[np.ndarray] = None) -> tuple["GMMPrediction", ...]:
+        """One forecast per row of stacked arrays, checked once for the whole batch (the same
+        checks as the constructor, vectorised: a predictor's per-step hot path).
+
+        weights (B, K) (each row's kept entries are renormalised to sum to 1), means
+        (B, K, T, 2) [m], covs (B, K, T, 2, 2) [m^2]; keep (B, K) bool: the modes each
+        forecast keeps, in the given order (default: all). Raises ``ValueError`` as the
+        constructor would, naming the batch.
+        """
+        w = _as_array("GMMPrediction.batch.weights", weights, (len(agent_ids), None))
+        b, k = w.shape
+        m = _as_array("GMMPrediction.batch.means", means, (b, k, None, 2))
+        c = _as_array("GMMPrediction.batch.covs", covs, (b, k, m.shape[2], 2, 2))
+        kp = np.ones((b, k), bool) if keep is None else np.asarray(keep, bool)
+        if kp.shape != (b, k) or (b and not np.all(kp.any(-1))):
+            raise ValueError(f"GMMPrediction.batch.keep: expected shape {(b, k)} with a kept mode per row")
+        if np.any(w < 0):
+            raise ValueError("GMMPrediction.batch.weights must be non-negative")
+        wk = np.where(kp, w, 0.0)
+        total = wk.sum(-1, keepdims=True)
+        if np.any(total <= 0):
+            raise ValueError("GMMPrediction.batch.weights: a forecast keeps only modes of weight 0")
+        wk = wk / total
+        _check_spd("GMMPrediction.batch.covs", c[kp])
+        if not dt > 0:
+            raise ValueError("GMMPrediction.batch.dt must be > 0")
+        out = []
+        for i, aid in enumerate(agent_ids):
+            sel = np.flatnonzero(kp[i]) if keep is not None else slice(None)
+            item = object.__new__(cls)  # validated above, as a whole
+            for name, value in (("agent_id", aid), ("weights", wk[i, sel]), ("means", m[i, sel]),
+                                ("covs", c[i, sel]), ("dt", dt)):
+                if isinstance(value, np.ndarray) and value.flags.writeable:  # a fancy-indexed copy
+                    value.setflags(write=False)
+                object.__setattr__(item, name, value)
+            out.append(item)
+        return tuple(out)
 
     @property
     def num_modes(self) -> int:

@@ -102,3 +102,25 @@ def test_the_feedback_policy_takes_ipopt_and_refuses_fatrop():
     with pytest.raises(ConfigError) as err:
         load_config(default, ["planner.policy=feedback", "planner.solver=fatrop"])
     assert err.value.field == "planner.solver"
+
+
+def test_the_mode_rule_is_configurable_checked_and_reaches_the_learned_predictor():
+    from sumo_uasmpc.prediction.learned import DEFAULT_MODE_RULE
+    from sumo_uasmpc.prediction.modes import ModeRule
+    from sumo_uasmpc.sim.loop import _make_predictor
+    from sumo_uasmpc.types import Horizon
+
+    default = ROOT / "configs" / "default.yaml"
+    long = Horizon.named("long")
+    base = ["predictor.name=haicu", "planner.horizon=long"]
+    assert _make_predictor(load_config(default, base), long).mode_rule == DEFAULT_MODE_RULE
+    cfg = load_config(default, [*base, "predictor.mode_rule=max=3"])
+    assert _make_predictor(cfg, long).mode_rule == ModeRule(max_modes=3)
+    assert _make_predictor(load_config(default, [*base, "predictor.mode_rule=all"]), long).mode_rule.keeps_all
+    with pytest.raises(ConfigError) as err:
+        load_config(default, [*base, "predictor.mode_rule=max=x"])
+    assert err.value.field == "predictor.mode_rule"
+    # the shipped calibration was fitted under the default rule: another rule with it is refused
+    cfg = load_config(default, [*base, "predictor.mode_rule=max=3", "predictor.calibration=fitted"])
+    with pytest.raises(ConfigError, match="mode rule"):
+        _make_predictor(cfg, long)

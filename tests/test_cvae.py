@@ -354,3 +354,22 @@ def test_training_is_seeded(tmp_path: Path):
     assert all(torch.equal(sd[0][k], sd[1][k]) for k in sd[0])
     other = train(dataclasses.replace(cfg, seed=6), data, data, tmp_path / "o.pt", progress=False)
     assert history(other) != history(runs[0])
+
+
+def test_buffer_class_probs_repeat_the_latest_record_before_a_gap():
+    """Recorded every step, the buffer returns each step's vector; with a gap (the predictor
+    not called), the latest record before the time, else the earliest one after it."""
+    from sumo_uasmpc.types import AgentState, EgoState, Observation
+
+    def obs_at(t: float, p: np.ndarray) -> Observation:
+        ag = AgentState("a", np.zeros(2), np.zeros(2), 0.0, 0.0, 4.5, 1.8, "car", p)
+        return Observation(time=t, ego=EgoState(np.zeros(2), np.zeros(2), 0.0, 0.0), agents=(ag,))
+
+    vec = lambda i: np.eye(len(CLASSES))[i % len(CLASSES)]  # noqa: E731
+    buffer = ObservationBuffer()
+    for k in (0, 1, 2, 5, 6):  # steps 3 and 4 never recorded
+        buffer.update(obs_at(0.1 * k, vec(k)))
+    every = buffer.class_probs("a", np.array([0.0, 0.1, 0.2]))
+    np.testing.assert_array_equal(every, np.stack([vec(0), vec(1), vec(2)]))
+    gaps = buffer.class_probs("a", np.array([-0.2, 0.3, 0.4, 0.5, 0.6]))
+    np.testing.assert_array_equal(gaps, np.stack([vec(0), vec(2), vec(2), vec(5), vec(6)]))

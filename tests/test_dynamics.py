@@ -7,6 +7,7 @@ reference of what the code replaced, must not, when the heading noise is large.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -193,3 +194,41 @@ def test_propagation_of_the_models_own_controls_matches_monte_carlo_at_8s():
             spread = float(torch.sqrt(torch.diagonal(emp).sum()))
             assert float(torch.linalg.vector_norm(x_mc[:, -1].mean(0) - means[b, k, -1].double())) < 0.05 * spread + 0.05
     assert worst < 0.10, worst
+
+
+def test_numpy_integrators_equal_the_torch_ones():
+    """Inference integrates in float64 numpy, training in torch: the same formulas, so the
+    results agree to rounding (float64 vs float64), and the decoder's numpy path equals its
+    torch path to float32 rounding, mixed unicycle and single-integrator samples alike."""
+    rng = np.random.default_rng(1)
+    b, k, steps = 5, 3, 10
+    mu = torch.tensor(rng.normal(size=(b, k, steps, 2)) * [0.3, 1.0])
+    sig = torch.tensor(np.abs(rng.normal(size=(b, k, steps, 2))) * [0.2, 0.8] + 0.01)
+    cov = control_covariance(sig, torch.tensor(rng.uniform(-0.9, 0.9, size=(b, k, steps))))
+    phi0, v0 = torch.tensor(rng.normal(size=(b, k))), torch.tensor(rng.uniform(0, 30, size=(b, k)))
+    for torch_out, np_out in (
+        (integrate_unicycle(mu, cov, phi0, v0, 0.8, 1e-3), integrate_unicycle(mu.numpy(), cov.numpy(), phi0.numpy(),
+                                                                               v0.numpy(), 0.8, 1e-3)),
+        (integrate_single_integrator(mu, cov, 0.3, 1e-3), integrate_single_integrator(mu.numpy(), cov.numpy(), 0.3, 1e-3)),
+    ):
+        for a, c in zip(torch_out, np_out):
+            assert isinstance(c, np.ndarray)
+            np.testing.assert_allclose(c, a.numpy(), rtol=1e-12, atol=1e-10)
+
+    batch = _scene_batch()
+    probs = batch.node_probs.copy()
+    probs[::2, -1] = np.eye(len(CLASSES))[CLASSES.index("pedestrian")]  # half on the single integrator
+    batch = dataclasses.replace(batch, node_probs=probs)
+    torch.manual_seed(0)
+    model = CVAE(ModelConfig.for_data(batch, "probs", latent_k=4)).eval()
+    with torch.no_grad():
+        model.dec_out.weight.normal_(0, 0.5)
+        t = batch_to_tensors(batch)
+        x = model.encode(t)
+        idx = torch.tensor([[2, 0]] * len(batch))
+        m_t, c_t = model.decode(x, t, idx)
+        m_n, c_n = model.decode_numpy(x, t, idx)
+    c = model.controls(model.decode_raw(x, idx), t)
+    assert len(c["uni_rows"]) and len(c["si_rows"])
+    np.testing.assert_allclose(m_n, m_t.double().numpy(), rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(c_n, c_t.double().numpy(), rtol=1e-3, atol=1e-4)

@@ -36,6 +36,41 @@ def test_bad_predictions_are_rejected_with_the_field(over, needle):
         _gmm(**over)
 
 
+def test_batch_equals_the_constructor_and_keeps_the_chosen_modes():
+    rng = np.random.default_rng(3)
+    b, k, t = 4, 3, 5
+    w = rng.dirichlet(np.ones(k), size=b)
+    means = rng.normal(size=(b, k, t, 2))
+    l = rng.normal(size=(b, k, t, 2, 2))
+    covs = l @ np.swapaxes(l, -1, -2) + 0.1 * np.eye(2)
+    keep = np.array([[1, 1, 1], [1, 0, 1], [0, 1, 0], [1, 1, 0]], bool)
+    got = GMMPrediction.batch([f"a{i}" for i in range(b)], w, means, covs, 0.3, keep)
+    for i, g in enumerate(got):
+        sel = np.flatnonzero(keep[i])
+        ref = GMMPrediction(f"a{i}", w[i, sel] / w[i, sel].sum(), means[i, sel], covs[i, sel], 0.3)
+        assert (g.agent_id, g.dt) == (ref.agent_id, ref.dt)
+        for name in ("weights", "means", "covs"):
+            np.testing.assert_array_equal(getattr(g, name), getattr(ref, name))
+            assert not getattr(g, name).flags.writeable
+    full = GMMPrediction.batch(["x"] * b, w, means, covs, 0.3)
+    assert [g.num_modes for g in full] == [k] * b
+
+
+@pytest.mark.parametrize("over, needle", [
+    ({"covs": np.tile(np.array([[1.0, 2.0], [2.0, 1.0]]), (2, 2, 3, 1, 1))}, "positive definite"),
+    ({"covs": np.tile(np.array([[1.0, 0.5], [0.0, 1.0]]), (2, 2, 3, 1, 1))}, "symmetric"),
+    ({"means": np.full((2, 2, 3, 2), np.inf)}, "non-finite"),
+    ({"weights": np.array([[0.5, 0.5], [1.5, -0.5]])}, "non-negative"),
+    ({"keep": np.array([[True, False], [False, False]])}, "kept mode"),
+])
+def test_batch_rejects_what_the_constructor_rejects(over, needle):
+    args = dict(agent_ids=["a", "b"], weights=np.full((2, 2), 0.5), means=np.zeros((2, 2, 3, 2)),
+                covs=np.tile(np.eye(2), (2, 2, 3, 1, 1)), dt=0.3)
+    args.update(over)
+    with pytest.raises(ValueError, match=needle):
+        GMMPrediction.batch(**args)
+
+
 def test_agent_and_horizon_validation():
     with pytest.raises(ValueError, match="vclass"):
         AgentState("x", np.zeros(2), np.zeros(2), 0.0, 0.0, 4.0, 2.0, vclass="tank")

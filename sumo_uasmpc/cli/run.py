@@ -176,7 +176,8 @@ def check_predictor(cfg) -> None:
         raise ConfigError(str(path), "predictor.checkpoint", message) from None
     if pc.calibration == "fitted":
         try:
-            make_predictor(pc.name, checkpoint=path, calibration=pc.calibration, horizon=horizon)
+            make_predictor(pc.name, checkpoint=path, calibration=pc.calibration, horizon=horizon,
+                           mode_rule=pc.mode_rule_object())
         except ValueError as exc:  # no fitted factors, or fitted for another mode rule
             raise ConfigError(str(path), "predictor.calibration", str(exc).removeprefix(f"{path}: ")) from None
 

@@ -115,12 +115,31 @@ class PredictorConfig(Strict):
     per-step variance (the paper's 0.02); ``checkpoint`` a learned model's file (None: the
     shipped default of the horizon); ``calibration: fitted`` multiplies the predictor's step-t
     covariances by the factors ``sumo-uasmpc calibrate`` fitted (before the planner's alpha),
-    ``none`` uses them as the predictor gives them."""
+    ``none`` uses them as the predictor gives them; ``mode_rule``: which of a learned
+    predictor's modes reach the planner, ``default`` (at most 3, none below 0.05, the shipped
+    models' rule), ``all``, or ``mass=F,max=N,min=F`` (``prediction.modes.ModeRule.parse``;
+    constant velocity has one mode, so the rule does not change it)."""
 
     name: str = "constant_velocity"
     sigma2: float = Field(default=0.02, ge=SIGMA2_MIN, le=SIGMA2_MAX)
     checkpoint: Optional[Path] = None
     calibration: Literal["none", "fitted"] = "none"
+    mode_rule: str = "default"
+
+    @field_validator("mode_rule")
+    @classmethod
+    def _mode_rule(cls, value: str) -> str:
+        from sumo_uasmpc.prediction.modes import ModeRule  # numpy only: no torch
+
+        if value.strip() != "default":
+            ModeRule.parse(value)  # ValueError names the accepted forms
+        return value.strip()
+
+    def mode_rule_object(self):
+        """The ``ModeRule`` of ``mode_rule``, or None for ``default`` (the predictor's own)."""
+        from sumo_uasmpc.prediction.modes import ModeRule
+
+        return None if self.mode_rule == "default" else ModeRule.parse(self.mode_rule)
 
     @field_validator("name")
     @classmethod

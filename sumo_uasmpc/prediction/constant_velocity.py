@@ -100,11 +100,9 @@ class ConstantVelocityPredictor:
         pos = np.stack([a.position for a in obs.agents])
         vel = np.stack([a.velocity for a in obs.agents])
         means, covs = self._forecast(pos, vel, horizon)
-        w = np.ones(1)
-        return tuple(
-            GMMPrediction(a.agent_id, w, means[i : i + 1], covs, horizon.dt)
-            for i, a in enumerate(obs.agents)
-        )
+        a = len(obs.agents)
+        return GMMPrediction.batch([ag.agent_id for ag in obs.agents], np.ones((a, 1)), means[:, None],
+                                   np.broadcast_to(covs, (a, *covs.shape)), horizon.dt)
 
     def predict_ego(self, ego: EgoState, horizon: Horizon, agent_id: str = "ego") -> GMMPrediction:
         """The same forecast for the ego (the paper's f^EV of the baseline), world frame."""

@@ -44,6 +44,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -319,6 +320,26 @@ class CVAE(nn.Module):
             covs = covs.index_copy(0, c["si_rows"], c_s)
         return means, 0.5 * (covs + covs.transpose(-1, -2))
 
+    def decode_numpy(self, x: torch.Tensor, t: dict[str, torch.Tensor],
+                     z_index: torch.Tensor | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`decode` for inference: the network in torch, the dynamics in float64 numpy
+        (the same formulas; at a few agents per call numpy's per-operation cost is a fraction
+        of torch's). Means (B, M, T, 2) [m], covs (B, M, T, 2, 2) [m^2], agent frame."""
+        cfg = self.cfg
+        o = self.decode_raw(x, z_index)
+        c = {key: (v.cpu().numpy() if key.endswith("_rows") else v.double().cpu().numpy())
+             for key, v in self.controls(o, t).items()}
+        b, k, steps = o.shape[:3]
+        means, covs = np.zeros((b, k, steps, 2)), np.zeros((b, k, steps, 2, 2))
+        if len(c["uni_rows"]):
+            rows = c["uni_rows"]
+            means[rows], covs[rows] = integrate_unicycle(c["mu_u"], c["cov_u"], c["phi0"], c["v0"], cfg.future_dt,
+                                                         cfg.cov_floor)
+        if len(c["si_rows"]):
+            rows = c["si_rows"]
+            means[rows], covs[rows] = integrate_single_integrator(c["mu_si"], c["cov_si"], cfg.future_dt, cfg.cov_floor)
+        return means, 0.5 * (covs + np.swapaxes(covs, -1, -2))
+
     # ------------------------------------------------------------------ API
 
     def forward(self, t: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -368,11 +389,12 @@ class CVAE(nn.Module):
                                                                            torch.Tensor]:
         """Weights p(z | x) (B, K) of every latent value, and the components of only those that
         ``select(weights) -> (B, M) indices`` picks: indices (B, M), means (B, M, T, 2), covs
-        (B, M, T, 2, 2). The closed loop decodes only the modes it hands the planner."""
+        (B, M, T, 2, 2) (float64 numpy, :meth:`decode_numpy`). The closed loop decodes only the
+        modes it hands the planner."""
         x = self.encode(t)
         w = torch.softmax(self.p_logits(x), -1)
         idx = torch.as_tensor(select(w), dtype=torch.long, device=x.device)
-        means, covs = self.decode(x, t, idx)
+        means, covs = self.decode_numpy(x, t, idx)
         return w, idx, means, covs
 
 

@@ -39,6 +39,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from sumo_uasmpc.types import CLASSES
@@ -137,18 +138,48 @@ def control_covariance(sigma: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
     return torch.stack([torch.stack([s1 * s1, off], -1), torch.stack([off, s2 * s2], -1)], -2)
 
 
-def integrate_single_integrator(
-    mu_u: torch.Tensor, cov_u: torch.Tensor, dt: float, floor: float = 0.0
-) -> tuple[torch.Tensor, torch.Tensor]:
+class _Numpy:
+    """The few operations of the integrators whose torch and numpy spellings differ (numpy:
+    float64 inference, where per-call overhead, not arithmetic, is the cost)."""
+
+    @staticmethod
+    def polar(r, phi):
+        return r * np.exp(1j * phi)
+
+    @staticmethod
+    def complex(re, im):
+        return re + 1j * im
+
+    @staticmethod
+    def eye_like(x):
+        return np.eye(2, dtype=x.dtype)
+
+
+class _Torch:
+    polar = staticmethod(torch.polar)
+    complex = staticmethod(torch.complex)
+
+    @staticmethod
+    def eye_like(x):
+        return torch.eye(2, dtype=x.dtype, device=x.device)
+
+
+def _backend(x):
+    """(array module, its _Numpy/_Torch helpers) of x: a numpy array or a torch tensor."""
+    return (np, _Numpy) if isinstance(x, np.ndarray) else (torch, _Torch)
+
+
+def integrate_single_integrator(mu_u, cov_u, dt: float, floor: float = 0.0):
     """Positions from velocity controls, starting at the origin.
 
     mu_u (..., T, 2) [m/s], cov_u (..., T, 2, 2) [m^2/s^2] -> means (..., T, 2) [m] at
-    dt, ..., T dt and covariances (..., T, 2, 2) [m^2].
+    dt, ..., T dt and covariances (..., T, 2, 2) [m^2]. Torch tensors (training, autograd) or
+    numpy arrays (inference) in, the same kind out.
     """
-    means = dt * torch.cumsum(mu_u, dim=-2)
-    covs = (dt * dt) * torch.cumsum(cov_u, dim=-3)
-    eye = torch.eye(2, dtype=mu_u.dtype, device=mu_u.device)
-    return means, covs + floor * eye
+    xp, ops = _backend(mu_u)
+    means = dt * xp.cumsum(mu_u, -2)
+    covs = (dt * dt) * xp.cumsum(cov_u, -3)
+    return means, covs + floor * ops.eye_like(mu_u)
 
 
 def unicycle_step(state: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
@@ -162,30 +193,24 @@ def unicycle_step(state: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tens
     )
 
 
-def _exclusive_cumsum(a: torch.Tensor) -> torch.Tensor:
+def _exclusive_cumsum(xp, a):
     """sum_{i<k} a_i along the last axis."""
-    return torch.cumsum(a, -1) - a
+    return xp.cumsum(a, -1) - a
 
 
-def _triangle(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+def _triangle(xp, a, b):
     """sum over j < k <= n of a_j b_k, for n = 0..T-1 -> (..., T), in O(T)."""
-    return torch.cumsum(b * _exclusive_cumsum(a), -1)
+    return xp.cumsum(b * _exclusive_cumsum(xp, a), -1)
 
 
-def integrate_unicycle(
-    mu_u: torch.Tensor,
-    cov_u: torch.Tensor,
-    phi0: torch.Tensor,
-    v0: torch.Tensor,
-    dt: float,
-    floor: float = 0.0,
-) -> tuple[torch.Tensor, torch.Tensor]:
+def integrate_unicycle(mu_u, cov_u, phi0, v0, dt: float, floor: float = 0.0):
     """Exact position moments of a unicycle starting at the origin with heading phi0 (...)
     [rad] and speed v0 (...) [m/s], driven by independent controls u_k ~ N(mu_u[..., k, :],
     cov_u[..., k, :, :]), mu_u (..., T, 2) = (omega [rad/s], a [m/s^2]).
 
     Returns means (..., T, 2) [m] at dt, ..., T dt and covariances (..., T, 2, 2) [m^2] (plus
-    ``floor`` I). Vectorised, O(T) per trajectory.
+    ``floor`` I). Vectorised, O(T) per trajectory. Torch tensors (training, autograd) or numpy
+    arrays (inference: float64, a fraction of torch's per-operation overhead) in, the same out.
 
     Derivation. phi_bar_k = phi0 + dt (sum_{i<k} omega_i + omega_k / 2) and v_bar_k likewise
     are jointly Gaussian; for j < k their covariances depend on j only:
@@ -197,41 +222,41 @@ def integrate_unicycle(
     pair term is a short sum of products a_j b_k, summed over j < k < n by prefix sums
     (:func:`_triangle`). The ``expm1`` forms avoid subtracting large, nearly equal numbers.
     """
+    xp, ops = _backend(mu_u)
     dt2 = dt * dt
 
-    def midpoint(x0: torch.Tensor, rate: torch.Tensor) -> torch.Tensor:  # mean of a midpoint quantity
-        return x0.unsqueeze(-1) + dt * (_exclusive_cumsum(rate) + 0.5 * rate)
+    def midpoint(x0, rate):  # mean of a midpoint quantity
+        return x0[..., None] + dt * (_exclusive_cumsum(xp, rate) + 0.5 * rate)
 
-    def pair_cov(s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # (F_j for j < k, diagonal)
-        e = _exclusive_cumsum(s)
+    def pair_cov(s):  # (F_j for j < k, diagonal)
+        e = _exclusive_cumsum(xp, s)
         return dt2 * (e + 0.5 * s), dt2 * (e + 0.25 * s)
 
     m_phi, m_v = midpoint(phi0, mu_u[..., 0]), midpoint(v0, mu_u[..., 1])  # (..., T)
     fp, dp = pair_cov(cov_u[..., 0, 0])  # heading
     fv, dv = pair_cov(cov_u[..., 1, 1])  # speed
     fx, dx = pair_cov(cov_u[..., 0, 1])  # speed x heading
-    u = torch.polar(torch.exp(-0.5 * dp), m_phi)  # E[e^{i phi_bar_k}]
-    mw = torch.complex(m_v, dx) * u  # E[w_k]
-    means_c = dt * torch.cumsum(mw, -1)
+    u = ops.polar(xp.exp(-0.5 * dp), m_phi)  # E[e^{i phi_bar_k}]
+    mw = ops.complex(m_v, dx) * u  # E[w_k]
+    means_c = dt * xp.cumsum(mw, -1)
 
     # diagonal pair terms: Var-like E|w - Ew|^2 (real) and E[(w - Ew)^2]
-    p_diag = torch.expm1(dp) * (mw.real ** 2 + mw.imag ** 2) + dv - dx * dx
-    q_diag = torch.expm1(-dp) * mw * mw + torch.exp(-dp) * u * u * torch.complex(dv - 3.0 * dx * dx, 2.0 * dx * m_v)
+    p_diag = xp.expm1(dp) * (mw.real ** 2 + mw.imag ** 2) + dv - dx * dx
+    q_diag = xp.expm1(-dp) * mw * mw + xp.exp(-dp) * u * u * ops.complex(dv - 3.0 * dx * dx, 2.0 * dx * m_v)
     # off-diagonal j < k: P_jk = E[w_j conj w_k] - E[w_j] conj E[w_k], Q_jk = E[w_j w_k] - E[w_j] E[w_k]
-    e_f, e_nf = torch.exp(fp), torch.exp(-fp)
+    e_f, e_nf = xp.exp(fp), xp.exp(-fp)
     fx_u = fx * u
-    tri_p = (_triangle(torch.expm1(fp) * mw, mw.conj())
-             + _triangle(e_f * u * torch.complex(fv - fx * dx + fx * fx, fx * m_v), u.conj())
-             - _triangle(e_f * fx_u, u.conj() * torch.complex(dx, m_v)))
-    tri_q = (_triangle(torch.expm1(-fp) * mw, mw)
-             + _triangle(e_nf * u * torch.complex(fv - fx * dx - fx * fx, fx * m_v), u)
-             - _triangle(e_nf * fx_u, u * torch.complex(dx, -m_v)))
-    p_n = dt2 * (torch.cumsum(p_diag, -1) + 2.0 * tri_p.real)  # E|z - Ez|^2
-    q_n = dt2 * (torch.cumsum(q_diag, -1) + 2.0 * tri_q)  # E[(z - Ez)^2]
+    tri_p = (_triangle(xp, xp.expm1(fp) * mw, mw.conj())
+             + _triangle(xp, e_f * u * ops.complex(fv - fx * dx + fx * fx, fx * m_v), u.conj())
+             - _triangle(xp, e_f * fx_u, u.conj() * ops.complex(dx, m_v)))
+    tri_q = (_triangle(xp, xp.expm1(-fp) * mw, mw)
+             + _triangle(xp, e_nf * u * ops.complex(fv - fx * dx - fx * fx, fx * m_v), u)
+             - _triangle(xp, e_nf * fx_u, u * ops.complex(dx, -m_v)))
+    p_n = dt2 * (xp.cumsum(p_diag, -1) + 2.0 * tri_p.real)  # E|z - Ez|^2
+    q_n = dt2 * (xp.cumsum(q_diag, -1) + 2.0 * tri_q)  # E[(z - Ez)^2]
     var_x = 0.5 * (p_n + q_n.real)
     var_y = 0.5 * (p_n - q_n.real)
     cov_xy = 0.5 * q_n.imag
-    covs = torch.stack([torch.stack([var_x, cov_xy], -1), torch.stack([cov_xy, var_y], -1)], -2)
-    means = torch.stack([means_c.real, means_c.imag], -1)
-    eye = torch.eye(2, dtype=mu_u.dtype, device=mu_u.device)
-    return means, covs + floor * eye
+    covs = xp.stack([xp.stack([var_x, cov_xy], -1), xp.stack([cov_xy, var_y], -1)], -2)
+    means = xp.stack([means_c.real, means_c.imag], -1)
+    return means, covs + floor * ops.eye_like(mu_u)

@@ -527,9 +527,12 @@ class ObservationBuffer:
         rec = self._probs.get(agent_id)
         if not rec:
             raise KeyError(f"no class probabilities recorded for agent {agent_id!r}")
+        ticks = self.ticks(times) if ticks is None else ticks
+        found = [rec.get(t) for t in ticks.tolist()]
+        if all(f is not None for f in found):  # the usual case: called at every step
+            return np.array(found)
         keys = np.fromiter(rec, dtype=np.int64, count=len(rec))
         keys.sort()
-        ticks = self.ticks(times) if ticks is None else ticks
         pos = np.maximum(np.searchsorted(keys, ticks, side="right") - 1, 0)  # latest record <= tick
         return np.stack([rec[int(k)] for k in keys[pos]])
 

@@ -215,10 +215,10 @@ def gmm_arrays(model: CVAE, batch: TrajectoryBatch, device: str = "cpu", chunk: 
 
     ws, idxs, ms, cs = [], [], [], []
     for start in range(0, len(batch), chunk):
-        part = batch.select(slice(start, start + chunk))
+        part = batch if len(batch) <= chunk else batch.select(slice(start, start + chunk))
         w, idx, means, covs = model.predict_modes(batch_to_tensors(part, device), select)
         w = w.double().cpu().numpy()
-        m, c = _to_world(means.double().cpu().numpy(), covs.double().cpu().numpy(), part.heading, part.origin)
+        m, c = _to_world(means, covs, part.heading, part.origin)
         ws.append(w / w.sum(-1, keepdims=True))
         idxs.append(idx.cpu().numpy())
         ms.append(m)
@@ -241,11 +241,7 @@ def gmm_predictions(
     if scales is not None:
         covs = covs * np.asarray(scales, dtype=float)[None, None, :, None, None]
     if mode_rule.keeps_all:
-        return tuple(GMMPrediction(agent_ids[i], w[i], means[i], covs[i], batch.future_dt) for i in range(len(batch)))
+        return GMMPrediction.batch(agent_ids, w, means, covs, batch.future_dt)
     keep = np.take_along_axis(mode_rule.mask(w), idx, -1)  # (B, M): the kept ones among the decoded
-    out = []
-    for i in range(len(batch)):
-        sel = np.flatnonzero(keep[i])  # already in order of decreasing weight
-        wi = w[i, idx[i, sel]]
-        out.append(GMMPrediction(agent_ids[i], wi / wi.sum(), means[i, sel], covs[i, sel], batch.future_dt))
-    return tuple(out)
+    # the decoded modes are in order of decreasing weight, so the kept ones are too
+    return GMMPrediction.batch(agent_ids, np.take_along_axis(w, idx, -1), means, covs, batch.future_dt, keep)

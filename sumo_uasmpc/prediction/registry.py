@@ -13,25 +13,31 @@ from typing import Callable, Optional
 
 from sumo_uasmpc.prediction.base import Predictor
 from sumo_uasmpc.prediction.constant_velocity import ConstantVelocityPredictor
+from sumo_uasmpc.prediction.modes import ModeRule
 from sumo_uasmpc.types import Horizon
 
 
+def _learned(name: str, checkpoint: Optional[Path], device: str, calibration: str, horizon: Optional[Horizon],
+             mode_rule: Optional[ModeRule]) -> Predictor:
+    from sumo_uasmpc.prediction.learned import DEFAULT_MODE_RULE, LearnedPredictor
+
+    return LearnedPredictor(checkpoint, name=name, device=device, calibration=calibration, horizon=horizon,
+                            mode_rule=DEFAULT_MODE_RULE if mode_rule is None else mode_rule)
+
+
 def _trajectron(checkpoint: Optional[Path] = None, device: str = "cpu", calibration: str = "none",
-                horizon: Optional[Horizon] = None) -> Predictor:
+                horizon: Optional[Horizon] = None, mode_rule: Optional[ModeRule] = None) -> Predictor:
     """Trajectron++-style CVAE (``prediction.learned``; torch is imported on first use), the
     most likely perceived class as its class input. ``checkpoint=None``: the default checkpoint
-    of the requested horizon; calibration: 'none' | 'fitted'; horizon: check now."""
-    from sumo_uasmpc.prediction.learned import LearnedPredictor
-
-    return LearnedPredictor(checkpoint, name="trajectron", device=device, calibration=calibration, horizon=horizon)
+    of the requested horizon; calibration: 'none' | 'fitted'; horizon: check now; mode_rule:
+    which modes reach the planner (None: ``learned.DEFAULT_MODE_RULE``)."""
+    return _learned("trajectron", checkpoint, device, calibration, horizon, mode_rule)
 
 
 def _haicu(checkpoint: Optional[Path] = None, device: str = "cpu", calibration: str = "none",
-           horizon: Optional[Horizon] = None) -> Predictor:
+           horizon: Optional[Horizon] = None, mode_rule: Optional[ModeRule] = None) -> Predictor:
     """HAICU-style CVAE (class probabilities in the histories); arguments as ``_trajectron``."""
-    from sumo_uasmpc.prediction.learned import LearnedPredictor
-
-    return LearnedPredictor(checkpoint, name="haicu", device=device, calibration=calibration, horizon=horizon)
+    return _learned("haicu", checkpoint, device, calibration, horizon, mode_rule)
 
 
 #: The shipped learned predictors: their checkpoint defaults to the one of the run's horizon.

@@ -109,6 +109,8 @@ def _make_predictor(cfg: RunConfig, horizon: Horizon):
         kwargs: dict = {"checkpoint": Path(pc.checkpoint)} if pc.checkpoint else {}
         if pc.calibration != "none":  # never dropped silently: a factory without it is refused
             kwargs["calibration"] = pc.calibration
+        if pc.mode_rule != "default":
+            kwargs["mode_rule"] = pc.mode_rule_object()
         try:
             return make_predictor(pc.name, **kwargs)
         except ValueError as exc:
@@ -122,7 +124,8 @@ def _make_predictor(cfg: RunConfig, horizon: Horizon):
 
     torch_runtime.one_thread()
     try:
-        return make_predictor(pc.name, checkpoint=Path(checkpoint), calibration=pc.calibration, horizon=horizon)
+        return make_predictor(pc.name, checkpoint=Path(checkpoint), calibration=pc.calibration, horizon=horizon,
+                              mode_rule=pc.mode_rule_object())
     except ValueError as exc:  # corrupt, mismatched or uncalibrated checkpoint
         raise ConfigError(str(checkpoint), "predictor", str(exc).removeprefix(f"{checkpoint}: ")) from None
 
