@@ -285,18 +285,45 @@ def test_infeasible_start_falls_back_without_raising(small_fallback):
     assert np.allclose(plan.controls[0][:, 1], 0.0)
     assert plan.violation == pytest.approx(np.sqrt(-2 * np.log(0.05)))  # the braking plan overlaps the car
 
-    # after a successful plan, a failure returns that plan shifted by one step
+    # after a successful plan, a failure returns that plan shifted by one step where it leaves
+    # the region no later than braking would (a car overlapping the ego's rear: driving on escapes)
     small.reset()
     free = PlannerInput(ego, (), (), straight_ref((0, 0), 0.0, 8.0))
     good = small.plan(free)
     assert good.success and good.status == "solved" and good.violation == 0.0
     moved = EgoState(good.positions[0, 1], good.controls[0, 0], 0.0, 8.0)
-    blocker2 = AgentState("b", moved.position + np.array([1.0, 0.0]), np.zeros(2), 0.0, 0.0, 4.5, 1.8)
-    inp2 = PlannerInput(moved, (blocker2,), (cv_prediction(blocker2, 0.05),), straight_ref(moved.position, 0.0, 8.0))
+    behind = AgentState("b", moved.position - np.array([1.0, 0.0]), np.zeros(2), 0.0, 0.0, 4.5, 1.8)
+    inp2 = PlannerInput(moved, (behind,), (cv_prediction(behind, 0.05),), straight_ref(moved.position, 0.0, 8.0))
     shifted = small.plan(inp2)
     assert shifted.fallback == "shifted" and not shifted.success
     assert np.allclose(shifted.controls[:, :-1], good.controls[:, 1:])
     assert np.allclose(shifted.positions[:, 0], moved.position)
+
+
+def test_a_failed_step_brakes_rather_than_drive_the_shifted_plan_into_a_stopped_car(small_fallback):
+    """The shifted previous plan (8 m/s on) would run through a car stopped 14 m ahead; braking
+    at brake_decel (3 m/s^2, 10.7 m) stops short of its centre: when the solve fails there
+    (here: a solver failure handed to the fallback directly), the fallback brakes; with the
+    car out of reach of both, it keeps the shifted plan."""
+    from sumo_uasmpc.planning._solvers import SolveResult
+
+    small = small_fallback
+    ego = ego_at((0, 0), 0.0, 8.0)
+    failed = SolveResult(None, "max_iter", "test: no solution", 1, 0.0, None)
+    for gap, expect in ((14.0, "brake"), (60.0, "shifted")):
+        small.reset()
+        good = small.plan(PlannerInput(ego, (), (), straight_ref((0, 0), 0.0, 8.0)))
+        assert good.success
+        moved = EgoState(good.positions[0, 1], good.controls[0, 0], 0.0, 8.0)
+        car = AgentState("c", moved.position + np.array([gap, 0.0]), np.zeros(2), 0.0, 0.0, 4.5, 1.8)
+        inp = PlannerInput(moved, (car,), (cv_prediction(car, 0.05),), straight_ref(moved.position, 0.0, 8.0))
+        plan = small._fallback(inp, small._problem(inp), "max_iter", "test", failed)
+        assert plan.fallback == expect and not plan.success, gap
+        if expect == "brake":
+            speeds = np.linalg.norm(plan.controls[0], axis=1)
+            assert np.all(np.diff(speeds) <= 0) and speeds[-1] == 0.0  # braking to a stop
+            front = plan.positions[0, -1, 0] + 2.5  # the ego's front bumper at the end of the plan
+            assert front < car.position[0]  # stopped short of the car's centre, not through it
 
 
 def test_infeasible_start_returns_least_violation_plan(small):

@@ -56,8 +56,9 @@ the solver converged and the plan keeps out of every region: 'solved'. It conver
 plan violates a keep-out row by more than ``violation_tol``: 'violation', and with
 ``infeasible='least_violation'`` that plan is returned (success, its ``violation`` logged),
 with ``'fallback'`` the fallback is. The solver failed (iteration or time limit, numerical
-trouble): the fallback, i.e. the previous plan shifted by one step if there is one and it has
-not been shifted N - 1 times already, else braking along the reference at ``brake_decel``. A
+trouble): the fallback, i.e. the previous plan shifted by one step if there is one, it has
+not been shifted N - 1 times already and it keeps out of the regions or goes no deeper into
+them than braking (smallest signed margin), else braking along the reference at ``brake_decel``. A
 signal during a solve raises ``SolveInterrupted`` (a ``KeyboardInterrupt``) instead.
 """
 
@@ -318,6 +319,13 @@ class UASMPC:
     def _worst_margin(self, prob: _Problem, u: np.ndarray) -> float:
         return self._worst(self._margins(prob, u, signed=True))
 
+    def _deepest(self, prob: _Problem, u: np.ndarray) -> float:
+        """The smallest signed keep-out margin of plan u (M, N, 2) over every row: >= 0 keeps
+        out, and unlike :meth:`_worst_margin` it keeps falling inside the overlap rectangle
+        (towards the agent's mean position), so it tells how deep into a region a plan goes."""
+        m = self._margins(prob, u, signed=True)
+        return float(m.min()) if m.size else np.inf
+
     def _initial_controls(self, prob: _Problem, warm: bool) -> tuple[np.ndarray, Optional[dict], np.ndarray]:
         """Starting controls (M, N, 2), the previous solve's warm data (None: cold start) and the
         start's signed margins (M, A, N): the previous solution shifted one step, else the best
@@ -433,18 +441,23 @@ class UASMPC:
         if first.size and first.min() < 0:
             slot = int(np.unravel_index(np.argmin(first), first.shape)[1])
             message = f"{message}; start inside keep-out of agent {prob.ids[slot]!r}"
+        speed = max(0.0, float(inp.ego.velocity @ prob.rot[:, 0]))
+        dirs = prob.uref / np.maximum(np.linalg.norm(prob.uref, axis=1, keepdims=True), 1e-9)
+        dirs[np.linalg.norm(prob.uref, axis=1) < 1e-6] = (1.0, 0.0)
+        speeds = np.maximum(0.0, speed - cfg.brake_decel * dt * np.arange(1, N + 1))
+        u_brake = np.broadcast_to(speeds[:, None] * dirs, (M, N, 2)).copy()
+        u, kind = u_brake, "brake"
         if self._prev_plan is not None and self._shifts < N - 1:
             prev = self._prev_plan.controls @ prob.rot  # world -> planner
-            u = np.concatenate([prev[:, 1:], prev[:, -1:]], axis=1)
-            kind = "shifted"
+            u_shift = np.concatenate([prev[:, 1:], prev[:, -1:]], axis=1)
+            # the shifted plan continues a manoeuvre (an evasive swerve, say), but only while it
+            # keeps out of the regions or goes no deeper into them than braking: it must never
+            # carry the ego into a stopped road user that braking would spare
+            if self._deepest(prob, u_shift) >= min(0.0, self._deepest(prob, u_brake)):
+                u, kind = u_shift, "shifted"
+        if kind == "shifted":
             self._shifts += 1
         else:
-            speed = max(0.0, float(inp.ego.velocity @ prob.rot[:, 0]))
-            dirs = prob.uref / np.maximum(np.linalg.norm(prob.uref, axis=1, keepdims=True), 1e-9)
-            dirs[np.linalg.norm(prob.uref, axis=1) < 1e-6] = (1.0, 0.0)
-            speeds = np.maximum(0.0, speed - cfg.brake_decel * dt * np.arange(1, N + 1))
-            u = np.broadcast_to(speeds[:, None] * dirs, (M, N, 2)).copy()
-            kind = "brake"
             self._shifts = N  # nothing left to shift until the next successful solve
         log.info("UA-SMPC fallback %s (%s): %s", kind, status, message)
         plan = self._make_plan(prob, u, status, False, kind, res, message)

@@ -224,20 +224,26 @@ def plan_curve(positions: np.ndarray, plan_dt: float, state: VehicleState, param
     t = np.arange(0.0, times[-1] + 1e-9, CURVE_SAMPLE)
     centre = spline(t)
     d = params.rear_axle_to_center
-    rear = np.empty_like(centre)
-    rear[0] = state.rear_axle()
-    heading = np.empty(len(t))
-    heading[0] = state.heading
-    for k in range(1, len(t)):  # the tractrix: the rear axle trails the centre at distance d
-        off = centre[k] - rear[k - 1]
-        norm = math.hypot(off[0], off[1])
+    rx, ry = (float(v) for v in state.rear_axle())
+    rear_l, heading_l = [(rx, ry)], [float(state.heading)]
+    cl = centre.tolist()  # plain floats: this loop runs every step, over up to 160 samples
+    for k in range(1, len(cl)):  # the tractrix: the rear axle trails the centre at distance d
+        cx, cy = cl[k]
+        ox, oy = cx - rx, cy - ry
+        norm = math.hypot(ox, oy)
         if norm < 1e-9 or d == 0.0:
-            rear[k] = centre[k] if d == 0.0 else rear[k - 1]
-            heading[k] = heading[k - 1] if d > 0.0 or k == 0 else math.atan2(*(centre[k] - centre[k - 1])[::-1])
+            if d == 0.0:
+                rx, ry = cx, cy
+                heading_l.append(math.atan2(cy - cl[k - 1][1], cx - cl[k - 1][0]))
+            else:
+                heading_l.append(heading_l[-1])
+            rear_l.append((rx, ry))
             continue
-        rear[k] = centre[k] - d * off / norm
-        heading[k] = math.atan2(off[1], off[0])
-    heading = np.unwrap(heading)
+        rx, ry = cx - d * ox / norm, cy - d * oy / norm
+        rear_l.append((rx, ry))
+        heading_l.append(math.atan2(oy, ox))
+    rear = np.array(rear_l)
+    heading = np.unwrap(np.array(heading_l))
     step = np.hypot(*np.diff(rear, axis=0).T)
     s = np.concatenate([[0.0], np.cumsum(step)])
     speed = np.concatenate([step / CURVE_SAMPLE, step[-1:] / CURVE_SAMPLE]) if len(step) else np.zeros(1)
