@@ -273,29 +273,43 @@ class CVAE(nn.Module):
         y, _ = self.dec_gru(e.expand(b * m, steps, e.shape[-1]), h0.reshape(1, b * m, hd))  # one fused call
         return self.dec_out(y).reshape(b, m, steps, 5)
 
-    def controls(self, o: torch.Tensor, t: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def controls(self, o, t: dict[str, torch.Tensor]) -> dict:
         """Control Gaussians of raw outputs o (B, K, T, 5), bounded by each sample's perceived
         class: ``uni_rows`` (Bu,) samples on the unicycle with ``mu_u`` (Bu, K, T, 2) (omega
         [rad/s], a [m/s^2]), ``cov_u`` (Bu, K, T, 2, 2), initial heading ``phi0`` and speed
         ``v0`` (Bu, K); ``si_rows`` (Bs,) samples on the single integrator with velocity
         ``mu_si`` (Bs, K, T, 2) [m/s] and ``cov_si`` (Bs, K, T, 2, 2) (a group's tensors are
-        absent when it has no sample)."""
+        absent when it has no sample). ``o`` a tensor: tensors out (training); a float64
+        numpy array: numpy arrays out (:meth:`decode_numpy`), the same formulas."""
+        numpy = isinstance(o, np.ndarray)
+        xp = np if numpy else torch
         k = o.shape[1]
-        last = t["node_hist"][:, -1]  # (B, D) unscaled
-        cls = t["node_probs"][:, -1].argmax(-1)  # (B,) perceived class now
-        si = self.si_class[cls]
-        lim = self.limits[cls]  # (B, 7)
-        rho = 0.95 * torch.tanh(o[..., 4])
-        uni_rows, si_rows = torch.nonzero(~si).squeeze(-1), torch.nonzero(si).squeeze(-1)
+        last, probs_now = t["node_hist"][:, -1], t["node_probs"][:, -1]  # (B, D) unscaled, (B, C)
+        si_class, limits = self.si_class, self.limits
+        if numpy:
+            last, probs_now = last.double().cpu().numpy(), probs_now.cpu().numpy()
+            si_class, limits = si_class.cpu().numpy(), limits.double().cpu().numpy()
+        cls = probs_now.argmax(-1)  # (B,) perceived class now
+        si = si_class[cls]
+        lim = limits[cls]  # (B, 7)
+        rho = 0.95 * xp.tanh(o[..., 4])
+        if numpy:
+            uni_rows, si_rows = np.flatnonzero(~si), np.flatnonzero(si)
+        else:
+            uni_rows, si_rows = torch.nonzero(~si).squeeze(-1), torch.nonzero(si).squeeze(-1)
         out = {"uni_rows": uni_rows, "si_rows": si_rows}
         if len(uni_rows):
-            mu, sig = bounded_controls(o[uni_rows][..., :4], lim[uni_rows].unsqueeze(1), unicycle=True)
+            mu, sig = bounded_controls(o[uni_rows][..., :4], lim[uni_rows][:, None], unicycle=True)
             lu = last[uni_rows]
-            out.update(mu_u=mu, cov_u=control_covariance(sig, rho[uni_rows]),
-                       phi0=torch.atan2(lu[:, 6], lu[:, 7]).unsqueeze(1).expand(-1, k),
-                       v0=torch.linalg.vector_norm(lu[:, 2:4], dim=-1).unsqueeze(1).expand(-1, k))
+            if numpy:
+                phi0, v0 = np.arctan2(lu[:, 6], lu[:, 7]), np.hypot(lu[:, 2], lu[:, 3])
+                phi0, v0 = (np.broadcast_to(a[:, None], (len(a), k)) for a in (phi0, v0))
+            else:
+                phi0 = torch.atan2(lu[:, 6], lu[:, 7]).unsqueeze(1).expand(-1, k)
+                v0 = torch.linalg.vector_norm(lu[:, 2:4], dim=-1).unsqueeze(1).expand(-1, k)
+            out.update(mu_u=mu, cov_u=control_covariance(sig, rho[uni_rows]), phi0=phi0, v0=v0)
         if len(si_rows):
-            dv, sig_s = bounded_controls(o[si_rows][..., :4], lim[si_rows].unsqueeze(1), unicycle=False)
+            dv, sig_s = bounded_controls(o[si_rows][..., :4], lim[si_rows][:, None], unicycle=False)
             out.update(mu_si=last[si_rows, 2:4][:, None, None, :] + dv,  # residual on the current velocity
                        cov_si=control_covariance(sig_s, rho[si_rows]))
         return out
@@ -322,13 +336,12 @@ class CVAE(nn.Module):
 
     def decode_numpy(self, x: torch.Tensor, t: dict[str, torch.Tensor],
                      z_index: torch.Tensor | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`decode` for inference: the network in torch, the dynamics in float64 numpy
-        (the same formulas; at a few agents per call numpy's per-operation cost is a fraction
-        of torch's). Means (B, M, T, 2) [m], covs (B, M, T, 2, 2) [m^2], agent frame."""
+        """:meth:`decode` for inference: the network in torch, the control bounds and the
+        dynamics in float64 numpy (the same formulas; at a few agents per call numpy's
+        per-operation cost is a fraction of torch's). Means (B, M, T, 2) [m], covs (B, M, T, 2, 2) [m^2], agent frame."""
         cfg = self.cfg
         o = self.decode_raw(x, z_index)
-        c = {key: (v.cpu().numpy() if key.endswith("_rows") else v.double().cpu().numpy())
-             for key, v in self.controls(o, t).items()}
+        c = self.controls(o.double().cpu().numpy(), t)
         b, k, steps = o.shape[:3]
         means, covs = np.zeros((b, k, steps, 2)), np.zeros((b, k, steps, 2, 2))
         if len(c["uni_rows"]):

@@ -102,45 +102,10 @@ def limits_tensor(limits: dict[str, ControlLimits] = CLASS_LIMITS) -> torch.Tens
     return torch.tensor([[getattr(limits[c], f) for f in _LIMIT_FIELDS] for c in CLASSES], dtype=torch.float32)
 
 
-def _bounded_sigma(raw: torch.Tensor, sigma_max: torch.Tensor) -> torch.Tensor:
-    return SIGMA_MIN + (sigma_max - SIGMA_MIN) * torch.sigmoid(raw)
-
-
-def bounded_controls(raw: torch.Tensor, lim: torch.Tensor, unicycle: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    """Control means and standard deviations within a class's limits.
-
-    raw (..., T, 4): unconstrained (mean_1, mean_2, sigma_1, sigma_2) outputs; lim (..., 7)
-    the sample's class row of :func:`limits_tensor` (broadcast over T). Returns mean (..., T, 2)
-    and sigma (..., T, 2): unicycle (omega [rad/s], a [m/s^2]) with omega = omega_max tanh(.),
-    a in [a_min, a_max] through a sigmoid shifted so that a raw 0 gives a = 0; single
-    integrator: the velocity *change* (dv_max tanh(.)) [m/s] to add to the current velocity.
-    A raw output of 0 is "keep the current velocity" with half the largest noise.
-    """
-    lim = lim.unsqueeze(-2)  # (..., 1, 7)
-    if unicycle:
-        om = lim[..., 0] * torch.tanh(raw[..., 0])
-        a_lo, a_hi = lim[..., 2], lim[..., 3]
-        shift = torch.log(-a_lo / a_hi)  # sigmoid(0 + shift) = -a_lo / (a_hi - a_lo), i.e. a = 0
-        a = a_lo + (a_hi - a_lo) * torch.sigmoid(raw[..., 1] + shift)
-        mean = torch.stack([om, a], -1)
-        sigma = torch.stack([_bounded_sigma(raw[..., 2], lim[..., 1]), _bounded_sigma(raw[..., 3], lim[..., 4])], -1)
-    else:
-        mean = lim[..., 5:6] * torch.tanh(raw[..., 0:2])
-        sigma = _bounded_sigma(raw[..., 2:4], lim[..., 6:7])
-    return mean, sigma
-
-
-def control_covariance(sigma: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
-    """2x2 covariances (..., 2, 2) from standard deviations (..., 2) and correlations (...)
-    in (-1, 1)."""
-    s1, s2 = sigma[..., 0], sigma[..., 1]
-    off = rho * s1 * s2
-    return torch.stack([torch.stack([s1 * s1, off], -1), torch.stack([off, s2 * s2], -1)], -2)
-
-
 class _Numpy:
-    """The few operations of the integrators whose torch and numpy spellings differ (numpy:
-    float64 inference, where per-call overhead, not arithmetic, is the cost)."""
+    """The few operations of the control bounds and integrators whose torch and numpy
+    spellings differ (numpy: float64 inference, where per-call overhead, not arithmetic, is
+    the cost)."""
 
     @staticmethod
     def polar(r, phi):
@@ -154,10 +119,15 @@ class _Numpy:
     def eye_like(x):
         return np.eye(2, dtype=x.dtype)
 
+    @staticmethod
+    def sigmoid(x):
+        return 1.0 / (1.0 + np.exp(-x))
+
 
 class _Torch:
     polar = staticmethod(torch.polar)
     complex = staticmethod(torch.complex)
+    sigmoid = staticmethod(torch.sigmoid)
 
     @staticmethod
     def eye_like(x):
@@ -167,6 +137,45 @@ class _Torch:
 def _backend(x):
     """(array module, its _Numpy/_Torch helpers) of x: a numpy array or a torch tensor."""
     return (np, _Numpy) if isinstance(x, np.ndarray) else (torch, _Torch)
+
+
+def _bounded_sigma(raw, sigma_max):
+    return SIGMA_MIN + (sigma_max - SIGMA_MIN) * _backend(raw)[1].sigmoid(raw)
+
+
+def bounded_controls(raw, lim, unicycle: bool):
+    """Control means and standard deviations within a class's limits.
+
+    raw (..., T, 4): unconstrained (mean_1, mean_2, sigma_1, sigma_2) outputs; lim (..., 7)
+    the sample's class row of :func:`limits_tensor` (broadcast over T). Returns mean (..., T, 2)
+    and sigma (..., T, 2): unicycle (omega [rad/s], a [m/s^2]) with omega = omega_max tanh(.),
+    a in [a_min, a_max] through a sigmoid shifted so that a raw 0 gives a = 0; single
+    integrator: the velocity *change* (dv_max tanh(.)) [m/s] to add to the current velocity.
+    A raw output of 0 is "keep the current velocity" with half the largest noise. Torch tensors
+    or numpy arrays (both arguments of one kind), the same kind out.
+    """
+    xp, ops = _backend(raw)
+    lim = lim[..., None, :]  # (..., 1, 7)
+    if unicycle:
+        om = lim[..., 0] * xp.tanh(raw[..., 0])
+        a_lo, a_hi = lim[..., 2], lim[..., 3]
+        shift = xp.log(-a_lo / a_hi)  # sigmoid(0 + shift) = -a_lo / (a_hi - a_lo), i.e. a = 0
+        a = a_lo + (a_hi - a_lo) * ops.sigmoid(raw[..., 1] + shift)
+        mean = xp.stack([om, a], -1)
+        sigma = xp.stack([_bounded_sigma(raw[..., 2], lim[..., 1]), _bounded_sigma(raw[..., 3], lim[..., 4])], -1)
+    else:
+        mean = lim[..., 5:6] * xp.tanh(raw[..., 0:2])
+        sigma = _bounded_sigma(raw[..., 2:4], lim[..., 6:7])
+    return mean, sigma
+
+
+def control_covariance(sigma, rho):
+    """2x2 covariances (..., 2, 2) from standard deviations (..., 2) and correlations (...)
+    in (-1, 1) (torch or numpy)."""
+    xp = _backend(sigma)[0]
+    s1, s2 = sigma[..., 0], sigma[..., 1]
+    off = rho * s1 * s2
+    return xp.stack([xp.stack([s1 * s1, off], -1), xp.stack([off, s2 * s2], -1)], -2)
 
 
 def integrate_single_integrator(mu_u, cov_u, dt: float, floor: float = 0.0):
