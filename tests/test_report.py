@@ -193,3 +193,36 @@ def test_ttc_row_is_the_share_of_episodes_with_a_collision_projected_within_3_s(
     df = pd.DataFrame({"min_ttc_s": [10.0, 2.99, 3.0, 0.4, np.nan]})
     got = with_ttc_share(df)[TTC_SHARE].to_numpy()
     assert np.array_equal(got[:4], [0.0, 1.0, 0.0, 1.0]) and np.isnan(got[4])
+
+
+def test_calibrated_runs_are_their_own_predictor_in_the_tables(tmp_path):
+    """A sweep with predictor.calibration none and fitted (the study's `also:` rows): the report
+    keeps them apart ('HAICU' and 'HAICU+fitted' columns, each the mean of its own runs), and a
+    single calibration value adds no suffix."""
+    from sumo_uasmpc.experiments.report import write_report
+
+    rng = np.random.default_rng(3)
+    rows = []
+    for i, (cal, base) in enumerate([(c, b) for c, b in ((np.nan, 0.4), ("fitted", 0.8)) for _ in range(6)]):
+        rows.append(dict(run_id=f"{i:016x}", status="ok", error="", predictor="haicu", horizon="long", alpha=1.0,
+                         density=100.0, seed=i % 6, **{"predictor.calibration": cal},
+                         ego_progress=1.0, mean_abs_jerk=0.3, min_ttc_s=5.0,
+                         closed_loop_score=base + 0.01 * rng.standard_normal()))
+    df = pd.DataFrame(rows)
+    df.to_parquet(tmp_path / "results.parquet", index=False)
+    write_report(tmp_path)
+    csv = pd.read_csv(tmp_path / "report" / "tables" / "closed_loop.csv")
+    score = csv[csv.metric == "closed_loop_score"].set_index("predictor")
+    assert set(score.index) == {"haicu", "haicu+fitted"}
+    assert score.loc["haicu", "mean"] == pytest.approx(df[df["predictor.calibration"].isna()].closed_loop_score.mean())
+    assert score.loc["haicu+fitted", "mean"] == pytest.approx(df[df["predictor.calibration"] == "fitted"].closed_loop_score.mean())
+    assert (score["n"] == 6).all()
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "Long horizon (8 s): HAICU (fitted)" in md
+
+    one = df[df["predictor.calibration"] == "fitted"]
+    (tmp_path / "one").mkdir()
+    one.to_parquet(tmp_path / "one" / "results.parquet", index=False)
+    write_report(tmp_path / "one")
+    csv = pd.read_csv(tmp_path / "one" / "report" / "tables" / "closed_loop.csv")
+    assert set(csv.predictor) == {"haicu"}

@@ -79,6 +79,40 @@ METRICS: tuple[Metric, ...] = (
 )
 #: Display names and the paper's column order of the predictors.
 PREDICTOR_NAMES = {"trajectron": "T++", "haicu": "HAICU", "constant_velocity": "Const."}
+#: Swept predictor settings that make a run's predictor another one in the tables: column ->
+#: (the value that adds nothing, the label suffix of any other value). Pooling calibrated with
+#: uncalibrated runs (or two mode rules) into one mean would mix two predictors.
+PREDICTOR_VARIANTS: dict[str, tuple[str, str]] = {"predictor.calibration": ("none", "+{}"),
+                                                  "predictor.mode_rule": ("default", "[{}]")}
+
+
+def with_predictor_variants(ok: pd.DataFrame) -> pd.DataFrame:
+    """``ok`` with its ``predictor`` label extended by each ``PREDICTOR_VARIANTS`` column that
+    takes more than one value among the rows ('haicu' and 'haicu+fitted'); unchanged otherwise
+    (a missing value counts as the plain one)."""
+    label = ok["predictor"].astype(str)
+    changed = False
+    for col, (plain, fmt) in PREDICTOR_VARIANTS.items():
+        if col not in ok.columns:
+            continue
+        values = ok[col].astype(object).where(ok[col].notna(), plain).astype(str)
+        if values.nunique() > 1:
+            label = label + values.map(lambda v, plain=plain, fmt=fmt: "" if v == plain else fmt.format(v))
+            changed = True
+    return ok.assign(predictor=label) if changed else ok
+
+
+def _predictor_base(label) -> str:
+    """The registered predictor name of a label ('haicu+fitted' -> 'haicu')."""
+    return re.split(r"[+\[]", str(label), maxsplit=1)[0]
+
+
+def predictor_name(label: str) -> str:
+    """Display name of a predictor label: 'haicu+fitted' -> 'HAICU (fitted)',
+    'trajectron[max=3]' -> 'T++ [max=3]'."""
+    base = _predictor_base(label)
+    suffix = re.sub(r"\+([^+\[]+)", r" (\1)", str(label)[len(base):]).replace("[", " [")
+    return PREDICTOR_NAMES.get(base, base) + suffix
 HORIZON_NAMES = {"short": "Short horizon (3 s)", "long": "Long horizon (8 s)"}
 DECIMALS = 3
 
@@ -133,7 +167,8 @@ def _order(values: Sequence, key: str) -> list:
         return sorted(vals, key=lambda v: (_DENSITY_RANK.get(v, len(_DENSITY_RANK)), str(v)))
     if key == "predictor":
         rank = {k: i for i, k in enumerate(PREDICTOR_NAMES)}
-        return sorted(vals, key=lambda v: (rank.get(v, len(rank)), str(v)))
+        return sorted(vals, key=lambda v: (rank.get(_predictor_base(v), len(rank)), _predictor_base(v),
+                                           str(v) != _predictor_base(v), str(v)))
     if key == "horizon":
         return sorted(vals, key=lambda v: ({"short": 0, "long": 1}.get(v, 2), str(v)))
     try:
@@ -175,7 +210,7 @@ def format_alpha(a: float) -> str:
 
 def _col_name(key: str, value) -> str:
     if key == "predictor":
-        return PREDICTOR_NAMES.get(value, str(value))
+        return predictor_name(value)
     if key == "horizon":
         return HORIZON_NAMES.get(value, str(value))
     if key == "alpha":
@@ -281,7 +316,7 @@ def build_tables(ok: pd.DataFrame) -> list[Table]:
             sel = ok[(ok["predictor"] == p) & (ok["horizon"] == h)]
             if sel.empty:
                 continue
-            where = PREDICTOR_NAMES.get(p, p) + (f", {HORIZON_NAMES.get(h, h).lower()}" if len(horizons) > 1 else "")
+            where = predictor_name(p) + (f", {HORIZON_NAMES.get(h, h).lower()}" if len(horizons) > 1 else "")
             slug = f"{p}_{h}"
             data = aggregate(sel, ["alpha"])
             tables.append(Table(f"Sensitivity to alpha: {where} (Tables IV/V shape)", f"alpha_{slug}",
@@ -326,7 +361,7 @@ def _plots(ok: pd.DataFrame, out: Path) -> list[Path]:
                         continue
                     agg = sel.groupby("alpha")[m.column].agg(["mean", "sem"]).sort_index()
                     ax.errorbar(agg.index, agg["mean"], yerr=agg["sem"].fillna(0.0), marker="o",
-                                capsize=3, color=colors[p], label=PREDICTOR_NAMES.get(p, p))
+                                capsize=3, color=colors[p], label=predictor_name(p))
                 ax.set_xscale("log")
                 alphas = _order(ok["alpha"], "alpha")
                 ax.set_xticks(alphas, [format_alpha(a) for a in alphas])
@@ -353,7 +388,7 @@ def _plots(ok: pd.DataFrame, out: Path) -> list[Path]:
             ax.errorbar(agg[(TTC_SHARE, "mean")], agg[("ego_progress", "mean")],
                         xerr=agg[(TTC_SHARE, "sem")].fillna(0.0), yerr=agg[("ego_progress", "sem")].fillna(0.0),
                         marker=markers[h], linestyle="-", capsize=2, color=colors[p],
-                        label=f"{PREDICTOR_NAMES.get(p, p)}, {h}")
+                        label=f"{predictor_name(p)}, {h}")
             for a, x, y in zip(agg.index, agg[(TTC_SHARE, "mean")], agg[("ego_progress", "mean")]):
                 ax.annotate(format_alpha(a), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
     ax.set_xlabel("share of episodes with a collision projected within 3 s (lower is safer)")
@@ -393,7 +428,7 @@ def _pooled_keys(sweep_dir: Path) -> list[str]:
         keys = json.loads((sweep_dir / "sweep.json").read_text()).get("keys", [])
     except (OSError, ValueError):
         return []
-    return [k for k in keys if k not in _SPLIT_KEYS]
+    return [k for k in keys if k not in _SPLIT_KEYS and k not in PREDICTOR_VARIANTS]
 
 
 def write_report(sweep_dir: Path | str, out: Optional[Path | str] = None) -> ReportPaths:
@@ -422,6 +457,7 @@ def write_report(sweep_dir: Path | str, out: Optional[Path | str] = None) -> Rep
         ok = df[df["status"] == "ok"]
     out = Path(out) if out is not None else sweep_dir / "report"
     (out / "tables").mkdir(parents=True, exist_ok=True)
+    ok = with_predictor_variants(ok)  # calibrated / other-rule runs are other predictors in the tables
     tables = build_tables(ok)
     figures = _plots(ok, out)
     csvs = []
