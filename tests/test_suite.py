@@ -14,6 +14,7 @@ import xml.etree.ElementTree as ET
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -134,6 +135,13 @@ def test_layout_features(medium):
     assert approach.getSpeed() == pytest.approx(16.67)
     hw = net("highway_merge", "merge")
     assert hw.getEdge("W2M").getSpeed() == pytest.approx(27.78) and not hw.getEdge("W2M").allows("bicycle")
+    # the acceleration lane tapers into the main lane's line: the zipper's internal lane runs
+    # (nearly) straight, not 3.5 m sideways within 8 m, which no car's turning circle follows
+    accel = hw.getEdge("M2A").getLanes()[0]
+    (zipper,) = [c for c in accel.getOutgoing() if c.getViaLaneID()]
+    shape = np.array(hw.getLane(zipper.getViaLaneID()).getShape())
+    heading = np.arctan2(np.diff(shape[:, 1]), np.diff(shape[:, 0]))
+    assert abs(shape[-1, 1] - shape[0, 1]) < 0.5 and np.abs(heading).max() < 0.1
 
 
 def test_geometry_parameters_change_the_network(tmp_path):

@@ -26,8 +26,8 @@ Layouts (defaults in brackets; ``lanes``, ``speed`` and ``approach_length`` can 
   30 s with permissive lefts, then a protected 8 s left phase, per direction group. Ego from
   the south: left, straight, right.
 * ``highway_merge``: a 2-lane motorway (27.78 m/s, 600 m upstream) with a 1-lane on-ramp
-  (300 m, 22.22 m/s) that becomes a 250 m acceleration lane ending in a zipper merge, then
-  400 m of 2-lane motorway. Ego: merge (from the ramp) or straight (on the main line).
+  (300 m, 22.22 m/s) that becomes a 250 m acceleration lane tapering over its last 80 m into a
+  zipper merge, then 400 m of 2-lane motorway. Ego: merge (from the ramp) or straight (on the main line).
 """
 
 from __future__ import annotations
@@ -419,6 +419,7 @@ def _arterial(p: LayoutParams) -> Layout:
 RAMP_LENGTH = 300.0  # [m]
 RAMP_SPEED = 22.22  # [m/s] 80 km/h
 ACCEL_LANE_LENGTH = 250.0  # [m]
+MERGE_TAPER_LENGTH = 80.0  # [m] over which the acceleration lane moves into the right main lane's line
 DOWNSTREAM_LENGTH = 400.0  # [m]
 MOTORWAY_CLASSES = "passenger truck bus motorcycle coach trailer delivery evehicle"
 
@@ -438,6 +439,12 @@ def _highway_merge(p: LayoutParams) -> Layout:
     _edge(edges, "W2M", "W", "M", 3, n, p.speed, **allow)
     _edge(edges, "R2M", "R", "M", 2, 1, RAMP_SPEED, **allow)
     _edge(edges, "M2A", "M", "A", 3, n + 1, p.speed, **allow)
+    # the acceleration lane tapers into the right main lane's line over its last MERGE_TAPER_LENGTH:
+    # ending one lane width to the right, netconvert's zipper lane jumped 3.5 m sideways within
+    # 8 m, tighter than a car's turning circle, and the ego swung into the left lane there
+    y_acc, y_main = -(n + 0.5) * LANE_WIDTH, -(n - 0.5) * LANE_WIDTH
+    ET.SubElement(edges[-1], "lane", {"index": "0", "shape": _shape(
+        (0.0, y_acc), (ACCEL_LANE_LENGTH - MERGE_TAPER_LENGTH, y_acc), (ACCEL_LANE_LENGTH, y_main))})
     _edge(edges, "A2E", "A", "E", 3, n, p.speed, **allow)
     cons = _root("connections", "ramp -> acceleration lane (lane 0); acceleration lane and the right main lane zip")
     for k in range(n):
