@@ -12,11 +12,17 @@ import torch
 
 from sumo_uasmpc.metrics.prediction import ece, nll_batch
 from sumo_uasmpc.prediction.calibration import (
+    ATOM_WIDTH,
+    LEVELS,
     Calibration,
     MixtureArrays,
+    fit_level_map,
     fit_step_scales,
+    level_map_nll,
     mixture_levels,
+    mixture_log_levels,
     scale_prediction,
+    step_nll,
 )
 from sumo_uasmpc.prediction.constant_velocity import ConstantVelocityPredictor
 from sumo_uasmpc.prediction.cvae import CVAE, ModelConfig
@@ -93,6 +99,119 @@ def test_calibration_record_round_trip_and_bad_records():
         Calibration((1.0,) * 9 + (-1.0,), T, 0.3)
 
 
+# ----------------------------------------------------------------------------- level map
+
+
+def _level_map(preds, gt) -> Calibration:
+    mix = MixtureArrays.from_predictions(preds)
+    knots = fit_level_map(mixture_log_levels(mix, gt, samples=1000, seed=0))
+    return Calibration(np.ones(T), T, 0.3, "ece", {}, method=LEVELS, log_levels=knots, level=0.95)
+
+
+def _shape_miscalibrated(n: int, seed: int):
+    """Single-Gaussian forecasts whose truth is a scale mixture (cov x 0.1 or x 10, even odds):
+    too wide in the core, too narrow in the tail, which no single factor fixes."""
+    rng = np.random.default_rng(seed)
+    preds, gts = [], []
+    for i in range(n):
+        mean = np.cumsum(rng.normal(1.0, 0.3, size=(T, 2)), axis=0)
+        cov = np.stack([np.diag([s, 0.6 * s]) for s in rng.uniform(0.3, 2.0, T)])
+        k = np.where(rng.random(T) < 0.5, 0.1, 10.0)
+        gts.append(np.stack([rng.multivariate_normal(mean[t], k[t] * cov[t]) for t in range(T)]))
+        preds.append(GMMPrediction(f"s{i}", np.ones(1), mean[None], cov[None], 0.3))
+    return preds, np.stack(gts)
+
+
+def test_level_map_recovers_a_known_factor_at_every_level_and_calibrates_held_out_forecasts():
+    preds, gt = _synthetic(1500, seed=1, two_modes=False)
+    cal = _level_map(preds, gt)
+    for p in (0.5, 0.9, 0.95):  # for a scale error the factor is the same at every chance level
+        np.testing.assert_allclose(cal.scales_at(p), TRUE_FACTOR, rtol=0.10)
+    test_preds, test_gt = _synthetic(800, seed=2, two_modes=False)
+    mix = MixtureArrays.from_predictions(test_preds)
+    log_levels = mixture_log_levels(mix, test_gt)
+    from sumo_uasmpc.metrics.prediction import ece_from_levels
+
+    assert ece_from_levels(np.exp(log_levels))[0] > 0.05
+    assert ece_from_levels(cal.map_levels(log_levels))[0] < 0.03
+    assert level_map_nll(mix, test_gt, cal, log_levels).mean() < step_nll(mix, test_gt, np.ones(T)).mean()
+
+
+@pytest.mark.parametrize("two_modes", [False, True])
+def test_level_map_fixes_a_miscalibration_of_shape_that_no_scale_fixes(two_modes):
+    from sumo_uasmpc.metrics.prediction import ece_from_levels
+
+    make = (lambda n, seed: _synthetic(n, seed, True)) if two_modes else _shape_miscalibrated
+    preds, gt = make(1500, 1)
+    if not two_modes:
+        scales, _ = fit_step_scales(MixtureArrays.from_predictions(preds), gt, "ece", samples=200)
+        test_preds, test_gt = make(800, 2)
+        best_scale = ece([scale_prediction(p, scales) for p in test_preds], list(test_gt), samples=300)
+        assert best_scale > 0.06, best_scale  # the shape is wrong: the best factors leave this much
+    cal = _level_map(preds, gt)
+    test_preds, test_gt = make(800, 2)
+    mix = MixtureArrays.from_predictions(test_preds)
+    log_levels = mixture_log_levels(mix, test_gt, samples=1000, seed=3)
+    assert ece_from_levels(cal.map_levels(log_levels))[0] < 0.03
+
+
+def test_log_levels_are_exact_for_one_gaussian_and_resolve_a_mixture_tail():
+    single, gt1 = _synthetic(40, seed=4, two_modes=False)
+    mix1 = MixtureArrays.from_predictions(single)
+    gap = np.log(mixture_levels(mix1, gt1, np.ones(T))) - mixture_log_levels(mix1, gt1)
+    assert np.all(gap >= 0) and np.all(gap <= ATOM_WIDTH)  # exact, then randomised within ATOM_WIDTH
+    # an atom (ground truth exactly at the mean, level 1) is spread over its share of [0, 1]
+    atom = [GMMPrediction(f"z{i}", np.ones(1), np.zeros((1, T, 2)), np.broadcast_to(np.eye(2), (1, T, 2, 2)), 0.3)
+            for i in range(2000)]
+    gt_atom = np.zeros((2000, T, 2))
+    gt_atom[1000:] = np.random.default_rng(0).standard_normal((1000, T, 2)) * 2.0  # half far out, half at the mean
+    mixa = MixtureArrays.from_predictions(atom)
+    cal = Calibration(np.ones(T), T, 0.3, method=LEVELS, level=0.95,
+                      log_levels=fit_level_map(mixture_log_levels(mixa, gt_atom, seed=1)))
+    mapped = cal.map_levels(mixture_log_levels(mixa, gt_atom, seed=2))[:1000]
+    assert 0.45 < mapped.min() and mapped.max() <= 1.0 and abs(np.median(mapped) - 0.75) < 0.03
+    # two separated modes, points in the far tail of one of them: the analytic tail against a
+    # 400,000-draw Monte Carlo level of the same points
+    rng = np.random.default_rng(9)
+    w = np.array([0.7, 0.3])
+    means = np.zeros((2, T, 2))
+    means[1, :, 1] = 30.0
+    covs = np.broadcast_to(np.diag([2.0, 1.0]), (2, T, 2, 2)).copy()
+    pred = GMMPrediction("m", w, means, covs, 0.3)
+    r = np.sqrt(-2 * np.log(np.array([3e-3, 1e-3, 3e-4])))  # per-mode tail levels of the probes
+    probes = [np.tile([np.sqrt(2.0) * ri * 0.8, -ri * 0.6], (T, 1)) for ri in r]
+    mix = MixtureArrays.from_predictions([pred] * len(probes))
+    fast = np.exp(mixture_log_levels(mix, np.stack(probes), samples=200, seed=0))[:, 0]
+    z = rng.standard_normal((400_000, 2))
+    comp = rng.random(400_000) < w[1]
+    x = z * np.sqrt([2.0, 1.0]) + np.where(comp[:, None], [0.0, 30.0], [0.0, 0.0])
+
+    def dens(pts):
+        e0 = np.exp(-0.5 * (pts[..., 0] ** 2 / 2 + pts[..., 1] ** 2))
+        e1 = np.exp(-0.5 * (pts[..., 0] ** 2 / 2 + (pts[..., 1] - 30.0) ** 2))
+        return w[0] * e0 + w[1] * e1
+
+    ref = np.array([(dens(x) < dens(pr[0])).mean() for pr in probes])
+    np.testing.assert_allclose(fast, ref, rtol=0.15)
+
+
+def test_level_map_density_integrates_to_one_and_records_round_trip():
+    preds, gt = _synthetic(600, seed=6, two_modes=False)
+    cal = _level_map(preds, gt)
+    u = np.random.default_rng(0).random((200_000, T))  # raw levels are uniform under the raw forecast
+    gain = np.exp(cal.log_density_gain(np.log(u)))
+    np.testing.assert_allclose(gain.mean(0), 1.0, atol=0.02)  # E_p[g'(l(X))] = 1: a distribution
+    again = Calibration.from_dict(json.loads(json.dumps(cal.to_dict())), "ck.pt")
+    assert again == cal and again.method == LEVELS
+    np.testing.assert_array_equal(again.scales_at(0.9), cal.scales_at(0.9))
+    bad = cal.to_dict()
+    bad["log_levels"][3][5] = bad["log_levels"][3][4]  # not strictly increasing
+    with pytest.raises(ValueError, match="ck.pt: not a valid calibration record"):
+        Calibration.from_dict(bad, "ck.pt")
+    with pytest.raises(ValueError, match="chance level"):
+        Calibration(np.ones(T), T, 0.3, method=LEVELS, log_levels=cal.log_levels)
+
+
 # ----------------------------------------------------------------------------- mode rule
 
 
@@ -164,6 +283,30 @@ def test_fitted_calibration_scales_what_the_planner_sees_by_exactly_the_factors(
     loop_pred = _make_predictor(cfg, short)
     for a, b in zip(fitted, loop_pred.predict(_observation(), short)):
         np.testing.assert_array_equal(a.covs, b.covs)
+
+
+def test_a_level_map_reaches_the_planner_as_the_factors_of_its_chance_level(checkpoint, tmp_path):
+    preds, gt = _synthetic(600, seed=6, two_modes=False)
+    knots = fit_level_map(mixture_log_levels(MixtureArrays.from_predictions(preds), gt))
+    cal = Calibration(np.ones(T), T, 0.3, "ece", DEFAULT_MODE_RULE.to_dict(), method=LEVELS, log_levels=knots,
+                      level=0.95)
+    cal = Calibration(tuple(cal.scales_at(0.95)), T, 0.3, "ece", DEFAULT_MODE_RULE.to_dict(), method=LEVELS,
+                      log_levels=knots, level=0.95)
+    path = tmp_path / "levels.pt"
+    path.write_bytes(checkpoint.read_bytes())
+    update_checkpoint(path, calibration=cal.to_dict())
+    short = Horizon.named("short")
+    raw = LearnedPredictor(path, "haicu").predict(_observation(), short)
+    s90 = cal.scales_at(0.9)
+    assert not np.allclose(s90, cal.scales_at(0.95))
+    from sumo_uasmpc.config import load_config
+    from sumo_uasmpc.sim.loop import _make_predictor
+
+    cfg = load_config(None, ["predictor.name=haicu", f"predictor.checkpoint={path}", "predictor.calibration=fitted",
+                             "planner.p=0.9"])
+    for a, b in zip(raw, _make_predictor(cfg, short).predict(_observation(), short)):
+        np.testing.assert_array_equal(a.means, b.means)
+        np.testing.assert_allclose(b.covs, a.covs * s90[None, :, None, None], rtol=1e-12)
 
 
 def test_fitted_without_a_calibration_is_a_clear_error_naming_the_file(checkpoint, tmp_path, capsys):

@@ -97,6 +97,21 @@ def test_train_calibrate_then_evaluate_on_a_tiny_dataset(tiny_data, tmp_path, ca
     assert (out / "calibration.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "wrote" in capsys.readouterr().out
 
+    # the level map: written with its chance level, and the evaluation scores its distribution
+    code = main(["calibrate", "--predictors", "haicu", "--horizon", "3", "--data", str(tiny_data), "--method", "levels",
+                 "--level", "0.9", "--checkpoint", f"haicu={tmp_path / 'm.pt'}", "--samples", "300", "--quiet"])
+    assert code == 0 and "haicu (short, level map): factors at p = 0.9" in capsys.readouterr().out
+    cal = load_checkpoint(tmp_path / "m.pt").calibration
+    assert cal["method"] == "per-step HDR level map" and cal["level"] == 0.9 and len(cal["log_levels"]) == 10
+    assert cal["metrics"]["ECE_after"] < cal["metrics"]["ECE_before"]
+    code = main(["evaluate", "--predictors", "haicu", "--horizon", "3", "--data", str(tiny_data), "--split", "val",
+                 "--out", str(tmp_path / "eval_levels"), "--checkpoint", f"haicu={tmp_path / 'm.pt'}",
+                 "--ece-samples", "300", "--calibrated", "--quiet"])
+    assert code == 0
+    results = json.loads((tmp_path / "eval_levels" / "metrics.json").read_text())["results"]
+    assert results["haicu+calibrated"]["method"] == "per-step HDR level map"
+    assert results["haicu+calibrated"]["ECE"] < min(0.05, results["haicu"]["ECE"])  # on the split it was fitted on
+
 
 @pytest.mark.sumo
 def test_sigterm_mid_training_exits_143_and_keeps_the_previous_checkpoint(tiny_data, tmp_path):

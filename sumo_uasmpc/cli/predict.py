@@ -538,6 +538,12 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     checkpoints = _checkpoint_args(args.checkpoint)
     if args.objective not in ("ece", "nll"):
         raise BadInput(f"--objective: must be ece or nll, got {args.objective!r}")
+    if args.method not in ("scale", "levels"):
+        raise BadInput(f"--method: must be scale or levels, got {args.method!r}")
+    if not 0.0 < args.level < 1.0:
+        raise BadInput(f"--level: must be in (0, 1), got {args.level}")
+    if args.knots < 3:
+        raise BadInput(f"--knots: must be >= 3, got {args.knots}")
     _check_eval_numbers(args, ((args.samples, "--samples"),))
     _calibration_targets(names, horizon, checkpoints, args.cv_calibration)
     from sumo_uasmpc.prediction.recalibrate import calibrate_predictor
@@ -548,11 +554,13 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         try:
             cal, where = calibrate_predictor(name, batch, checkpoints.get(name), args.objective, args.samples,
                                              args.seed, data=str(args.data), cv_file=args.cv_calibration,
-                                             progress=not args.quiet)
+                                             progress=not args.quiet, method=args.method, level=args.level,
+                                             knots=args.knots)
         except (FileNotFoundError, ValueError) as exc:
             raise BadInput(str(exc)) from None
         m = cal.metrics
-        print(f"{name} ({horizon}): factors {' '.join(f'{v:.3g}' for v in cal.scales)}; validation ECE "
+        kind = f", level map): factors at p = {cal.level:g}" if cal.level is not None else "): factors"
+        print(f"{name} ({horizon}{kind} {' '.join(f'{v:.3g}' for v in cal.scales)}; validation ECE "
               f"{m['ECE_before']:.3f} -> {m['ECE_after']:.3f}, NLL {m['NLL_before']:.3f} -> {m['NLL_after']:.3f} "
               f"({m['count']} samples); wrote {where}")
     return 0
@@ -604,9 +612,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     help="with --alphas: add this horizon's ECE-by-alpha curves to FILE (JSON, created or updated)")
     ev.set_defaults(handler=_cmd_evaluate)
 
-    ca = subparsers.add_parser("calibrate", help="fit per-step covariance factors on the validation split")
+    ca = subparsers.add_parser("calibrate", help="fit a per-step recalibration on the validation split")
     _eval_arguments(ca)
-    ca.add_argument("--objective", default="ece", help="ece (default) or nll, minimised per future step")
+    ca.add_argument("--method", default="scale", help="scale (default: one covariance factor per step) or levels "
+                    "(a map of the HDR levels per step; the planner gets the factors of its chance level)")
+    ca.add_argument("--objective", default="ece", help="scale method: ece (default) or nll, minimised per step")
+    ca.add_argument("--level", type=float, default=0.95, help="levels method: the chance level whose factors "
+                    "are stored (a run derives them at its planner.p)")
+    ca.add_argument("--knots", type=int, default=101, help="levels method: knots of each step's map")
     ca.add_argument("--samples", type=int, default=200, help="draws per step for the mixture levels of the fit")
     ca.set_defaults(handler=_cmd_calibrate)
 

@@ -151,7 +151,8 @@ def check_predictor(cfg) -> None:
     horizon = Horizon.named(cfg.planner.horizon)
     if pc.name == "constant_velocity" and pc.calibration == "fitted":
         try:
-            make_predictor(pc.name, sigma2=pc.sigma2, calibration=pc.calibration, horizon=horizon)
+            make_predictor(pc.name, sigma2=pc.sigma2, calibration=pc.calibration, horizon=horizon,
+                           chance_level=cfg.planner.p)
         except ValueError as exc:  # the calibration file, named in the message
             raise ConfigError("<config>", "predictor.calibration", str(exc)) from None
     if pc.name not in LEARNED_PREDICTORS:  # constant velocity, or a user's: its factory checks its input
@@ -177,7 +178,7 @@ def check_predictor(cfg) -> None:
     if pc.calibration == "fitted":
         try:
             make_predictor(pc.name, checkpoint=path, calibration=pc.calibration, horizon=horizon,
-                           mode_rule=pc.mode_rule_object())
+                           mode_rule=pc.mode_rule_object(), chance_level=cfg.planner.p)
         except ValueError as exc:  # no fitted factors, or fitted for another mode rule
             raise ConfigError(str(path), "predictor.calibration", str(exc).removeprefix(f"{path}: ")) from None
 

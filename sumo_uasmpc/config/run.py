@@ -114,7 +114,8 @@ class PredictorConfig(Strict):
     added with ``register_predictor``); ``sigma2`` [m^2] is the constant-velocity model's fixed
     per-step variance (the paper's 0.02); ``checkpoint`` a learned model's file (None: the
     shipped default of the horizon); ``calibration: fitted`` multiplies the predictor's step-t
-    covariances by the factors ``sumo-uasmpc calibrate`` fitted (before the planner's alpha),
+    covariances by the factors ``sumo-uasmpc calibrate`` fitted (before the planner's alpha;
+    for a level map the factors of the planner's chance level ``planner.p``),
     ``none`` uses them as the predictor gives them; ``mode_rule``: which of a learned
     predictor's modes reach the planner, ``default`` (at most 3, none below 0.05, the shipped
     models' rule), ``all``, or ``mass=F,max=N,min=F`` (``prediction.modes.ModeRule.parse``;

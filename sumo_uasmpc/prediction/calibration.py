@@ -1,13 +1,32 @@
-"""Recalibration of a predictor's uncertainty: one covariance scale per future step.
+"""Recalibration of a predictor's uncertainty, per future step: a covariance scale or a level map.
 
 A forecast is calibrated when the highest-density-region level of the ground truth
-(``metrics.prediction.hdr_levels``) is uniform on [0, 1]; ECE measures the distance to that.
-:func:`fit_step_scales` finds, for every future step t separately, the factor s_t that
-multiplies every covariance of that step (Sigma_kt -> s_t Sigma_kt, weights and means
-unchanged) and minimises that step's ECE (``objective='ece'``) or its NLL (``'nll'``) on held-out
-forecasts (the validation split). One global factor cannot fix a forecast whose miscalibration
-grows with the horizon; per-step factors can, and they keep each forecast a GMM, which is what
-the planner needs (a map of the levels alone would not change the covariances it constrains).
+(``metrics.prediction.hdr_levels``: the forecast's probability mass where its density is lower
+than at the point) is uniform on [0, 1]; ECE measures the distance to that. Two methods:
+
+* **Per-step covariance scale** (:func:`fit_step_scales`, method :data:`SCALE`): for every future
+  step t separately, the factor s_t that multiplies every covariance of that step
+  (Sigma_kt -> s_t Sigma_kt, weights and means unchanged) and minimises that step's ECE
+  (``objective='ece'``) or its NLL (``'nll'``) on held-out forecasts (the validation split). It
+  fixes a miscalibration of scale, not of shape: a forecast too wide in its core and too narrow
+  in its tail (the learned models here) keeps an ECE of 0.08-0.13 at its best factor.
+* **Per-step HDR level map** (:func:`fit_level_map`, method :data:`LEVELS`): g_t,
+  the empirical distribution function of the validation levels at step t (piecewise linear in
+  log l through ``knots`` quantiles; fitted on log-levels, :func:`mixture_log_levels`, because
+  the far tail underflows). The calibrated forecast keeps the raw forecast's nested
+  highest-density regions and gives the region of raw level l the mass g_t(l), so its levels
+  g_t(l) are uniform on the validation split (any shape of miscalibration) and its density is
+  p(x) g_t'(l(x)) (:meth:`Calibration.log_density_gain`). The planner constrains one region, at
+  its chance level p, per mode: the calibrated p-region is the raw region of level
+  l* = g_t^{-1}(1 - p), which for a Gaussian is its covariance scaled by
+  s_t(p) = log(l*) / log(1 - p) (the ellipse d^2 <= -2 log l* against d^2 / s <= -2 log(1 - p)).
+  So with a level map the planner sees every mode's covariance of step t times s_t(p)
+  (:meth:`Calibration.scales_at`): exact for a single Gaussian (constant velocity), per mode for
+  a mixture (whose HDR is not the union of its modes' ellipses). On the shipped models these
+  factors at p = 0.95 reach hundreds at 3 s and ~10^4 at 8 s (the 5 % of ground truth furthest
+  out lies far outside every mode), which blocks the road; so ``calibrate`` fits the scale by
+  default and the level map is the calibration of the forecasts as distributions
+  (docs/learned_predictors.md, "Calibration").
 
 The search is a log-spaced grid of factors (``GRID``: 1/50 .. 50, 12 % apart) refined once
 around the best value (21 factors over one grid spacing either side, ~1 % apart). Mixture levels are estimated with common random numbers (the same
@@ -33,10 +52,23 @@ import numpy as np
 from sumo_uasmpc.metrics.prediction import NLL_LOG_DENSITY_FLOOR, ece_from_levels
 from sumo_uasmpc.types import GMMPrediction
 
-__all__ = ["CALIBRATION_VERSION", "GRID", "Calibration", "MixtureArrays", "fit_step_scales", "mixture_levels",
-           "scale_prediction", "step_nll"]
+__all__ = ["CALIBRATION_VERSION", "GRID", "LEVELS", "SCALE", "Calibration", "MixtureArrays", "fit_level_map",
+           "fit_step_scales", "level_map_nll", "mixture_levels", "mixture_log_levels", "scale_prediction", "step_nll"]
 
 CALIBRATION_VERSION: int = 1
+#: The two methods (``Calibration.method``).
+SCALE: str = "per-step covariance scale"
+LEVELS: str = "per-step HDR level map"
+#: Default number of knots of a level map (quantiles at 0, 1/(J-1), ..., 1).
+LEVEL_KNOTS: int = 101
+#: A mixture's level comes from its draws while at least this many are below the ground truth,
+#: else from the analytic tail (``_StepTerms.log_levels``).
+TAIL_COUNT: int = 10
+#: [nats] The width of the randomisation of log-levels (``mixture_log_levels``).
+ATOM_WIDTH: float = 1e-4
+#: The chance level a calibration's stored ``scales`` are derived at when none is given (the
+#: planner's default ``planner.p``).
+DEFAULT_CHANCE_LEVEL: float = 0.95
 #: Candidate covariance factors of the first search pass.
 GRID: np.ndarray = np.exp(np.linspace(math.log(1 / 50), math.log(50), 71))
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -105,7 +137,9 @@ class _StepTerms:
         mean, cov = mix.means[:, :, step], mix.covs[:, :, step]  # (N, K, 2), (N, K, 2, 2)
         inv, logdet = _inverse(cov)
         with np.errstate(divide="ignore"):
-            self.c = np.log(w) - 0.5 * logdet  # (N, K); -inf for absent modes
+            self.logw = np.log(w)  # (N, K); -inf for absent modes
+        self.half_logdet = 0.5 * logdet  # (N, K)
+        self.c = self.logw - self.half_logdet
         dg = gt[:, step][:, None, :] - mean  # (N, K, 2)
         self.a_gt = _quad(inv, dg, dg)  # (N, K)
         self.single = (w > 0).sum(-1) == 1
@@ -143,6 +177,31 @@ class _StepTerms:
             out[m] = (_lse_modes(terms) < lp_gt[:, None]).mean(1)
         return out
 
+    def log_levels(self, rng: np.random.Generator) -> np.ndarray:
+        """log HDR level (N,) of each ground-truth point at factor 1, resolved into the far tail
+        (what a level map is fitted on and applied to; ``levels`` underflows to 0 there).
+
+        One Gaussian: -d^2 / 2, exact. A mixture: from the S draws, log((below + V) / (S + 1))
+        with V ~ U(0, 1) (a randomised count: no ties) while at least ``TAIL_COUNT`` draws are
+        below; further out the tail approximation sum_k min(w_k, 2 pi sqrt(det S_k) p(x)) (the
+        mass of each mode where it alone is below p(x); exact for one mode, asymptotically exact
+        for several), capped at TAIL_COUNT / (S + 1)."""
+        out = np.empty(len(self.c))
+        one = np.flatnonzero(self.single)
+        out[one] = -0.5 * self.a_gt[one, self.top[one]]
+        if len(self.multi):
+            m = self.multi
+            lp_gt = _lse_modes((self.c[m] - 0.5 * self.a_gt[m]).T)  # log p(x) + log 2 pi  (M,)
+            cm = self.c[m].T.astype(np.float32)
+            terms = [cm[k][:, None] - 0.5 * self.A[k] - self.B[k] - 0.5 * self.C[k] for k in range(len(cm))]
+            below = (_lse_modes(terms) < lp_gt[:, None].astype(np.float32)).sum(1)
+            draws = self.A.shape[-1]
+            body = np.log((below + rng.random(len(m))) / (draws + 1))
+            tail = _lse_modes(np.minimum(self.logw[m], lp_gt[:, None] + self.half_logdet[m]).T)
+            cap = math.log(TAIL_COUNT / (draws + 1))
+            out[m] = np.where(below >= TAIL_COUNT, body, np.minimum(tail, cap))
+        return out
+
     def nll(self, s: float, clamp: Optional[float] = NLL_LOG_DENSITY_FLOOR) -> np.ndarray:
         """-max(log p_s(gt), clamp) (N,) [nats] at factor s."""
         lp = _lse_modes((self.c - 0.5 * self.a_gt / s).T) - _LOG_2PI - math.log(s)
@@ -170,6 +229,37 @@ def mixture_levels(mix: MixtureArrays, gt: np.ndarray, scales: np.ndarray, sampl
     return np.stack([_StepTerms(mix, gt, t, samples, rng).levels(float(scales[t])) for t in range(mix.steps)], -1)
 
 
+def mixture_log_levels(mix: MixtureArrays, gt: np.ndarray, samples: int = 1000, seed: int = 0) -> np.ndarray:
+    """log HDR levels (N, T) of gt (N, T, 2) under the unscaled forecasts, resolved into the far
+    tail (``_StepTerms.log_levels``), each lowered by ``ATOM_WIDTH`` x V, V ~ U(0, 1): what a
+    level map is fitted on and applied to. The jitter turns an atom of the levels into a narrow
+    uniform interval (a stopped vehicle's ground truth is exactly the constant-velocity mean,
+    level 1, for 15 % of the 8 s points), so that the map spreads it over its share of [0, 1]
+    instead of sending it all to 1, and the calibrated density stays finite there."""
+    rng = np.random.default_rng(seed)
+    return np.stack([_StepTerms(mix, gt, t, samples, rng).log_levels(rng) - ATOM_WIDTH * rng.random(len(gt))
+                     for t in range(mix.steps)], -1)
+
+
+def fit_level_map(log_levels: np.ndarray, knots: int = LEVEL_KNOTS) -> np.ndarray:
+    """The per-step level map of raw log-levels (N, T) (the validation split's, uncalibrated,
+    :func:`mixture_log_levels`): (T, knots) log raw levels at the calibrated levels
+    u_j = j / (knots - 1), i.e. the u_j quantiles of step t's log-levels, strictly increasing,
+    the last 0 (level 1) and the first 1 nat below the smallest seen (so a held-out point a
+    little further out still has a density)."""
+    lv = np.asarray(log_levels, dtype=float)
+    if lv.ndim != 2 or len(lv) < 2 or not np.all(np.isfinite(lv)):
+        raise ValueError(f"fit_level_map: log-levels must be finite, (N >= 2, T), got shape {lv.shape}")
+    if knots < 3:
+        raise ValueError(f"fit_level_map: knots must be >= 3, got {knots}")
+    u = np.linspace(0.0, 1.0, knots)
+    q = np.quantile(np.minimum(lv, 0.0), u, axis=0).T  # (T, knots)
+    q[:, 0] -= 1.0
+    q[:, -1] = 0.0
+    # strictly increasing where levels tie (a single-Gaussian step never does; counts might)
+    return np.minimum(q, 0.0) + 1e-9 * (u - 1.0)
+
+
 def step_nll(mix: MixtureArrays, gt: np.ndarray, scales: np.ndarray,
              clamp: Optional[float] = NLL_LOG_DENSITY_FLOOR) -> np.ndarray:
     """Per-step NLL (N, T) [nats] of gt under the scaled forecasts (log-density clamped below at
@@ -177,6 +267,16 @@ def step_nll(mix: MixtureArrays, gt: np.ndarray, scales: np.ndarray,
     rng = np.random.default_rng(0)
     return np.stack([_StepTerms(mix, gt, t, 0, rng, with_draws=False).nll(float(scales[t]), clamp)
                      for t in range(mix.steps)], -1)
+
+
+def level_map_nll(mix: MixtureArrays, gt: np.ndarray, cal: "Calibration", log_levels: np.ndarray,
+                  clamp: Optional[float] = NLL_LOG_DENSITY_FLOOR) -> np.ndarray:
+    """Per-step NLL (N, T) [nats] of gt under the level-map calibrated forecasts: -(log p(gt) +
+    log g_t'(l)) with log_levels (N, T) the raw log-levels of gt (:func:`mixture_log_levels`;
+    clamped below as :func:`step_nll`)."""
+    with np.errstate(invalid="ignore"):
+        lp = -step_nll(mix, gt, np.ones(mix.steps), clamp=None) + cal.log_density_gain(log_levels)
+    return -(lp if clamp is None else np.maximum(lp, clamp))
 
 
 def fit_step_scales(mix: MixtureArrays, gt: np.ndarray, objective: Objective = "ece", samples: int = 200,
@@ -217,11 +317,15 @@ def fit_step_scales(mix: MixtureArrays, gt: np.ndarray, objective: Objective = "
 class Calibration:
     """A fitted recalibration of one predictor at one horizon.
 
-    scales (T,): factor of every covariance of future step t (before the planner's alpha);
-    steps, dt [s]: the horizon it was fitted for; objective: 'ece' | 'nll'; mode_rule: the
-    ``ModeRule`` (as a dict) of the forecasts it was fitted on; sigma2 [m^2]: the
-    constant-velocity variance it was fitted for (None for learned predictors); fitted_on and
-    metrics: where it was fitted and the validation ECE/NLL before and after.
+    scales (T,): factor of every covariance of future step t (before the planner's alpha); for
+    a level map, the factors at chance level ``level`` (:meth:`scales_at` derives them at any
+    other); steps, dt [s]: the horizon it was fitted for; objective: 'ece' | 'nll' (scale
+    method); mode_rule: the ``ModeRule`` (as a dict) of the forecasts it was fitted on; sigma2
+    [m^2]: the constant-velocity variance it was fitted for (None for learned predictors);
+    fitted_on and metrics: where it was fitted and the validation ECE/NLL before and after;
+    method: :data:`SCALE` or :data:`LEVELS`; log_levels (T, J): the level map's knots (log raw
+    levels at the calibrated levels j / (J - 1), :func:`fit_level_map`; empty for the scale
+    method); level: the chance level ``scales`` were derived at (level map only).
     """
 
     scales: tuple[float, ...]
@@ -232,19 +336,81 @@ class Calibration:
     sigma2: Optional[float] = None
     fitted_on: dict = field(default_factory=dict)
     metrics: dict = field(default_factory=dict)
-    method: str = "per-step covariance scale"
+    method: str = SCALE
     version: int = CALIBRATION_VERSION
+    log_levels: tuple[tuple[float, ...], ...] = ()
+    level: Optional[float] = None
 
     def __post_init__(self) -> None:
         scales = tuple(float(s) for s in self.scales)
         if len(scales) != self.steps or not all(math.isfinite(s) and s > 0 for s in scales):
             raise ValueError(f"Calibration.scales: expected {self.steps} positive factors, got {self.scales!r}")
         object.__setattr__(self, "scales", scales)
+        if self.method not in (SCALE, LEVELS):
+            raise ValueError(f"Calibration.method: {self.method!r} is neither {SCALE!r} nor {LEVELS!r}")
+        if self.method == SCALE:
+            if self.log_levels:
+                raise ValueError("Calibration.log_levels: a per-step covariance scale has no level map")
+            return
+        q = np.asarray(self.log_levels, dtype=float)
+        if (q.ndim != 2 or q.shape[0] != self.steps or q.shape[1] < 3 or not np.all(np.isfinite(q))
+                or np.any(np.diff(q, axis=1) <= 0) or np.any(q[:, -1] != 0.0)):
+            raise ValueError(f"Calibration.log_levels: expected {self.steps} rows of >= 3 strictly increasing "
+                             "log-levels ending at 0")
+        if self.level is None or not 0.0 < float(self.level) < 1.0:
+            raise ValueError(f"Calibration.level: a chance level in (0, 1) is needed, got {self.level!r}")
+        object.__setattr__(self, "log_levels", tuple(tuple(float(v) for v in row) for row in q))
+        object.__setattr__(self, "level", float(self.level))
 
     def to_dict(self) -> dict:
-        return {"version": self.version, "method": self.method, "objective": self.objective,
-                "scales": list(self.scales), "steps": self.steps, "dt": self.dt, "mode_rule": dict(self.mode_rule),
-                "sigma2": self.sigma2, "fitted_on": dict(self.fitted_on), "metrics": dict(self.metrics)}
+        out = {"version": self.version, "method": self.method, "objective": self.objective,
+               "scales": list(self.scales), "steps": self.steps, "dt": self.dt, "mode_rule": dict(self.mode_rule),
+               "sigma2": self.sigma2, "fitted_on": dict(self.fitted_on), "metrics": dict(self.metrics)}
+        if self.method == LEVELS:
+            out.update(log_levels=[list(row) for row in self.log_levels], level=self.level)
+        return out
+
+    def _knots(self) -> tuple[np.ndarray, np.ndarray]:
+        """(u (J,), log-level knots (T, J)) of a level map."""
+        q = np.asarray(self.log_levels)
+        return np.linspace(0.0, 1.0, q.shape[1]), q
+
+    def scales_at(self, p: float) -> np.ndarray:
+        """Covariance factors (T,) that make each Gaussian mode's chance-level-``p`` ellipse the
+        calibrated p-region: the stored factors for the scale method (one factor serves every
+        level), s_t(p) = log(g_t^{-1}(1 - p)) / log(1 - p) for a level map."""
+        if self.method == SCALE:
+            return np.asarray(self.scales)
+        if not 0.0 < p < 1.0:
+            raise ValueError(f"chance level must be in (0, 1), got {p}")
+        u, q = self._knots()
+        log_raw = np.array([np.interp(1.0 - p, u, row) for row in q])  # log l*, l* = g_t^{-1}(1 - p)
+        return log_raw / math.log(1.0 - p)
+
+    def map_levels(self, log_levels: np.ndarray) -> np.ndarray:
+        """Calibrated levels g_t(l) (N, T) of raw log-levels (N, T) (:func:`mixture_log_levels`;
+        for the scale method, whose levels are those of the scaled forecasts, just exp)."""
+        lv = np.asarray(log_levels, dtype=float)
+        if self.method == SCALE:
+            return np.exp(lv)
+        u, q = self._knots()
+        return np.stack([np.interp(lv[:, t], q[t], u) for t in range(self.steps)], -1)
+
+    def log_density_gain(self, log_levels: np.ndarray) -> np.ndarray:
+        """log g_t'(l) (N, T) at raw log-levels (N, T): the calibrated density is the raw one
+        times g_t'(l(x)); g_t is piecewise linear in log l, so g_t'(l) = slope / l with the slope
+        du / d(log l) of the knot interval (-inf below the first knot, where g_t = 0). 0 for
+        the scale method."""
+        lv = np.asarray(log_levels, dtype=float)
+        if self.method == SCALE:
+            return np.zeros_like(lv)
+        u, q = self._knots()
+        log_slope = np.log(np.diff(u)[None, :] / np.diff(q, axis=1))  # (T, J - 1)
+        out = np.empty_like(lv)
+        for t in range(self.steps):
+            j = np.clip(np.searchsorted(q[t], lv[:, t], side="right") - 1, 0, q.shape[1] - 2)
+            out[:, t] = np.where(lv[:, t] < q[t, 0], -np.inf, log_slope[t, j] - lv[:, t])
+        return out
 
     @staticmethod
     def from_dict(data: dict, source: str = "<calibration>") -> "Calibration":
@@ -254,7 +420,9 @@ class Calibration:
                 raise ValueError(f"version {data['version']} is not {CALIBRATION_VERSION}")
             return Calibration(tuple(data["scales"]), int(data["steps"]), float(data["dt"]), str(data["objective"]),
                                dict(data.get("mode_rule") or {}), data.get("sigma2"), dict(data.get("fitted_on") or {}),
-                               dict(data.get("metrics") or {}), str(data.get("method", "per-step covariance scale")))
+                               dict(data.get("metrics") or {}), str(data.get("method", SCALE)),
+                               log_levels=tuple(tuple(row) for row in data.get("log_levels") or ()),
+                               level=data.get("level"))
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"{source}: not a valid calibration record ({exc}); run `sumo-uasmpc calibrate` again") from None
 

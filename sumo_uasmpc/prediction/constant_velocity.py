@@ -43,13 +43,15 @@ class ConstantVelocityPredictor:
     ``sigma2 * I``, independent of the horizon, as in the paper). calibration: 'none' or
     'fitted' (per-step factors from ``calibration_file``, default :data:`CALIBRATION_FILE`;
     ValueError naming the file if it is missing, unreadable, fitted for another sigma2 or
-    lacks ``horizon`` when one is given).
+    lacks ``horizon`` when one is given); chance_level: the planner's p, at which a level-map
+    calibration's factors are derived (``Calibration.scales_at``).
     """
 
     sigma2: float = PAPER_SIGMA2
     calibration: str = "none"
     calibration_file: Optional[Path] = None
     horizon: Optional[Horizon] = None
+    chance_level: float = 0.95
     name: str = field(default="constant_velocity", init=False)
     _scales: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
@@ -58,6 +60,8 @@ class ConstantVelocityPredictor:
             raise ValueError(f"ConstantVelocityPredictor.sigma2 must be > 0, got {self.sigma2}")
         if self.calibration not in ("none", "fitted"):
             raise ValueError(f"ConstantVelocityPredictor.calibration must be 'none' or 'fitted', got {self.calibration!r}")
+        if not 0.0 < self.chance_level < 1.0:
+            raise ValueError(f"ConstantVelocityPredictor.chance_level must be in (0, 1), got {self.chance_level}")
         if self.calibration == "fitted":
             self._scales.update(load_cv_calibration(self.calibration_file or CALIBRATION_FILE, self.sigma2))
             if self.horizon is not None:
@@ -67,9 +71,13 @@ class ConstantVelocityPredictor:
         """Per-step covariance factors (N,) at ``horizon`` (None without calibration)."""
         if self.calibration == "none":
             return None
+        return self.calibration_record(horizon).scales_at(self.chance_level)
+
+    def calibration_record(self, horizon: Horizon):
+        """The fitted ``Calibration`` for ``horizon`` (ValueError naming the file if none)."""
         for cal in self._scales.values():
             if cal.matches(horizon.steps, horizon.dt):
-                return np.asarray(cal.scales)
+                return cal
         raise ValueError(f"{self.calibration_file or CALIBRATION_FILE}: no constant-velocity calibration for "
                          f"{horizon.steps} x {horizon.dt} s; run `sumo-uasmpc calibrate --predictors constant_velocity`")
 

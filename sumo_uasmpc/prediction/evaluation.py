@@ -118,6 +118,36 @@ def predictions_for(name: str, batch: TrajectoryBatch, checkpoints: Mapping[str,
     return predictor.predict_batch(batch), predictor.scales_for(horizon)
 
 
+def calibration_record(name: str, batch: TrajectoryBatch, checkpoints: Mapping[str, Path] | None = None,
+                       mode_rule=None, cv_calibration: Optional[Path] = None):
+    """The fitted ``Calibration`` predictor ``name`` applies at the batch's horizon (ValueError
+    naming the file if it has none)."""
+    from sumo_uasmpc.types import Horizon
+
+    horizon = Horizon(batch.future_dt, batch.future_steps)
+    if name == "constant_velocity":
+        from sumo_uasmpc.prediction.constant_velocity import CALIBRATION_FILE, ConstantVelocityPredictor
+
+        return ConstantVelocityPredictor(PAPER_SIGMA2, "fitted", cv_calibration or CALIBRATION_FILE).calibration_record(horizon)
+    return _predictor(name, checkpoints or {}, batch, mode_rule, True).calibration_record(horizon)
+
+
+def _level_map_metrics(res: dict, raw: Sequence[GMMPrediction], gts: Sequence[np.ndarray], cal,
+                       ece_samples: int, seed: int) -> dict:
+    """``res`` (the metrics of the planner's forecasts, covariances times ``cal.scales_at(p)``)
+    with ECE, its curve and per-step values and NLL of the level-map calibrated distribution:
+    levels g_t(l) and log-density log p + log g_t'(l) of the raw forecasts ``raw``."""
+    from sumo_uasmpc.prediction.calibration import MixtureArrays, level_map_nll, mixture_log_levels
+
+    mix, gt = MixtureArrays.from_predictions(raw), np.stack(gts)
+    log_levels = mixture_log_levels(mix, gt, ece_samples, seed)
+    levels = cal.map_levels(log_levels)
+    ece, tau, y = ece_from_levels(levels)
+    return {**res, "ECE": ece, "calibration": (tau.tolist(), y.tolist()),
+            "ECE_by_step": [ece_from_levels(levels[:, t])[0] for t in range(levels.shape[1])],
+            "NLL": summarise(level_map_nll(mix, gt, cal, log_levels).mean(1)), "method": cal.method}
+
+
 #: chi2.ppf(0.95, df=2) = -2 ln(0.05): the squared Mahalanobis radius of a 95 % ellipse.
 CHI2_95: float = -2.0 * math.log(0.05)
 
@@ -204,7 +234,9 @@ def evaluate_predictors(
     pass the output of :func:`complete_futures`). ``checkpoints``: predictor name -> file
     (default: the committed checkpoint of the batch's horizon). Rows: every name as it hands
     forecasts to the planner (mode rule, no calibration); with ``calibrated`` also
-    ``<name>+calibrated`` (its fitted factors); with ``all_modes`` also ``<name>:all_modes``
+    ``<name>+calibrated`` (its fitted factors; for a level map, ECE and NLL are those of the
+    level-map calibrated distribution, the rest of the planner's forecasts at the factors of
+    chance level 0.95); with ``all_modes`` also ``<name>:all_modes``
     (learned predictors with every latent mode, the model's full mixture); for every
     ``modes.ModeRule`` in ``mode_rules`` also ``<name>[<rule>]`` (learned predictors, that rule
     instead of their own, uncalibrated).
@@ -237,6 +269,13 @@ def evaluate_predictors(
     for row, name, cal, rule in tqdm(rows, desc="evaluate", unit="row", disable=not progress):
         preds, scales = predictions_for(name, batch, checkpoints, cal, rule, cv_calibration)
         out[row] = _metrics(preds, gts, batch, ece_samples, seed)
+        if cal:
+            from sumo_uasmpc.prediction.calibration import LEVELS
+
+            record = calibration_record(name, batch, checkpoints, rule, cv_calibration)
+            if record.method == LEVELS:
+                raw, _ = predictions_for(name, batch, checkpoints, False, rule, cv_calibration)
+                out[row] = _level_map_metrics(out[row], raw, gts, record, ece_samples, seed)
         if alphas and row == name:
             out[row]["ECE_by_alpha"] = ece_by_alpha(preds, gts, alphas, ece_samples, seed)
         if scales is not None:

@@ -36,7 +36,7 @@ from typing import Literal, Optional
 import numpy as np
 import torch
 
-from sumo_uasmpc.prediction.calibration import Calibration
+from sumo_uasmpc.prediction.calibration import DEFAULT_CHANCE_LEVEL, Calibration
 from sumo_uasmpc.prediction.cvae import CVAE, batch_to_tensors
 from sumo_uasmpc.prediction.features import ObservationBuffer, TrajectoryBatch, features_from_observation
 from sumo_uasmpc.prediction.modes import ModeRule
@@ -84,12 +84,14 @@ class LearnedPredictor:
     'haicu' (class probabilities); the checkpoint must be of that variant; mode_rule: which
     modes reach the planner; calibration: 'none' or 'fitted' (the checkpoint's per-step
     covariance factors; ValueError naming the file if it has none, or if they were fitted
-    under another mode rule); horizon: load and check the checkpoint for it now.
+    under another mode rule); horizon: load and check the checkpoint for it now; chance_level:
+    the planner's p, at which a level-map calibration's factors are derived
+    (``Calibration.scales_at``).
     """
 
     def __init__(self, checkpoint: Optional[Path] = None, name: str = "trajectron", device: str = "cpu",
                  mode_rule: ModeRule = DEFAULT_MODE_RULE, calibration: CalibrationMode = "none",
-                 horizon: Optional[Horizon] = None) -> None:
+                 horizon: Optional[Horizon] = None, chance_level: float = DEFAULT_CHANCE_LEVEL) -> None:
         if name not in VARIANTS:
             raise ValueError(f"LearnedPredictor.name must be one of {sorted(VARIANTS)}, got {name!r}")
         if calibration not in ("none", "fitted"):
@@ -98,6 +100,7 @@ class LearnedPredictor:
         self.device = device
         self.mode_rule = mode_rule
         self.calibration = calibration
+        self.chance_level = float(chance_level)
         self._fixed: Optional[Checkpoint] = None
         self._defaults: dict[Path, Checkpoint] = {}
         self._scales: dict[Path, Optional[np.ndarray]] = {}
@@ -118,6 +121,9 @@ class LearnedPredictor:
         return ck
 
     def _fitted_scales(self, ck: Checkpoint) -> np.ndarray:
+        return self._record(ck).scales_at(self.chance_level)
+
+    def _record(self, ck: Checkpoint) -> Calibration:
         if not ck.calibration:
             raise ValueError(f"{ck.path}: has no fitted calibration; run `sumo-uasmpc calibrate` on it "
                              "or use predictor.calibration: none")
@@ -129,7 +135,7 @@ class LearnedPredictor:
         if ModeRule.from_dict(cal.mode_rule) != self.mode_rule:
             raise ValueError(f"{ck.path}: its calibration was fitted with mode rule {cal.mode_rule}, this predictor "
                              f"uses {self.mode_rule.to_dict()}; fit it again with that rule")
-        return np.asarray(cal.scales)
+        return cal
 
     def checkpoint_for(self, horizon: Horizon) -> Checkpoint:
         """The checkpoint used for ``horizon``; ValueError if its horizon differs."""
@@ -152,6 +158,11 @@ class LearnedPredictor:
     def scales_for(self, horizon: Horizon) -> Optional[np.ndarray]:
         """The per-step covariance factors applied at ``horizon`` (None without calibration)."""
         return self._scales[self.checkpoint_for(horizon).path]
+
+    def calibration_record(self, horizon: Horizon) -> Calibration:
+        """The fitted calibration of the checkpoint used at ``horizon`` (ValueError naming the
+        file if it has none or it does not fit)."""
+        return self._record(self.checkpoint_for(horizon))
 
     def reset(self) -> None:
         """Forget the buffered class probabilities and ego positions (new episode)."""

@@ -1,9 +1,11 @@
-"""``sumo-uasmpc calibrate``: fit a predictor's per-step covariance factors and store them.
+"""``sumo-uasmpc calibrate``: fit a predictor's per-step recalibration and store it.
 
 :func:`calibrate_predictor` forecasts the validation samples exactly as the predictor hands
-them to the planner (its mode rule, no calibration), fits one factor per future step
-(``calibration.fit_step_scales``) and stores the :class:`~sumo_uasmpc.prediction.calibration.Calibration`
-record: in the learned checkpoint's ``calibration`` entry (the default checkpoint of the
+them to the planner (its mode rule, no calibration), fits either one covariance factor per future
+step (method 'scale', the default: ``calibration.fit_step_scales``) or a level map per step
+(method 'levels': ``calibration.fit_level_map`` on the log-levels of ``samples`` draws,
+``calibration.mixture_log_levels``), and stores the :class:`~sumo_uasmpc.prediction.calibration.Calibration`
+record (a level map's factors at chance level ``level``, the planner's p, are stored with it): in the learned checkpoint's ``calibration`` entry (the default checkpoint of the
 horizon, or the one given), or for constant velocity in its calibration file under the
 horizon's name ('short' | 'long'; the other horizon's record is kept).
 """
@@ -19,10 +21,17 @@ import numpy as np
 from sumo_uasmpc.files import write_bytes
 from sumo_uasmpc.metrics.prediction import ece_from_levels
 from sumo_uasmpc.prediction.calibration import (
+    DEFAULT_CHANCE_LEVEL,
+    LEVEL_KNOTS,
+    LEVELS,
+    SCALE,
     Calibration,
     MixtureArrays,
+    fit_level_map,
     fit_step_scales,
+    level_map_nll,
     mixture_levels,
+    mixture_log_levels,
     step_nll,
 )
 from sumo_uasmpc.prediction.constant_velocity import CALIBRATION_FILE, PAPER_SIGMA2
@@ -46,9 +55,14 @@ def calibrate_predictor(
     data: str = "",
     cv_file: Optional[Path] = None,
     progress: bool = False,
+    method: str = "scale",
+    level: float = DEFAULT_CHANCE_LEVEL,
+    knots: int = LEVEL_KNOTS,
 ) -> tuple[Calibration, Path]:
     """Fit predictor ``name`` ('constant_velocity' | 'trajectron' | 'haicu') on the validation
-    samples ``val`` and store the result; returns (the record, where it was written).
+    samples ``val`` and store the result; returns (the record, where it was written). method:
+    'levels' | 'scale' (``objective`` is the scale method's); level: the chance level the
+    stored factors of a level map are derived at; knots: of a level map.
 
     ValueError (naming the file) for an unreadable checkpoint or calibration file."""
     from sumo_uasmpc.prediction.learned import LearnedPredictor, horizon_name
@@ -66,19 +80,36 @@ def calibrate_predictor(
     preds, _ = predictions_for(name, val, {name: checkpoint} if checkpoint else {}, calibrated=False)
     gts = world_futures(val)
     mix = MixtureArrays.from_predictions(preds)
-    scales, info = fit_step_scales(mix, gts, objective, samples, seed, progress)
     ones = np.ones(mix.steps)
     report_seed = seed + 7919  # report on other draws than the fit's
-    before = ece_from_levels(mixture_levels(mix, gts, ones, REPORT_SAMPLES, report_seed))[0]
-    after = ece_from_levels(mixture_levels(mix, gts, scales, REPORT_SAMPLES, report_seed))[0]
-    metrics = {"ECE_before": before, "ECE_after": after,
-               "NLL_before": float(step_nll(mix, gts, ones).mean()), "NLL_after": float(step_nll(mix, gts, scales).mean()),
-               "objective_by_step_before": info["before"], "objective_by_step_after": info["after"],
+    report_levels = mixture_levels(mix, gts, ones, REPORT_SAMPLES, report_seed)
+    sigma2 = PAPER_SIGMA2 if name == "constant_velocity" else None
+    fitted_on = {"data": data, "split": "val", "samples": len(val), "draws": samples, "seed": seed}
+    if method == "levels":
+        knots_q = fit_level_map(mixture_log_levels(mix, gts, samples, seed), knots)
+        probe = Calibration(ones, horizon.steps, horizon.dt, "ece", rule, method=LEVELS, log_levels=knots_q,
+                            level=level)
+        scales = probe.scales_at(level)
+        report_log = mixture_log_levels(mix, gts, REPORT_SAMPLES, report_seed)
+        after_levels = probe.map_levels(report_log)
+        nll_after = float(level_map_nll(mix, gts, probe, report_log).mean())
+        by_step = {"before": [ece_from_levels(report_levels[:, t])[0] for t in range(mix.steps)],
+                   "after": [ece_from_levels(after_levels[:, t])[0] for t in range(mix.steps)]}
+        extra = {"method": LEVELS, "log_levels": knots_q, "level": level}
+        objective = "ece"
+    elif method == "scale":
+        scales, by_step = fit_step_scales(mix, gts, objective, samples, seed, progress)
+        after_levels = mixture_levels(mix, gts, scales, REPORT_SAMPLES, report_seed)
+        nll_after = float(step_nll(mix, gts, scales).mean())
+        extra = {"method": SCALE}
+    else:
+        raise ValueError(f"calibrate: method must be 'levels' or 'scale', got {method!r}")
+    metrics = {"ECE_before": ece_from_levels(report_levels)[0], "ECE_after": ece_from_levels(after_levels)[0],
+               "NLL_before": float(step_nll(mix, gts, ones).mean()), "NLL_after": nll_after,
+               "objective_by_step_before": by_step["before"], "objective_by_step_after": by_step["after"],
                "count": len(val)}
-    cal = Calibration(tuple(float(s) for s in scales), horizon.steps, horizon.dt, objective, rule,
-                      PAPER_SIGMA2 if name == "constant_velocity" else None,
-                      {"data": data, "split": "val", "samples": len(val), "draws": samples, "seed": seed},
-                      metrics)
+    cal = Calibration(tuple(float(s) for s in scales), horizon.steps, horizon.dt, objective, rule, sigma2,
+                      fitted_on, metrics, **extra)
     if name == "constant_velocity":
         _write_cv(target, hname, cal)
     else:

@@ -12,32 +12,36 @@ from pathlib import Path
 from typing import Callable, Optional
 
 from sumo_uasmpc.prediction.base import Predictor
+from sumo_uasmpc.prediction.calibration import DEFAULT_CHANCE_LEVEL
 from sumo_uasmpc.prediction.constant_velocity import ConstantVelocityPredictor
 from sumo_uasmpc.prediction.modes import ModeRule
 from sumo_uasmpc.types import Horizon
 
 
 def _learned(name: str, checkpoint: Optional[Path], device: str, calibration: str, horizon: Optional[Horizon],
-             mode_rule: Optional[ModeRule]) -> Predictor:
+             mode_rule: Optional[ModeRule], chance_level: float) -> Predictor:
     from sumo_uasmpc.prediction.learned import DEFAULT_MODE_RULE, LearnedPredictor
 
     return LearnedPredictor(checkpoint, name=name, device=device, calibration=calibration, horizon=horizon,
-                            mode_rule=DEFAULT_MODE_RULE if mode_rule is None else mode_rule)
+                            mode_rule=DEFAULT_MODE_RULE if mode_rule is None else mode_rule, chance_level=chance_level)
 
 
 def _trajectron(checkpoint: Optional[Path] = None, device: str = "cpu", calibration: str = "none",
-                horizon: Optional[Horizon] = None, mode_rule: Optional[ModeRule] = None) -> Predictor:
+                horizon: Optional[Horizon] = None, mode_rule: Optional[ModeRule] = None,
+                chance_level: float = DEFAULT_CHANCE_LEVEL) -> Predictor:
     """Trajectron++-style CVAE (``prediction.learned``; torch is imported on first use), the
     most likely perceived class as its class input. ``checkpoint=None``: the default checkpoint
     of the requested horizon; calibration: 'none' | 'fitted'; horizon: check now; mode_rule:
-    which modes reach the planner (None: ``learned.DEFAULT_MODE_RULE``)."""
-    return _learned("trajectron", checkpoint, device, calibration, horizon, mode_rule)
+    which modes reach the planner (None: ``learned.DEFAULT_MODE_RULE``); chance_level: the
+    planner's p, for a level-map calibration."""
+    return _learned("trajectron", checkpoint, device, calibration, horizon, mode_rule, chance_level)
 
 
 def _haicu(checkpoint: Optional[Path] = None, device: str = "cpu", calibration: str = "none",
-           horizon: Optional[Horizon] = None, mode_rule: Optional[ModeRule] = None) -> Predictor:
+           horizon: Optional[Horizon] = None, mode_rule: Optional[ModeRule] = None,
+           chance_level: float = DEFAULT_CHANCE_LEVEL) -> Predictor:
     """HAICU-style CVAE (class probabilities in the histories); arguments as ``_trajectron``."""
-    return _learned("haicu", checkpoint, device, calibration, horizon, mode_rule)
+    return _learned("haicu", checkpoint, device, calibration, horizon, mode_rule, chance_level)
 
 
 #: The shipped learned predictors: their checkpoint defaults to the one of the run's horizon.

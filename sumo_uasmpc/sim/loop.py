@@ -102,7 +102,8 @@ def _make_predictor(cfg: RunConfig, horizon: Horizon):
     pc = cfg.predictor
     if pc.name == "constant_velocity":
         try:
-            return make_predictor(pc.name, sigma2=pc.sigma2, calibration=pc.calibration, horizon=horizon)
+            return make_predictor(pc.name, sigma2=pc.sigma2, calibration=pc.calibration, horizon=horizon,
+                                  chance_level=cfg.planner.p)
         except ValueError as exc:  # the calibration file, named in the message
             raise ConfigError("predictor.calibration", "fitted", str(exc)) from None
     if pc.name not in LEARNED_PREDICTORS:  # registered by the user: it takes what it declares
@@ -125,7 +126,7 @@ def _make_predictor(cfg: RunConfig, horizon: Horizon):
     torch_runtime.one_thread()
     try:
         return make_predictor(pc.name, checkpoint=Path(checkpoint), calibration=pc.calibration, horizon=horizon,
-                              mode_rule=pc.mode_rule_object())
+                              mode_rule=pc.mode_rule_object(), chance_level=cfg.planner.p)
     except ValueError as exc:  # corrupt, mismatched or uncalibrated checkpoint
         raise ConfigError(str(checkpoint), "predictor", str(exc).removeprefix(f"{checkpoint}: ")) from None
 
