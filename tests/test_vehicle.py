@@ -126,3 +126,42 @@ def test_tracker_follows_a_20_m_ring_and_a_90_degree_turn_at_10_m_s(shape, plan_
     horizon) and cut every curve; the tracker stays within 0.3 m of the centreline."""
     points = _ring(20.0) if shape == "ring" else _turn(20.0)
     assert _follow(points, 10.0, plan_dt) <= 0.3
+
+
+def _pull_away_through_turn(tracker) -> tuple[list[float], float]:
+    """From a stop 6 m before a 10 m-radius 90-degree turn, plans that accelerate at 1.5 m/s^2
+    towards 10 m/s along it (what the reference asks after a stop line). Returns the centre's
+    longitudinal acceleration a + d (omega^2 + omega_dot) of every step and the final speed."""
+    from sumo_uasmpc.sim.vehicle import TrackerParams
+
+    points = _turn(10.0)
+    path = RoutePath(points, smoothing=0)
+    s_start = 80.0 - 6.0
+    ego = EgoVehicle(P, VehicleState.from_center(path.point_at(np.array([s_start]))[0], 0.0, 0.0, P),
+                     tracker=TrackerParams(**tracker))
+    out, s_hint, s0 = [], None, s_start
+    for _ in range(80):
+        centre = ego.state.center(P)
+        s0, _ = path.frenet(centre, s_hint=s_hint, window=20.0)
+        s_hint = s0
+        v0 = ego.state.speed
+        t = 0.3 * np.arange(1, 11)
+        dist = np.cumsum(0.3 * np.minimum(v0 + 1.5 * t, 10.0))
+        plan = np.concatenate([centre[None], path.point_at(s0 + dist)])
+        st = ego.drive(plan, 0.3)
+        out.append(st.accel + P.rear_axle_to_center * (st.yaw_rate ** 2 + st.yaw_accel))
+    return out, ego.state.speed
+
+
+def test_tracker_keeps_the_centre_acceleration_comfortable_when_pulling_away_through_a_turn():
+    """nuPlan's comfort metric bounds the centre's longitudinal acceleration, a + d (omega^2 +
+    omega_dot), at 2.40 m/s^2; steering while accelerating adds to the rear axle's 1.5. The
+    tracker lowers its positive command to keep it at comfort_accel; without that cap the same
+    drive exceeds the bound. It never brakes for it: the car still gets up to speed."""
+    from sumo_uasmpc.sim.vehicle import TrackerParams
+
+    capped, v_end = _pull_away_through_turn({})
+    uncapped, _ = _pull_away_through_turn({"comfort_accel": math.inf})
+    assert max(uncapped) > 2.4
+    assert max(capped) <= TrackerParams().comfort_accel + 1e-6 < 2.4
+    assert v_end > 8.0

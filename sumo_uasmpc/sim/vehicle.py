@@ -276,6 +276,14 @@ class TrackerParams:
     acceleration changes by at most comfort_jerk [m/s^3] per second while it stays within
     [-comfort_decel, max accel] (a new plan does not jolt the car; nuPlan's comfort bound on
     the longitudinal jerk is 4.13 m/s^3), and by up to emergency_jerk when braking harder.
+    comfort_decel is nuPlan's bound on the longitudinal acceleration, -4.05 m/s^2, less a margin:
+    above the reference's own stopping deceleration (``ego.comfort_decel``, 3 m/s^2), so that a
+    planned stop, which the speed correction makes a little harder than the reference, is not an
+    emergency. comfort_accel [m/s^2]: while accelerating, the tracker keeps the longitudinal
+    acceleration of the car's centre, a + d (omega^2 + omega_dot) (d = rear_axle_to_center, the
+    quantity nuPlan's comfort metric bounds at 2.40 m/s^2), at or below this (it lowers a
+    positive acceleration, never brakes for it): steering out of a turn while accelerating
+    otherwise adds up to 1 m/s^2 to the rear axle's 1.5.
     Lateral (a finite-horizon LQR over ``horizon`` steps of the tracker's dt, nuPlan's
     tracking_horizon 10): q_lateral [1/m^2], q_heading [1/rad^2], q_steering [1/rad^2] on the
     errors, r_steering_rate [s^2/rad^2] on the input (nuPlan: [1, 10, 0] and 1).
@@ -286,7 +294,8 @@ class TrackerParams:
     stopping_speed: float = 0.2
     stopping_gain: float = 0.5
     comfort_jerk: float = 4.0
-    comfort_decel: float = 3.0
+    comfort_decel: float = 3.8
+    comfort_accel: float = 2.1
     emergency_jerk: float = 15.0
     horizon: int = 10
     q_lateral: float = 1.0
@@ -352,7 +361,6 @@ class Tracker:
             accel = a_ref + tp.speed_gain * (v_ref - state.speed)
         jerk = tp.emergency_jerk if accel < -tp.comfort_decel else tp.comfort_jerk
         accel = float(np.clip(accel, self._last_accel - jerk * self.dt, self._last_accel + jerk * self.dt))
-        self._last_accel = accel
         # errors of the rear axle against the curve at its nearest point
         here = state.rear_axle()
         k = min(int(np.argmin(np.hypot(*(curve.xy - here).T))), len(curve.t) - 2)
@@ -370,7 +378,35 @@ class Tracker:
         speeds = np.maximum(np.interp(times, curve.t, curve.speed), 0.0)
         kappas = np.interp(times, curve.t, curve.curvature)
         rate = self._steering_rate(np.array([e_y, e_psi, state.steering]), speeds, kappas)
+        accel = self._centre_accel_capped(state, accel, rate)
+        self._last_accel = accel
         return float(accel), rate
+
+    def centre_accel(self, state: VehicleState, accel_cmd: float, rate_cmd: float) -> float:
+        """The longitudinal acceleration of the car's centre after one step under these
+        commands, a' + d (omega'^2 + (omega' - omega) / dt) [m/s^2] (``BicycleModel.step``'s
+        lags and limits; nuPlan's rear-axle-to-centre shift)."""
+        p, dt = self.vehicle, self.dt
+        steer = float(np.clip(state.steering + float(np.clip(rate_cmd, -p.max_steering_rate, p.max_steering_rate)) * dt,
+                              -p.max_steering_angle, p.max_steering_angle))
+        steer = state.steering + dt / (dt + p.steering_time_constant) * (steer - state.steering)
+        a = state.accel + dt / (dt + p.accel_time_constant) * (float(np.clip(accel_cmd, -p.max_decel, p.max_accel))
+                                                             - state.accel)
+        omega = max(state.speed + a * dt, 0.0) * math.tan(steer) / p.wheelbase
+        return a + p.rear_axle_to_center * (omega * omega + (omega - state.yaw_rate) / dt)
+
+    def _centre_accel_capped(self, state: VehicleState, accel: float, rate: float) -> float:
+        """``accel`` lowered (not below 0) until the centre's acceleration is <= comfort_accel."""
+        cap = self.params.comfort_accel
+        if accel <= 0.0 or self.centre_accel(state, accel, rate) <= cap:
+            return accel
+        if self.centre_accel(state, 0.0, rate) > cap:
+            return 0.0
+        lo, hi = 0.0, accel  # centre_accel increases with the command: bisect for the bound
+        for _ in range(20):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if self.centre_accel(state, mid, rate) <= cap else (lo, mid)
+        return lo
 
 
 class EgoVehicle:
