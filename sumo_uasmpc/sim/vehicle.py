@@ -276,10 +276,9 @@ class TrackerParams:
     acceleration changes by at most comfort_jerk [m/s^3] per second while it stays within
     [-comfort_decel, max accel] (a new plan does not jolt the car; nuPlan's comfort bound on
     the longitudinal jerk is 4.13 m/s^3), and by up to emergency_jerk when braking harder.
-    comfort_decel is nuPlan's bound on the longitudinal acceleration, -4.05 m/s^2, less a margin:
-    above the reference's own stopping deceleration (``ego.comfort_decel``, 3 m/s^2), so that a
-    planned stop, which the speed correction makes a little harder than the reference, is not an
-    emergency. comfort_accel [m/s^2]: while accelerating, the tracker keeps the longitudinal
+    (A band reaching 3.8 m/s^2 was tried, so that planned stops stay jerk-limited: the slower
+    onset of braking it gives caused two at-fault collisions at the zipper merge, so the band
+    stays at the reference's own stopping deceleration.) comfort_accel [m/s^2]: while accelerating, the tracker keeps the longitudinal
     acceleration of the car's centre, a + d (omega^2 + omega_dot) (d = rear_axle_to_center, the
     quantity nuPlan's comfort metric bounds at 2.40 m/s^2), at or below this (it lowers a
     positive acceleration, never brakes for it): steering out of a turn while accelerating
@@ -294,7 +293,7 @@ class TrackerParams:
     stopping_speed: float = 0.2
     stopping_gain: float = 0.5
     comfort_jerk: float = 4.0
-    comfort_decel: float = 3.8
+    comfort_decel: float = 3.0
     comfort_accel: float = 2.1
     emergency_jerk: float = 15.0
     horizon: int = 10
