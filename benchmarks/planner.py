@@ -2,7 +2,7 @@
 
     python benchmarks/planner.py                       # table over A, Xi, N (warm and cold)
     python benchmarks/planner.py --agents 8 --modes 3 --steps 10 --json   # one JSON line
-    python benchmarks/planner.py --solver fatrop --agents 8 --modes 3 --steps 10 --json
+    python benchmarks/planner.py --solver ipopt --agents 8 --modes 3 --steps 10 --json
     python benchmarks/planner.py --recorded            # recorded closed-loop problems: infeasible-step cost
 
 Synthetic cells build the planner once (build time and keep-out kernel origin reported), then
@@ -118,7 +118,7 @@ def _stats(times: list[float], iters: list[int], python: list[float]) -> dict:
 
 
 def run_cell(agents: int, modes: int, steps: int, policy: str, solves: int, warm: bool, seed: int = 0,
-             solver: str = "ipopt") -> dict:
+             solver: str = "fatrop") -> dict:
     """Build once, then ``solves`` consecutive closed-loop solves; returns timing statistics."""
     t0 = time.perf_counter()
     planner = UASMPC(UASMPCConfig(horizon=Horizon(DT, steps), a_max=max(agents, 1), modes=modes, policy=policy,
@@ -209,7 +209,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", type=int, help="modes Xi (default: grid 1, 3, 5)")
     ap.add_argument("--steps", type=int, help="horizon steps N (default: grid 10, 20)")
     ap.add_argument("--policy", default="mode_controls", choices=["mode_controls", "feedback"])
-    ap.add_argument("--solver", default="ipopt", choices=["ipopt", "fatrop"])
+    ap.add_argument("--solver", default="fatrop", choices=["ipopt", "fatrop"],
+                    help="default: fatrop, the closed loop's default (planner.solver)")
     ap.add_argument("--solves", type=int, default=30, help="consecutive solves per cell (>= 30)")
     ap.add_argument("--json", action="store_true", help="one cell, one JSON line (warm start)")
     ap.add_argument("--cold", action="store_true", help="with --json: cold instead of warm starts")

@@ -204,11 +204,15 @@ class Observation:
 
 
 def _check_spd(name: str, covs: np.ndarray) -> None:
-    """Raise unless every (2, 2) matrix in ``covs`` (..., 2, 2) is symmetric positive definite."""
-    if not np.allclose(covs, np.swapaxes(covs, -1, -2), atol=1e-9, rtol=1e-7):
+    """Raise unless every (2, 2) matrix in ``covs`` (..., 2, 2) is symmetric positive definite.
+
+    Symmetric: the off-diagonal entries agree as ``np.allclose(S, S')`` (atol 1e-9, rtol 1e-7)
+    would have them, written on the off-diagonal alone (allclose was most of a step's checks);
+    the tests are phrased so that NaN fails them."""
+    a, b, c, d = covs[..., 0, 0], covs[..., 0, 1], covs[..., 1, 0], covs[..., 1, 1]
+    if not np.all(np.abs(b - c) <= 1e-9 + 1e-7 * np.minimum(np.abs(b), np.abs(c))):
         raise ValueError(f"{name}: covariances are not symmetric")
-    a, b, d = covs[..., 0, 0], covs[..., 0, 1], covs[..., 1, 1]
-    if np.any(a <= 0) or np.any(a * d - b * b <= 0):
+    if not (np.all(a > 0) and np.all(a * d - b * b > 0)):
         raise ValueError(f"{name}: covariances are not positive definite")
 
 

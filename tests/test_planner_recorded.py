@@ -151,3 +151,32 @@ def test_warm_started_episodes_never_rebuild(data, solver):
                 cold += cold_planner.plan(unpack(data, i), warm_start=False).iterations
     assert planner.build_count == 1 and cold_planner.build_count == 1
     assert warm < cold
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "fatrop"])
+def test_the_solvers_keepout_margins_are_the_plans_own(data, solver):
+    """The violation check reads the solver's keep-out row values at its solution (constraint
+    value less the slack): on the recorded problems, violated ones included, they equal the
+    numpy margins of the returned controls (``keepout_rows_np``) to 1e-6 m on every real row,
+    and the plan's ``violation`` is the worst of them."""
+    planner = make(data, solver=solver)
+    backend, checked, violated = planner._backend, 0, 0
+    for i in range(0, len(data["ego"]), 3):
+        planner.reset()
+        inp = unpack(data, i)
+        prob = planner._problem(inp)
+        u0, prev, margins = planner._initial_controls(prob, False)
+        slacks = planner.config.penalty * np.maximum(0.0, -margins)
+        res = backend.solve(prob.step, u0, slacks, prev)
+        if res.controls is None or res.status != "solved":
+            continue
+        real = np.broadcast_to(prob.step.mask[None, :, None] > 0, res.margins.shape)
+        numpy_margins = planner._margins(prob, res.controls, signed=True)
+        np.testing.assert_allclose(res.margins[real], numpy_margins[real], atol=1e-6, rtol=0)
+        assert np.all(res.margins[~real] == 1.0)
+        planner.reset()
+        plan = planner.plan(inp, warm_start=False)
+        assert plan.violation == pytest.approx(max(0.0, -planner._worst(numpy_margins)), abs=1e-6)
+        checked += 1
+        violated += plan.violation > planner.config.violation_tol
+    assert checked >= 20 and violated >= 3

@@ -36,6 +36,20 @@ def test_bad_predictions_are_rejected_with_the_field(over, needle):
         _gmm(**over)
 
 
+@pytest.mark.parametrize("gap, ok", [(0.0, True), (5e-8, True), (1.5e-9, True), (1e-6, False), (-1e-6, False)])
+def test_symmetry_is_checked_as_allclose_would(gap, ok):
+    """Off-diagonal entries 0.5 and 0.5 + gap: accepted exactly when np.allclose(S, S') holds
+    (atol 1e-9, rtol 1e-7), the rule the check had before it was written for speed."""
+    cov = np.array([[1.0, 0.5], [0.5 + gap, 1.0]])
+    assert np.allclose(cov, cov.T, atol=1e-9, rtol=1e-7) == ok
+    covs = np.tile(cov, (2, 3, 1, 1))
+    if ok:
+        _gmm(covs=covs)
+    else:
+        with pytest.raises(ValueError, match="symmetric"):
+            _gmm(covs=covs)
+
+
 def test_batch_equals_the_constructor_and_keeps_the_chosen_modes():
     rng = np.random.default_rng(3)
     b, k, t = 4, 3, 5

@@ -49,7 +49,9 @@ class SolveResult:
     """controls: (M, N, 2) planner frame [m/s], or None when the solver raised; status: the
     common vocabulary ('solved' means converged: the caller checks the keep-out margins);
     message: the solver's own status; iterations; seconds: wall time of the solver call;
-    warm: what the next step's warm start needs (back-end specific), or None."""
+    warm: what the next step's warm start needs (back-end specific), or None; margins: the
+    signed keep-out margins (M, A, N) [-] of the solution as the solver evaluated its rows
+    (the keep-out constraint values less the slacks; padding rows 1), or None."""
 
     controls: Optional[np.ndarray]
     status: str
@@ -57,6 +59,13 @@ class SolveResult:
     iterations: int
     seconds: float
     warm: Optional[dict]
+    margins: Optional[np.ndarray] = None
+
+
+def _margins(g: np.ndarray, slacks: Optional[np.ndarray], cfg: UASMPCConfig) -> np.ndarray:
+    """Signed keep-out margins (M, A, N) from the keep-out constraint values g (M, A, N) at a
+    solution (``margin + S / rho`` with soft rows) and the scaled slacks S (M, A, N)."""
+    return g - slacks / cfg.penalty if slacks is not None and slacks.size else g
 
 
 def _timed_call(solver, args: dict, stop_on_signal: bool = True):
@@ -212,10 +221,16 @@ class IpoptBackend:
             return SolveResult(None, "numerical_error", err, -1, seconds, None)
         stats = solver.stats()
         raw = str(stats.get("return_status", "unknown"))
-        xs = np.asarray(sol["x"]).ravel()
-        warm = {"lam_x": np.asarray(sol["lam_x"]).ravel(), "lam_g": np.asarray(sol["lam_g"]).ravel(),
+        xs, g = sol["x"].full().ravel(), sol["g"].full().ravel()
+        warm = {"lam_x": sol["lam_x"].full().ravel(), "lam_g": sol["lam_g"].full().ravel(),
                 "slots": dict(step.slots)}
-        return SolveResult(self.controls(xs), ipopt_status(raw), raw, int(stats.get("iter_count", -1)), seconds, warm)
+        lay = self.layout
+        margins = None
+        if "coll" in lay.g:
+            margins = _margins(NLPLayout.get(g, lay.g, "coll"), NLPLayout.get(xs, lay.x, "S") if "S" in lay.x else None,
+                               self.cfg)
+        return SolveResult(self.controls(xs), ipopt_status(raw), raw, int(stats.get("iter_count", -1)), seconds, warm,
+                           margins)
 
     def keepout_multipliers(self, lam_g: np.ndarray) -> np.ndarray:
         """(M, A, N) multipliers of the keep-out rows (>= 0) from an IPOPT ``lam_g``."""
@@ -271,9 +286,10 @@ class FatropBackend:
         stats = built.solver.stats()
         flag = int(stats.get("fatrop", {}).get("return_flag", -1)) if stats.get("return_status") != -1 else -1
         status, name = fatrop_status(flag)
-        xs = np.asarray(sol["x"]).ravel()
+        xs, g = sol["x"].full().ravel(), sol["g"].full().ravel()
+        margins = _margins(g[lay.coll], xs[lay.S] if lay.S.size else None, cfg) if lay.coll.size else None
         return SolveResult(self.controls(xs), status, f"fatrop: {name}", int(stats.get("iter_count", -1)), seconds,
-                           {"lam_x": None, "slots": dict(step.slots)})
+                           {"lam_x": None, "slots": dict(step.slots)}, margins)
 
 
 def make_backend(cfg: UASMPCConfig):

@@ -102,13 +102,17 @@ def cost_terms(
     dt = cfg.horizon.dt
     pos = dt * np.cumsum(u, axis=1)
     dx, du = pos - xref, u - uref
-    dd = np.diff(np.concatenate([np.broadcast_to(v0, (u.shape[0], 1, 2)), u], axis=1), axis=1)
-    lateral = np.einsum("mkc,kc->mk", dx, nref)
+    dd = np.diff(u, axis=1, prepend=np.broadcast_to(v0, (u.shape[0], 1, 2)))
+    lateral = np.sum(dx * nref, axis=-1)  # (M, N)
+
+    def weighted(d: np.ndarray, diag) -> np.ndarray:  # (M,) sum_k d_k' diag(diag) d_k
+        return ((d * d) @ np.asarray(diag, float)).sum(axis=1)
+
     terms = {
-        "tracking": float(w @ (np.einsum("mkc,c,mkc->m", dx, np.asarray(cfg.Q), dx)
+        "tracking": float(w @ (weighted(dx, cfg.Q)
                                + (cfg.lateral_weight - 1.0) * cfg.Q[1] * np.sum(lateral * lateral, axis=1))),
-        "control": float(w @ np.einsum("mkc,c,mkc->m", du, np.asarray(cfg.R1), du)),
-        "smoothness": float(w @ np.einsum("mkc,c,mkc->m", dd, np.asarray(cfg.R2), dd)),
+        "control": float(w @ weighted(du, cfg.R1)),
+        "smoothness": float(w @ weighted(dd, cfg.R2)),
     }
     terms["total"] = terms["tracking"] + terms["control"] + terms["smoothness"]
     return terms
@@ -397,7 +401,10 @@ class UASMPC:
         cfg = self.config
         status, message = res.status, res.message
         if res.controls is not None and status == "solved":
-            violation = max(0.0, -self._worst_margin(prob, res.controls))
+            # the solver's own row values at its solution (the same closed form as
+            # ``keepout_rows_np``, to rounding), so the solution is not evaluated twice
+            worst = self._worst(res.margins) if res.margins is not None else self._worst_margin(prob, res.controls)
+            violation = max(0.0, -worst)
             if violation > cfg.violation_tol:
                 status = "violation"
             if status == "solved" or cfg.infeasible == "least_violation":
