@@ -17,6 +17,7 @@ before it reaches the solver.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from collections.abc import Sequence
 from typing import Optional
@@ -32,9 +33,12 @@ VRU_CLASSES: frozenset[str] = frozenset({"bicycle", "pedestrian", "motorcycle"})
 def _as_array(name: str, value, shape: tuple[Optional[int], ...]) -> np.ndarray:
     """Return ``value`` as a read-only float64 array of the given shape (None = any size)."""
     arr = np.array(value, dtype=float)
-    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+    if arr.ndim != len(shape):
         raise ValueError(f"{name}: expected shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    for want, got in zip(shape, arr.shape):
+        if want is not None and want != got:
+            raise ValueError(f"{name}: expected shape {shape}, got {arr.shape}")
+    if not np.isfinite(arr).all():  # the method, not np.all: this runs for every array of every agent
         raise ValueError(f"{name}: contains non-finite values (NaN or inf)")
     arr.setflags(write=False)
     return arr
@@ -96,6 +100,14 @@ class EgoState:
             raise ValueError("EgoState.length and width must be > 0")
 
 
+def _class_probs(pre: str, value) -> np.ndarray:
+    """``value`` as read-only class probabilities (C,): non-negative, summing to 1 (1e-6)."""
+    probs = _as_array(f"{pre}.class_probs", value, (len(CLASSES),))
+    if probs.min() < 0 or abs(probs.sum() - 1.0) > 1e-6:
+        raise ValueError(f"{pre}.class_probs must be non-negative and sum to 1")
+    return probs
+
+
 @dataclass(frozen=True)
 class AgentState:
     """One neighbouring agent (vehicle, bicycle or person) at one instant, world frame.
@@ -123,14 +135,11 @@ class AgentState:
         pre = f"AgentState[{self.agent_id}]"
         object.__setattr__(self, "position", _as_array(f"{pre}.position", self.position, (2,)))
         object.__setattr__(self, "velocity", _as_array(f"{pre}.velocity", self.velocity, (2,)))
-        probs = _as_array(f"{pre}.class_probs", self.class_probs, (len(CLASSES),))
-        if np.any(probs < 0) or abs(probs.sum() - 1.0) > 1e-6:
-            raise ValueError(f"{pre}.class_probs must be non-negative and sum to 1")
-        object.__setattr__(self, "class_probs", probs)
+        object.__setattr__(self, "class_probs", _class_probs(pre, self.class_probs))
         if self.vclass not in CLASSES:
             raise ValueError(f"{pre}.vclass must be one of {CLASSES}, got {self.vclass!r}")
         for name in ("heading", "speed", "length", "width"):
-            if not np.isfinite(getattr(self, name)):
+            if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"{pre}.{name} is not finite")
         if self.length <= 0 or self.width <= 0:
             raise ValueError(f"{pre}.length and width must be > 0")
@@ -146,6 +155,15 @@ class AgentState:
                 raise ValueError(f"{pre}.history_valid: expected shape ({len(hist)},)")
             valid.setflags(write=False)
             object.__setattr__(self, "history_valid", valid)
+
+    def with_class_probs(self, class_probs) -> "AgentState":
+        """This agent with other perceived class probabilities (C,), checked as the constructor
+        checks them; the other fields, checked and read-only already, are shared (perception
+        does this for every agent of every step, where ``dataclasses.replace`` re-ran every check)."""
+        out = object.__new__(type(self))
+        out.__dict__.update(self.__dict__)
+        object.__setattr__(out, "class_probs", _class_probs(f"AgentState[{self.agent_id}]", class_probs))
+        return out
 
     @property
     def is_vru(self) -> bool:

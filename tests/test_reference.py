@@ -112,6 +112,21 @@ def test_projection_agrees_with_brute_force_on_a_curve():
         assert np.linalg.norm(path.point_at(s) - p) <= best + 1e-6
 
 
+def test_project_many_equals_one_projection_per_point():
+    """The vectorised search gives exactly the arc lengths of one ``project`` per point, with
+    and without a hint (the hairpin: the hint decides the pass), and rejects bad input."""
+    path = RoutePath(np.array([[0.0, 0.0], [200.0, 0.0], [200.0, 1.0], [0.0, 1.0]]), smoothing=0.0)
+    rng = np.random.default_rng(1)
+    pts = np.c_[rng.uniform(-10, 210, 40), rng.uniform(-3, 4, 40)]
+    for hint, window in ((None, 30.0), (48.0, 30.0), (349.0, 80.0), (-100.0, 60.0)):
+        np.testing.assert_array_equal(path.project_many(pts, s_hint=hint, window=window),
+                                      [path.project(p, s_hint=hint, window=window) for p in pts])
+    assert path.project_many(np.zeros((0, 2))).shape == (0,)
+    for bad in (np.zeros(2), np.zeros((3, 3)), np.array([[0.0, np.nan]])):
+        with pytest.raises(ValueError, match="project_many"):
+            path.project_many(bad)
+
+
 # --- waypoints ------------------------------------------------------------------------------
 
 def test_waypoints_on_a_long_route_are_the_paper_1000_points_100_m_ahead():

@@ -105,3 +105,20 @@ def test_planner_input_pairs_agents_with_their_predictions():
         PlannerInput(ego, (agent,), (_gmm(),), ref)
     with pytest.raises(ValueError, match="1 agents but 0"):
         PlannerInput(ego, (agent,), (), ref)
+
+
+def test_with_class_probs_checks_the_new_probabilities_and_keeps_the_rest():
+    hist = np.array([[0.0, 0.0], [1.0, 0.0]])
+    a = AgentState("a", hist[-1], np.array([10.0, 0.0]), 0.0, 10.0, 4.5, 1.8, "car", history=hist)
+    probs = np.array([0.5, 0.5, 0.0, 0.0, 0.0, 0.0])
+    b = a.with_class_probs(probs)
+    np.testing.assert_array_equal(b.class_probs, probs)
+    assert not b.class_probs.flags.writeable and b.class_probs is not probs
+    np.testing.assert_array_equal(a.class_probs, np.eye(6)[0])  # the original is unchanged
+    for name in ("agent_id", "position", "velocity", "heading", "speed", "length", "width", "vclass",
+                 "history", "history_valid"):
+        assert np.array_equal(getattr(b, name), getattr(a, name)), name
+    for bad, needle in ((np.array([0.6, 0.6, 0, 0, 0, 0.0]), "sum to 1"), (np.array([1.5, -0.5, 0, 0, 0, 0.0]), "non-negative"),
+                        (np.full(6, np.nan), "non-finite"), (np.ones(5) / 5, "shape")):
+        with pytest.raises(ValueError, match=needle):
+            a.with_class_probs(bad)

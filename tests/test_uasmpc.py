@@ -319,6 +319,9 @@ def test_a_failed_step_brakes_rather_than_drive_the_shifted_plan_into_a_stopped_
         inp = PlannerInput(moved, (car,), (cv_prediction(car, 0.05),), straight_ref(moved.position, 0.0, 8.0))
         plan = small._fallback(inp, small._problem(inp), "max_iter", "test", failed)
         assert plan.fallback == expect and not plan.success, gap
+        # the violation logged is the driven plan's own (paper's margins, re-evaluated here)
+        assert plan.violation == pytest.approx(max(0.0, -plan_margins(small, plan, inp).min()), abs=1e-9)
+        assert (plan.violation > 0) == (expect == "brake")  # braking ends inside the region's tail
         if expect == "brake":
             speeds = np.linalg.norm(plan.controls[0], axis=1)
             assert np.all(np.diff(speeds) <= 0) and speeds[-1] == 0.0  # braking to a stop

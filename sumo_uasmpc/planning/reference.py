@@ -294,29 +294,50 @@ class RoutePath:
         idx = np.searchsorted(self.s, s, side="right") - 1
         return np.minimum(np.maximum(idx, 0), len(self._seg_len) - 1)  # (np.clip is slower)
 
+    def _window(self, s_hint: Optional[float], window: float) -> tuple[int, int]:
+        """Segment range [lo, hi) overlapping [s_hint - window, s_hint + window] (all without a hint)."""
+        if s_hint is None:
+            return 0, len(self._seg_len)
+        if not window > 0:
+            raise ValueError(f"RoutePath.project: window must be > 0, got {window}")
+        h = min(max(float(s_hint), 0.0), self.length)
+        last = len(self._seg_len) - 1
+        lo = min(max(int(np.searchsorted(self.s, h - window, side="right")) - 1, 0), last)
+        hi = min(max(int(np.searchsorted(self.s, h + window, side="right")) - 1, 0), last) + 1
+        return lo, hi
+
+    def _nearest(self, p: np.ndarray, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(s (K,) [m], segment index (K,), closest point (K, 2) [m]) of points p (K, 2) among
+        segments lo..hi-1."""
+        r = p[:, None, :] - self.points[lo:hi]  # (K, S, 2) from segment starts to the points
+        d = self._seg_vec[lo:hi]
+        L = self._seg_len[lo:hi]
+        t = np.minimum(np.maximum((r[..., 0] * d[:, 0] + r[..., 1] * d[:, 1]) / (L * L), 0.0), 1.0)  # (K, S)
+        ex, ey = r[..., 0] - t * d[:, 0], r[..., 1] - t * d[:, 1]  # foot of the perpendicular -> point
+        j = np.argmin(ex * ex + ey * ey, axis=1)  # ties -> the earliest segment, i.e. the smallest s
+        k = np.arange(len(p))
+        foot = p - np.stack([ex[k, j], ey[k, j]], -1)
+        return self.s[lo + j] + t[k, j] * L[j], lo + j, foot
+
     def _closest(self, point: np.ndarray, s_hint: Optional[float], window: float) -> tuple[float, int, np.ndarray]:
         """(s [m], segment index, closest point (2,) [m]) of the point of the path closest to
         ``point``, among the segments overlapping [s_hint - window, s_hint + window] if a hint
         is given."""
         p = np.asarray(point, dtype=float)
-        if p.shape != (2,) or not np.all(np.isfinite(p)):
+        if p.shape != (2,) or not np.isfinite(p).all():
             raise ValueError(f"RoutePath.project: point must be a finite (2,) array, got {p!r}")
-        lo, hi = 0, len(self._seg_len)
-        if s_hint is not None:
-            if not window > 0:
-                raise ValueError(f"RoutePath.project: window must be > 0, got {window}")
-            h = min(max(float(s_hint), 0.0), self.length)
-            last = len(self._seg_len) - 1
-            lo = min(max(int(np.searchsorted(self.s, h - window, side="right")) - 1, 0), last)
-            hi = min(max(int(np.searchsorted(self.s, h + window, side="right")) - 1, 0), last) + 1
-        r = p - self.points[lo:hi]  # (S, 2) from segment starts to the point
-        d = self._seg_vec[lo:hi]
-        L = self._seg_len[lo:hi]
-        t = np.minimum(np.maximum((r[:, 0] * d[:, 0] + r[:, 1] * d[:, 1]) / (L * L), 0.0), 1.0)
-        ex, ey = r[:, 0] - t * d[:, 0], r[:, 1] - t * d[:, 1]  # foot of the perpendicular -> point
-        j = int(np.argmin(ex * ex + ey * ey))  # ties -> the earliest segment, i.e. the smallest s
-        foot = p - np.array([ex[j], ey[j]])
-        return float(self.s[lo + j] + t[j] * L[j]), lo + j, foot
+        s, j, foot = self._nearest(p[None], *self._window(s_hint, window))
+        return float(s[0]), int(j[0]), foot[0]
+
+    def project_many(self, points: np.ndarray, s_hint: Optional[float] = None, window: float = 30.0) -> np.ndarray:
+        """:meth:`project` of every row of ``points`` (K, 2) [m] with the same hint and window,
+        in one vectorised search -> (K,) arc lengths [m] (equal to K calls of ``project``)."""
+        p = np.asarray(points, dtype=float)
+        if p.ndim != 2 or p.shape[1] != 2 or not np.isfinite(p).all():
+            raise ValueError(f"RoutePath.project_many: points must be a finite (K, 2) array, got shape {p.shape}")
+        if len(p) == 0:
+            return np.zeros(0)
+        return self._nearest(p, *self._window(s_hint, window))[0]
 
     def project(self, point: np.ndarray, s_hint: Optional[float] = None, window: float = 30.0) -> float:
         """Arc length [m] of the path point closest to ``point`` (2,) [m], in [0, length].

@@ -229,7 +229,7 @@ def plan_is_clear(plan: Plan, reference: ReferenceTrajectory, path: RoutePath, z
     likely = int(np.argmax(plan.mode_weights))
     for j, mode in enumerate(plan.positions):
         speeds = np.hypot(*np.diff(mode, axis=0).T) / reference.dt  # (N,) planned speed per step
-        s = np.array([path.project(p, s_hint=s_now, window=80.0) for p in mode[1:]])
+        s = path.project_many(mode[1:], s_hint=s_now, window=80.0)
         if j == likely and s[-1] + ego_length / 2.0 < zone.entry + ENTER_DEPTH:
             return False
         inside = (s + ego_length / 2.0 > zone.entry) & (s - ego_length / 2.0 < zone.exit)  # footprint in it
@@ -255,7 +255,7 @@ def passage_conflict(reference: ReferenceTrajectory, path: RoutePath, zone: Junc
     """
     t_h = horizon.duration
     dt = reference.dt
-    ref_s = np.array([path.project(p, s_hint=s_now, window=120.0) for p in reference.positions])  # (N+1,)
+    ref_s = path.project_many(reference.positions, s_hint=s_now, window=120.0)  # (N+1,)
     v_end = max(float(np.hypot(*reference.velocities[-1])), YIELD_SPEED)
     s_clear = zone.exit + ego.length / 2.0  # the rear bumper has left the junction
     t_end = t_h + max(s_clear - ref_s[-1], 0.0) / v_end + CLEARANCE_MARGIN

@@ -453,21 +453,25 @@ class UASMPC:
         dirs[np.linalg.norm(prob.uref, axis=1) < 1e-6] = (1.0, 0.0)
         speeds = np.maximum(0.0, speed - cfg.brake_decel * dt * np.arange(1, N + 1))
         u_brake = np.broadcast_to(speeds[:, None] * dirs, (M, N, 2)).copy()
-        u, kind = u_brake, "brake"
+        u, kind, deepest = u_brake, "brake", None
         if self._prev_plan is not None and self._shifts < N - 1:
             prev = self._prev_plan.controls @ prob.rot  # world -> planner
             u_shift = np.concatenate([prev[:, 1:], prev[:, -1:]], axis=1)
             # the shifted plan continues a manoeuvre (an evasive swerve, say), but only while it
             # keeps out of the regions or goes no deeper into them than braking: it must never
             # carry the ego into a stopped road user that braking would spare
-            if self._deepest(prob, u_shift) >= min(0.0, self._deepest(prob, u_brake)):
-                u, kind = u_shift, "shifted"
+            shift_deepest, deepest = self._deepest(prob, u_shift), self._deepest(prob, u_brake)
+            if shift_deepest >= min(0.0, deepest):
+                u, kind, deepest = u_shift, "shifted", shift_deepest
         if kind == "shifted":
             self._shifts += 1
         else:
             self._shifts = N  # nothing left to shift until the next successful solve
         log.info("UA-SMPC fallback %s (%s): %s", kind, status, message)
-        plan = self._make_plan(prob, u, status, False, kind, res, message)
+        # the violation of the plan driven, from the margins already computed when there are
+        # (the smallest signed margin, clamped as _worst clamps it)
+        violation = None if deepest is None else max(0.0, -max(deepest, -self._radius))
+        plan = self._make_plan(prob, u, status, False, kind, res, message, violation)
         self._prev_plan = plan
         # the next solve starts from this plan (primal only: the old multipliers are stale)
         self._prev_sol = {"u_world": plan.controls, "warm": None}

@@ -205,4 +205,4 @@ class PerceptionModel:
     def apply_agent(self, agent: AgentState, step: int) -> AgentState:
         """``agent`` with ``class_probs`` replaced by :meth:`probs` of its true ``vclass``."""
         probs = self.probs(agent.agent_id, agent.vclass, step)
-        return dataclasses.replace(agent, class_probs=probs)
+        return agent.with_class_probs(probs)
