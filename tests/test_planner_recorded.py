@@ -180,3 +180,22 @@ def test_the_solvers_keepout_margins_are_the_plans_own(data, solver):
         checked += 1
         violated += plan.violation > planner.config.violation_tol
     assert checked >= 20 and violated >= 3
+
+
+def test_fatrop_through_the_zero_copy_buffer_equals_a_plain_call(data):
+    """FATROP runs on numpy arrays bound with CasADi's Function.buffer: on recorded problems
+    (feasible and violated) the solution, constraint values and iteration count are exactly
+    those of an ordinary call with the same arguments, also when the bound arrays are reused
+    from step to step."""
+    planner = make(data, solver="fatrop")
+    backend = planner._backend
+    for i in range(0, len(data["ego"]), 7):
+        planner.reset()
+        prob = planner._problem(unpack(data, i))
+        u0, _, margins = planner._initial_controls(prob, False)
+        slacks = planner.config.penalty * np.maximum(0.0, -margins)
+        res = backend.solve(prob.step, u0, slacks, None)
+        ref = backend.built.solver(**backend.arguments(prob.step, u0, slacks))
+        np.testing.assert_array_equal(res.controls, backend.controls(ref["x"].full().ravel()))
+        np.testing.assert_array_equal(backend._out["g"], ref["g"].full().ravel())
+        assert res.iterations == backend.built.solver.stats()["iter_count"]

@@ -68,14 +68,15 @@ def _margins(g: np.ndarray, slacks: Optional[np.ndarray], cfg: UASMPCConfig) -> 
     return g - slacks / cfg.penalty if slacks is not None and slacks.size else g
 
 
-def _timed_call(solver, args: dict, stop_on_signal: bool = True):
-    """Call a CasADi solver under a ``SignalGuard``; re-raise what a signal handler raised
-    (``SolveInterrupted`` for Ctrl-C). Returns (solution or None, error message, seconds)."""
+def _timed_call(solve, stop_on_signal: bool = True):
+    """Run ``solve()`` (a CasADi solver call) under a ``SignalGuard``; re-raise what a signal
+    handler raised (``SolveInterrupted`` for Ctrl-C). Returns (its result or None, error
+    message, seconds)."""
     t0 = time.perf_counter()
     sol, err = None, ""
     with SignalGuard(stop=stop_on_signal) as guard:
         try:
-            sol = solver(**args)
+            sol = solve()
         except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN etc.)
             err = str(exc).strip().splitlines()[-1] if str(exc).strip() else "RuntimeError"
         except KeyboardInterrupt as exc:  # should CasADi pass a Ctrl-C through, it is the same interrupt
@@ -216,7 +217,7 @@ class IpoptBackend:
         if prev is not None and prev.get("lam_x") is not None:
             args["lam_x0"], args["lam_g0"] = self._duals(prev, step)
             solver = built.restart_solver if prev.get("violated") else built.solver
-        sol, err, seconds = _timed_call(solver, args)
+        sol, err, seconds = _timed_call(lambda: solver(**args))
         if sol is None:
             return SolveResult(None, "numerical_error", err, -1, seconds, None)
         stats = solver.stats()
@@ -246,6 +247,30 @@ class FatropBackend:
         self.cfg = cfg
         self.built = build_ocp(cfg)
         self.layout = self.built.layout
+        self._bind()
+
+    def _bind(self) -> None:
+        """Bind the solver's inputs and the outputs used (x, g) to numpy arrays of this backend
+        through CasADi's zero-copy ``Function.buffer``: a plain call converts every numpy
+        argument into a DM and every result back (about 7,000 numbers a step at A = 8, Xi = 3,
+        N = 10; measured 0.2-0.25 ms of CPU per solve saved), the buffer reads and writes these
+        arrays in place. Constant bounds are written once."""
+        solver = self.built.solver
+        self._buf, self._run = solver.buffer()
+        self._in = {name: np.zeros(solver.size1_in(i)) for i, name in enumerate(solver.name_in())}
+        self._out = {name: np.zeros(solver.size1_out(i)) for i, name in enumerate(solver.name_out())
+                     if name in ("x", "g")}
+        for i, name in enumerate(solver.name_in()):
+            self._buf.set_arg(i, memoryview(self._in[name]))
+        for i, name in enumerate(solver.name_out()):
+            if name in self._out:
+                self._buf.set_res(i, memoryview(self._out[name]))
+        self._in["lbg"][:], self._in["ubg"][:] = self.built.lbg, self.built.ubg
+
+    def _call(self) -> dict:
+        """One solve on the bound arrays; copies of x and g."""
+        self._run()
+        return {name: value.copy() for name, value in self._out.items()}
 
     @property
     def kernel(self):
@@ -271,22 +296,30 @@ class FatropBackend:
     def controls(self, xs: np.ndarray) -> np.ndarray:
         return xs[self.layout.u]
 
-    def solve(self, step: StepData, u: np.ndarray, slacks: Optional[np.ndarray], prev: Optional[dict]) -> SolveResult:
+    def arguments(self, step: StepData, u: np.ndarray, slacks: Optional[np.ndarray]) -> dict:
+        """The solver's numeric arguments (x0, p, lbx, ubx, lbg, ubg) of a solve from controls u
+        (M, N, 2) and scaled slacks (M, A, N)."""
         cfg, built, lay = self.cfg, self.built, self.layout
         dt = cfg.horizon.dt
         lbx, ubx = built.lbx.copy(), built.ubx.copy()
         # u_0's rate bound against v0, folded into its velocity box (the same feasible set)
         lbx[lay.u[0, 0]] = np.maximum(cfg.v_min, step.v0 + np.asarray(cfg.accel_min) * dt)
         ubx[lay.u[0, 0]] = np.minimum(cfg.v_max, step.v0 + np.asarray(cfg.accel_max) * dt)
-        x0 = np.clip(self.primal(u, slacks), lbx, ubx)
-        args = dict(x0=x0, p=self.pack(step), lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)
-        sol, err, seconds = _timed_call(built.solver, args, stop_on_signal=False)
+        return dict(x0=np.clip(self.primal(u, slacks), lbx, ubx), p=self.pack(step), lbx=lbx, ubx=ubx,
+                    lbg=built.lbg, ubg=built.ubg)
+
+    def solve(self, step: StepData, u: np.ndarray, slacks: Optional[np.ndarray], prev: Optional[dict]) -> SolveResult:
+        cfg, lay = self.cfg, self.layout
+        for name, value in self.arguments(step, u, slacks).items():
+            if name not in ("lbg", "ubg"):  # constant, bound once
+                self._in[name][:] = value
+        sol, err, seconds = _timed_call(self._call, stop_on_signal=False)
         if sol is None:
             return SolveResult(None, "numerical_error", err, -1, seconds, None)
-        stats = built.solver.stats()
+        stats = self._buf.stats()
         flag = int(stats.get("fatrop", {}).get("return_flag", -1)) if stats.get("return_status") != -1 else -1
         status, name = fatrop_status(flag)
-        xs, g = sol["x"].full().ravel(), sol["g"].full().ravel()
+        xs, g = sol["x"], sol["g"]
         margins = _margins(g[lay.coll], xs[lay.S] if lay.S.size else None, cfg) if lay.coll.size else None
         return SolveResult(self.controls(xs), status, f"fatrop: {name}", int(stats.get("iter_count", -1)), seconds,
                            {"lam_x": None, "slots": dict(step.slots)}, margins)
