@@ -30,7 +30,7 @@ bench: setup
 	$(BIN)/python benchmarks/predictor.py
 	$(BIN)/python benchmarks/sweep.py
 
-# The study that fits on this machine (configs/sweeps/study_core.yaml, about 35 minutes with
+# The study that fits on this machine (configs/sweeps/study_core.yaml, about 40 minutes with
 # 2 workers) and docs/results.md's tables from it. With DATA=<dataset folder> (`sumo-uasmpc
 # dataset`, docs/learned_predictors.md) the ECE-by-alpha curves are recomputed too; without,
 # the committed docs/results/ece_alpha.json is kept.
