@@ -113,7 +113,8 @@ def test_projection_agrees_with_brute_force_on_a_curve():
 
 
 def test_project_many_equals_one_projection_per_point():
-    """The vectorised search gives exactly the arc lengths of one ``project`` per point, with
+    """The vectorised searches give exactly the arc lengths (and Frenet offsets) of one
+    ``project`` (``frenet``) per point, with
     and without a hint (the hairpin: the hint decides the pass), and rejects bad input."""
     path = RoutePath(np.array([[0.0, 0.0], [200.0, 0.0], [200.0, 1.0], [0.0, 1.0]]), smoothing=0.0)
     rng = np.random.default_rng(1)
@@ -121,10 +122,15 @@ def test_project_many_equals_one_projection_per_point():
     for hint, window in ((None, 30.0), (48.0, 30.0), (349.0, 80.0), (-100.0, 60.0)):
         np.testing.assert_array_equal(path.project_many(pts, s_hint=hint, window=window),
                                       [path.project(p, s_hint=hint, window=window) for p in pts])
+        s, d = path.frenet_many(pts, s_hint=hint, window=window)
+        np.testing.assert_array_equal(np.c_[s, d], [path.frenet(p, s_hint=hint, window=window) for p in pts])
     assert path.project_many(np.zeros((0, 2))).shape == (0,)
+    assert all(a.shape == (0,) for a in path.frenet_many(np.zeros((0, 2))))
     for bad in (np.zeros(2), np.zeros((3, 3)), np.array([[0.0, np.nan]])):
         with pytest.raises(ValueError, match="project_many"):
             path.project_many(bad)
+        with pytest.raises(ValueError, match="frenet_many"):
+            path.frenet_many(bad)
 
 
 # --- waypoints ------------------------------------------------------------------------------
@@ -501,7 +507,7 @@ def _agent(aid, x, y, heading=0.0, speed=0.0, length=4.5, width=1.8):
 
 
 def test_leader_stop_point_follows_in_lane_agents_only():
-    from sumo_uasmpc.planning.rules import LEADER_BRAKE, LEADER_GAP, is_follower, leader_stop_point
+    from sumo_uasmpc.planning.rules import LEADER_BRAKE, LEADER_GAP, followers, is_follower, leader_stop_point
 
     path = RoutePath(np.array([[0.0, 0.0], [300.0, 0.0]]), smoothing=0.0)
     ego = EgoState(position=np.array([50.0, 0.0]), velocity=np.array([10.0, 0.0]), heading=0.0, speed=10.0)
@@ -520,3 +526,6 @@ def test_leader_stop_point_follows_in_lane_agents_only():
     assert leader_stop_point(path, 50.0, ego, [oncoming, crossing, behind], hz) is None
     assert is_follower(path, 50.0, ego, behind)
     assert not any(is_follower(path, 50.0, ego, a) for a in (stopped, moving, oncoming, crossing))
+    everyone = [stopped, moving, oncoming, crossing, behind]
+    assert followers(path, 50.0, ego, everyone) == [False, False, False, False, True]
+    assert followers(path, 50.0, ego, []) == []

@@ -329,15 +329,32 @@ class RoutePath:
         s, j, foot = self._nearest(p[None], *self._window(s_hint, window))
         return float(s[0]), int(j[0]), foot[0]
 
+    @staticmethod
+    def _points(points: np.ndarray, caller: str) -> np.ndarray:
+        p = np.asarray(points, dtype=float)
+        if p.ndim != 2 or p.shape[1] != 2 or not np.isfinite(p).all():
+            raise ValueError(f"RoutePath.{caller}: points must be a finite (K, 2) array, got shape {p.shape}")
+        return p
+
     def project_many(self, points: np.ndarray, s_hint: Optional[float] = None, window: float = 30.0) -> np.ndarray:
         """:meth:`project` of every row of ``points`` (K, 2) [m] with the same hint and window,
         in one vectorised search -> (K,) arc lengths [m] (equal to K calls of ``project``)."""
-        p = np.asarray(points, dtype=float)
-        if p.ndim != 2 or p.shape[1] != 2 or not np.isfinite(p).all():
-            raise ValueError(f"RoutePath.project_many: points must be a finite (K, 2) array, got shape {p.shape}")
+        p = self._points(points, "project_many")
         if len(p) == 0:
             return np.zeros(0)
         return self._nearest(p, *self._window(s_hint, window))[0]
+
+    def frenet_many(self, points: np.ndarray, s_hint: Optional[float] = None,
+                    window: float = 30.0) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`frenet` of every row of ``points`` (K, 2) [m] in one vectorised search ->
+        (s (K,), d (K,)) [m] (equal to K calls of ``frenet``)."""
+        p = self._points(points, "frenet_many")
+        if len(p) == 0:
+            return np.zeros(0), np.zeros(0)
+        s, j, foot = self._nearest(p, *self._window(s_hint, window))
+        d = self._seg_vec[j] / self._seg_len[j][:, None]
+        r = p - foot
+        return s, d[:, 0] * r[:, 1] - d[:, 1] * r[:, 0]
 
     def project(self, point: np.ndarray, s_hint: Optional[float] = None, window: float = 30.0) -> float:
         """Arc length [m] of the path point closest to ``point`` (2,) [m], in [0, length].

@@ -9,7 +9,7 @@ never as changes to the optimisation problem (numpy only, no SUMO):
   the reference's comfortable deceleration (``COMFORT_DECEL``), else go on;
 * **leaders** (``leader_stop_point``): an agent ahead in the ego's lane moving its way sets a
   Gipps-style safe stop point behind it;
-* **followers** (``is_follower``) are not given to the planner as obstacles;
+* **followers** (``followers``, ``is_follower``) are not given to the planner as obstacles;
 * **junction gate** (``JunctionGate``): where the ego must give way (a minor road, a
   permissive green, a roundabout entry: ``LinkAhead.must_yield``), it enters the
   junction only when the planner's plan into it is *clear*: solved without violation or
@@ -46,6 +46,7 @@ __all__ = [
     "STOP_LINE_MARGIN",
     "JunctionGate",
     "JunctionZone",
+    "followers",
     "is_follower",
     "junction_zones",
     "leader_stop_point",
@@ -146,8 +147,7 @@ def leader_stop_point(
     makes the planner squeeze past the queue in the oncoming lane.
     """
     best: Optional[float] = None
-    for a in agents:
-        found = _in_lane(path, s_now, ego, a, lookahead)
+    for a, found in zip(agents, _in_lane(path, s_now, ego, agents, lookahead)):
         if found is None or found[0] <= 0.0:
             continue
         ahead, v_along = found
@@ -156,33 +156,44 @@ def leader_stop_point(
     return best
 
 
-def _in_lane(path: RoutePath, s_now: float, ego: EgoState, agent: AgentState,
-             reach: float) -> Optional[tuple[float, float]]:
-    """(signed distance along the path from the ego [m], speed along the path [m/s, >= 0]) of
-    an agent in the ego's lane and moving its way (centre laterally within (ego width + agent
-    width) / 2 of the path, heading within 45 degrees of the path's, within ``reach`` [m] ahead
-    or behind), else None."""
-    s_a, d_a = path.frenet(agent.position, s_hint=s_now, window=reach + 1.0)
-    along = s_a - s_now
-    if abs(along) > reach or abs(d_a) > (ego.width + agent.width) / 2:
-        return None
-    h = float(path.heading_at(s_a))
-    if abs((agent.heading - h + math.pi) % (2 * math.pi) - math.pi) > LEADER_MAX_HEADING_ERROR:
-        return None
-    return along, max(0.0, float(agent.velocity @ np.array([math.cos(h), math.sin(h)])))
+def _in_lane(path: RoutePath, s_now: float, ego: EgoState, agents: Sequence[AgentState],
+             reach: float) -> list[Optional[tuple[float, float]]]:
+    """Per agent: (signed distance along the path from the ego [m], speed along the path
+    [m/s, >= 0]) of an agent in the ego's lane and moving its way (centre laterally within
+    (ego width + agent width) / 2 of the path, heading within 45 degrees of the path's, within
+    ``reach`` [m] ahead or behind), else None. One vectorised projection for all agents."""
+    if not agents:
+        return []
+    s_a, d_a = path.frenet_many(np.array([a.position for a in agents]), s_hint=s_now, window=reach + 1.0)
+    heads = path.heading_at(s_a)
+    out: list[Optional[tuple[float, float]]] = []
+    for agent, s, d, h in zip(agents, s_a.tolist(), d_a.tolist(), heads.tolist()):
+        along = s - s_now
+        if (abs(along) > reach or abs(d) > (ego.width + agent.width) / 2
+                or abs((agent.heading - h + math.pi) % (2 * math.pi) - math.pi) > LEADER_MAX_HEADING_ERROR):
+            out.append(None)
+            continue
+        out.append((along, max(0.0, float(agent.velocity @ np.array([math.cos(h), math.sin(h)])))))
+    return out
 
 
-def is_follower(path: RoutePath, s_now: float, ego: EgoState, agent: AgentState,
-                reach: float = 50.0) -> bool:
-    """True for an agent behind the ego in its lane, moving its way (see ``leader_stop_point``).
+def followers(path: RoutePath, s_now: float, ego: EgoState, agents: Sequence[AgentState],
+              reach: float = 50.0) -> list[bool]:
+    """Per agent: True for an agent behind the ego in its lane, moving its way (see
+    ``leader_stop_point``).
 
     The closed loop does not give followers to the planner as obstacles: a follower is
     responsible for keeping its distance (nuPlan counts rear collisions as not at fault), and a
     constant-velocity forecast of a follower that will brake sweeps its keep-out region over a
     waiting ego, which would push the ego sideways out of its lane.
     """
-    found = _in_lane(path, s_now, ego, agent, reach)
-    return found is not None and found[0] < 0.0
+    return [found is not None and found[0] < 0.0 for found in _in_lane(path, s_now, ego, agents, reach)]
+
+
+def is_follower(path: RoutePath, s_now: float, ego: EgoState, agent: AgentState,
+                reach: float = 50.0) -> bool:
+    """:func:`followers` of one agent."""
+    return followers(path, s_now, ego, [agent], reach)[0]
 
 
 @dataclass(frozen=True)

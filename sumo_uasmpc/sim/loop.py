@@ -350,8 +350,8 @@ class _Loop:
         t0 = time.perf_counter()
         predictions = self.predictor.predict(obs, self.horizon)
         t1 = time.perf_counter()
-        keep = [i for i, a in enumerate(obs.agents)
-                if not rules.is_follower(self.path, s_now, obs.ego, a)][: cfg.planner.a_max]
+        behind = rules.followers(self.path, s_now, obs.ego, obs.agents)
+        keep = [i for i, follows in enumerate(behind) if not follows][: cfg.planner.a_max]
         agents = tuple(obs.agents[i] for i in keep)
         kept = tuple(predictions[i] for i in keep)
         stops = [p for p in (rules.signal_stop(obs, s_now),
