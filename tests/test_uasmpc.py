@@ -504,3 +504,26 @@ def test_iteration_limit_falls_back():
     assert plan.solver_message.startswith("Maximum_Iterations_Exceeded")
     assert plan.iterations == 1
     assert plan.cost_terms["total"] > 0 and np.isfinite(plan.solve_time_ms)
+
+
+def test_warm_start_is_moved_into_the_velocity_box_and_rate_bound_step_by_step(small):
+    """``_within_bounds`` equals the scalar rule applied step by step from v0 (each control
+    clipped into [prev + accel_min dt, prev + accel_max dt], then into the velocity box), for
+    every mode and component, on random plans far outside both."""
+    cfg = small.config
+    dt = cfg.horizon.dt
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        u = rng.normal(0.0, 15.0, size=(cfg.modes, cfg.horizon.steps, 2))
+        v0 = rng.normal(0.0, 10.0, size=2)
+        got = small._within_bounds(u, v0)
+        ref = u.copy()
+        for c in range(2):
+            for j in range(cfg.modes):
+                prev = float(v0[c])
+                for k in range(cfg.horizon.steps):
+                    step = min(max(float(u[j, k, c]), prev + cfg.accel_min[c] * dt), prev + cfg.accel_max[c] * dt)
+                    prev = min(max(step, cfg.v_min[c]), cfg.v_max[c])
+                    ref[j, k, c] = prev
+        np.testing.assert_array_equal(got, ref)
+        assert np.all(got >= np.asarray(cfg.v_min)) and np.all(got <= np.asarray(cfg.v_max))

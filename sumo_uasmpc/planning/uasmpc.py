@@ -102,7 +102,9 @@ def cost_terms(
     dt = cfg.horizon.dt
     pos = dt * np.cumsum(u, axis=1)
     dx, du = pos - xref, u - uref
-    dd = np.diff(u, axis=1, prepend=np.broadcast_to(v0, (u.shape[0], 1, 2)))
+    dd = np.empty_like(u)  # u_k - u_{k-1} with u_{-1} = v0 (np.diff with prepend: 4x slower)
+    dd[:, 0] = u[:, 0] - v0
+    dd[:, 1:] = u[:, 1:] - u[:, :-1]
     lateral = np.sum(dx * nref, axis=-1)  # (M, N)
 
     def weighted(d: np.ndarray, diag) -> np.ndarray:  # (M,) sum_k d_k' diag(diag) d_k
@@ -358,16 +360,14 @@ class UASMPC:
         new shared first one; starting the solver there costs IPOPT a restoration phase."""
         cfg = self.config
         dt = cfg.horizon.dt
-        out = u.tolist()  # a few dozen scalars: plain floats beat numpy calls on tiny arrays
-        for c in range(2):
-            lo, hi = cfg.accel_min[c] * dt, cfg.accel_max[c] * dt
-            vmin, vmax = cfg.v_min[c], cfg.v_max[c]
-            for mode in out:
-                prev = float(v0[c])
-                for step in mode:
-                    prev = min(max(min(max(step[c], prev + lo), prev + hi), vmin), vmax)
-                    step[c] = prev
-        return np.array(out)
+        lo, hi = np.asarray(cfg.accel_min) * dt, np.asarray(cfg.accel_max) * dt  # (2,)
+        vmin, vmax = np.asarray(cfg.v_min), np.asarray(cfg.v_max)
+        out = np.empty_like(u)
+        prev = np.broadcast_to(np.asarray(v0, float), u[:, 0].shape)  # (M, 2), every mode from v0
+        for k in range(u.shape[1]):  # sequential in k, vectorised over modes and components
+            prev = np.minimum(np.maximum(np.minimum(np.maximum(u[:, k], prev + lo), prev + hi), vmin), vmax)
+            out[:, k] = prev
+        return out
 
     def _cold_start(self, prob: _Problem) -> tuple[np.ndarray, None, np.ndarray]:
         best, margins = self._best_simple_guess(prob)
