@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from sumo_uasmpc.planning._nlp import NLPLayout
 from sumo_uasmpc.planning.uasmpc import UASMPC, UASMPCConfig
 from sumo_uasmpc.types import Horizon
 
@@ -182,20 +183,70 @@ def test_the_solvers_keepout_margins_are_the_plans_own(data, solver):
     assert checked >= 20 and violated >= 3
 
 
-def test_fatrop_through_the_zero_copy_buffer_equals_a_plain_call(data):
-    """FATROP runs on numpy arrays bound with CasADi's Function.buffer: on recorded problems
-    (feasible and violated) the solution, constraint values and iteration count are exactly
-    those of an ordinary call with the same arguments, also when the bound arrays are reused
-    from step to step."""
-    planner = make(data, solver="fatrop")
+@pytest.mark.parametrize("solver", ["ipopt", "fatrop"])
+def test_each_solve_equals_a_plain_call_with_its_arguments(data, solver):
+    """FATROP runs on numpy arrays bound with CasADi's Function.buffer, IPOPT through plain
+    calls: along a recorded episode's consecutive steps, warm-started as in closed loop (IPOPT
+    uses its warm and cold instances), every solve's solution, keep-out margins (constraint
+    values less slacks) and iteration count are exactly those of a plain call of the solver
+    with the arguments ``arguments`` gives."""
+    planner = make(data, solver=solver)
     backend = planner._backend
-    for i in range(0, len(data["ego"]), 7):
-        planner.reset()
-        prob = planner._problem(unpack(data, i))
+    chain = [i for i, src in enumerate(data["source"]) if str(src).startswith(str(data["source"][0]).split(":")[0] + ":")]
+    planner.reset()
+    used = set()
+    for i in chain[:20]:
+        inp = unpack(data, i)
+        prob = planner._problem(inp)
+        u0, prev, margins = planner._initial_controls(prob, True)
+        slacks = planner.config.penalty * np.maximum(0.0, -margins)
+        fn, args = backend.arguments(prob.step, u0, slacks, prev)
+        res = backend.solve(prob.step, u0, slacks, prev)
+        ref = fn(**args)
+        np.testing.assert_array_equal(res.controls, backend.controls(ref["x"].full().ravel()))
+        g, xs = ref["g"].full().ravel(), ref["x"].full().ravel()
+        lay = backend.layout
+        if solver == "ipopt":
+            coll, scaled = NLPLayout.get(g, lay.g, "coll"), NLPLayout.get(xs, lay.x, "S")
+        else:
+            coll, scaled = g[lay.coll], xs[lay.S]
+        np.testing.assert_array_equal(res.margins, coll - scaled / planner.config.penalty)
+        assert res.iterations == fn.stats()["iter_count"]
+        used.add(id(fn))
+        planner._last_solver_s = res.seconds
+        planner._outcome(inp, prob, res)  # records the warm start of the next step as plan() does
+    assert len(used) >= (2 if solver == "ipopt" else 1)
+
+
+def test_fatrop_is_not_started_on_non_finite_problem_data(tmp_path):
+    """FATROP keeps iterating when its evaluations return NaN (past max_iter, for minutes), so
+    the backend refuses non-finite parameters and reports 'numerical_error' without solving;
+    the next, finite, step solves normally. Run in a subprocess with a time limit, so that a
+    regression fails instead of hanging the suite."""
+    import subprocess
+    import textwrap
+
+    script = textwrap.dedent(f"""
+        import dataclasses
+        import sys
+        import numpy as np
+        sys.path.insert(0, {str(DATA)!r})
+        from make_closed_loop_problems import unpack
+        from sumo_uasmpc.planning.uasmpc import UASMPC, UASMPCConfig
+        from sumo_uasmpc.types import Horizon
+        data = dict(np.load({str(DATA / "closed_loop_problems.npz")!r}))
+        planner = UASMPC(UASMPCConfig(horizon=Horizon(float(data["ref_info"][0, 0]), data["ref_velocities"].shape[1]),
+                                      solver="fatrop"))
+        prob = planner._problem(unpack(data, 0))
         u0, _, margins = planner._initial_controls(prob, False)
         slacks = planner.config.penalty * np.maximum(0.0, -margins)
-        res = backend.solve(prob.step, u0, slacks, None)
-        ref = backend.built.solver(**backend.arguments(prob.step, u0, slacks))
-        np.testing.assert_array_equal(res.controls, backend.controls(ref["x"].full().ravel()))
-        np.testing.assert_array_equal(backend._out["g"], ref["g"].full().ravel())
-        assert res.iterations == backend.built.solver.stats()["iter_count"]
+        rows = prob.step.rows.copy()
+        rows[0, 0, 0, 0] = np.nan
+        res = planner._backend.solve(dataclasses.replace(prob.step, rows=rows), u0, slacks, None)
+        assert res.status == "numerical_error" and res.controls is None and res.iterations == -1, res
+        good = planner._backend.solve(prob.step, u0, slacks, None)
+        assert good.controls is not None and good.iterations > 0
+        print("ok")
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-2000:]

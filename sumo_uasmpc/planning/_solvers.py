@@ -86,6 +86,47 @@ def _timed_call(solve, stop_on_signal: bool = True):
     return sol, err, seconds
 
 
+class _Bound:
+    """A CasADi solver bound to numpy arrays through its zero-copy ``Function.buffer``.
+
+    A plain call converts every numpy argument into a DM and every result back (about 7,000
+    numbers a step at A = 8, Xi = 3, N = 10 for FATROP; measured 0.2-0.25 ms of CPU per solve);
+    the buffer reads and writes these arrays in place. Used for FATROP, which finishes its solve
+    on a signal; IPOPT, which stops inside it, keeps plain calls (see ``IpoptBackend.solve``).
+    ``constant``: arguments written once (the constant constraint bounds); an argument a call
+    leaves out gets the solver's own default, as in a plain call. ``outputs``: the results
+    kept (copied out after each solve)."""
+
+    def __init__(self, solver, outputs: tuple[str, ...], constant: Optional[dict] = None) -> None:
+        self.solver = solver
+        self._buf, self._run = solver.buffer()
+        names = solver.name_in()
+        self._inputs = {name: np.zeros(solver.size1_in(i)) for i, name in enumerate(names)}
+        self._defaults = {name: float(solver.default_in(i)) for i, name in enumerate(names)}
+        self._outputs = {name: np.zeros(solver.size1_out(i)) for i, name in enumerate(solver.name_out())
+                         if name in outputs}
+        for i, name in enumerate(names):
+            self._buf.set_arg(i, memoryview(self._inputs[name]))
+        for i, name in enumerate(solver.name_out()):
+            if name in self._outputs:
+                self._buf.set_res(i, memoryview(self._outputs[name]))
+        self._constant = dict(constant or {})
+        for name, value in self._constant.items():
+            self._inputs[name][:] = value
+
+    def __call__(self, args: dict) -> dict:
+        """Solve with ``args`` (numpy, by input name); copies of the kept outputs."""
+        for name, arr in self._inputs.items():
+            if name not in self._constant:
+                arr[:] = args[name] if name in args else self._defaults[name]
+        self._run()
+        return {name: value.copy() for name, value in self._outputs.items()}
+
+    def stats(self) -> dict:
+        """The solver's statistics of the last solve through this buffer."""
+        return self._buf.stats()
+
+
 def _pack(blocks: dict, step: StepData) -> np.ndarray:
     """The parameter vector of a step (blocks of ``_nlp.parameter_spec``, plus the observed
     neighbour positions ``o`` of the feedback policy)."""
@@ -206,10 +247,9 @@ class IpoptBackend:
             NLPLayout.put(ubx, lay.x, name, hi)
         return lbx, ubx
 
-    def solve(self, step: StepData, u: np.ndarray, slacks: Optional[np.ndarray], prev: Optional[dict]) -> SolveResult:
-        """Solve from controls ``u`` (M, N, 2) and ``slacks`` (M, A, N); warm (with ``prev``'s
-        shifted multipliers) when ``prev`` holds them, else cold. ``prev['violated']`` (the
-        previous step returned a least-violation plan) selects the restart instance."""
+    def arguments(self, step: StepData, u: np.ndarray, slacks: Optional[np.ndarray],
+                  prev: Optional[dict]) -> tuple:
+        """(the IPOPT instance, its numeric arguments) of a solve (see :meth:`solve`)."""
         built = self.built
         lbx, ubx = self._bounds(step)
         args = dict(x0=self.primal(u, slacks), p=self.pack(step), lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)
@@ -217,6 +257,15 @@ class IpoptBackend:
         if prev is not None and prev.get("lam_x") is not None:
             args["lam_x0"], args["lam_g0"] = self._duals(prev, step)
             solver = built.restart_solver if prev.get("violated") else built.solver
+        return solver, args
+
+    def solve(self, step: StepData, u: np.ndarray, slacks: Optional[np.ndarray], prev: Optional[dict]) -> SolveResult:
+        """Solve from controls ``u`` (M, N, 2) and ``slacks`` (M, A, N); warm (with ``prev``'s
+        shifted multipliers) when ``prev`` holds them, else cold. ``prev['violated']`` (the
+        previous step returned a least-violation plan) selects the restart instance."""
+        solver, args = self.arguments(step, u, slacks, prev)
+        # a plain call, not a zero-copy buffer (``_Bound``): a Ctrl-C that stops IPOPT inside the
+        # solve comes out of CasADi's buffer evaluation as a SystemError, not as the interrupt
         sol, err, seconds = _timed_call(lambda: solver(**args))
         if sol is None:
             return SolveResult(None, "numerical_error", err, -1, seconds, None)
@@ -247,30 +296,7 @@ class FatropBackend:
         self.cfg = cfg
         self.built = build_ocp(cfg)
         self.layout = self.built.layout
-        self._bind()
-
-    def _bind(self) -> None:
-        """Bind the solver's inputs and the outputs used (x, g) to numpy arrays of this backend
-        through CasADi's zero-copy ``Function.buffer``: a plain call converts every numpy
-        argument into a DM and every result back (about 7,000 numbers a step at A = 8, Xi = 3,
-        N = 10; measured 0.2-0.25 ms of CPU per solve saved), the buffer reads and writes these
-        arrays in place. Constant bounds are written once."""
-        solver = self.built.solver
-        self._buf, self._run = solver.buffer()
-        self._in = {name: np.zeros(solver.size1_in(i)) for i, name in enumerate(solver.name_in())}
-        self._out = {name: np.zeros(solver.size1_out(i)) for i, name in enumerate(solver.name_out())
-                     if name in ("x", "g")}
-        for i, name in enumerate(solver.name_in()):
-            self._buf.set_arg(i, memoryview(self._in[name]))
-        for i, name in enumerate(solver.name_out()):
-            if name in self._out:
-                self._buf.set_res(i, memoryview(self._out[name]))
-        self._in["lbg"][:], self._in["ubg"][:] = self.built.lbg, self.built.ubg
-
-    def _call(self) -> dict:
-        """One solve on the bound arrays; copies of x and g."""
-        self._run()
-        return {name: value.copy() for name, value in self._out.items()}
+        self._bound = _Bound(self.built.solver, ("x", "g"), {"lbg": self.built.lbg, "ubg": self.built.ubg})
 
     @property
     def kernel(self):
@@ -296,27 +322,30 @@ class FatropBackend:
     def controls(self, xs: np.ndarray) -> np.ndarray:
         return xs[self.layout.u]
 
-    def arguments(self, step: StepData, u: np.ndarray, slacks: Optional[np.ndarray]) -> dict:
-        """The solver's numeric arguments (x0, p, lbx, ubx, lbg, ubg) of a solve from controls u
-        (M, N, 2) and scaled slacks (M, A, N)."""
+    def arguments(self, step: StepData, u: np.ndarray, slacks: Optional[np.ndarray],
+                  prev: Optional[dict] = None) -> tuple:
+        """(the solver, its numeric arguments x0, p, lbx, ubx, lbg, ubg) of a solve from controls
+        u (M, N, 2) and scaled slacks (M, A, N) (FATROP takes no dual start: ``prev`` unused)."""
         cfg, built, lay = self.cfg, self.built, self.layout
         dt = cfg.horizon.dt
         lbx, ubx = built.lbx.copy(), built.ubx.copy()
         # u_0's rate bound against v0, folded into its velocity box (the same feasible set)
         lbx[lay.u[0, 0]] = np.maximum(cfg.v_min, step.v0 + np.asarray(cfg.accel_min) * dt)
         ubx[lay.u[0, 0]] = np.minimum(cfg.v_max, step.v0 + np.asarray(cfg.accel_max) * dt)
-        return dict(x0=np.clip(self.primal(u, slacks), lbx, ubx), p=self.pack(step), lbx=lbx, ubx=ubx,
-                    lbg=built.lbg, ubg=built.ubg)
+        return built.solver, dict(x0=np.clip(self.primal(u, slacks), lbx, ubx), p=self.pack(step), lbx=lbx,
+                                  ubx=ubx, lbg=built.lbg, ubg=built.ubg)
 
     def solve(self, step: StepData, u: np.ndarray, slacks: Optional[np.ndarray], prev: Optional[dict]) -> SolveResult:
         cfg, lay = self.cfg, self.layout
-        for name, value in self.arguments(step, u, slacks).items():
-            if name not in ("lbg", "ubg"):  # constant, bound once
-                self._in[name][:] = value
-        sol, err, seconds = _timed_call(self._call, stop_on_signal=False)
+        _, args = self.arguments(step, u, slacks)
+        if not (np.isfinite(args["p"]).all() and np.isfinite(args["x0"]).all()):
+            # FATROP does not stop when its evaluations return NaN (it was seen spinning for
+            # minutes past max_iter); IPOPT reports an error instead
+            return SolveResult(None, "numerical_error", "fatrop: not solved, non-finite problem data", -1, 0.0, None)
+        sol, err, seconds = _timed_call(lambda: self._bound(args), stop_on_signal=False)
         if sol is None:
             return SolveResult(None, "numerical_error", err, -1, seconds, None)
-        stats = self._buf.stats()
+        stats = self._bound.stats()
         flag = int(stats.get("fatrop", {}).get("return_flag", -1)) if stats.get("return_status") != -1 else -1
         status, name = fatrop_status(flag)
         xs, g = sol["x"], sol["g"]
