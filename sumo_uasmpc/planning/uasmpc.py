@@ -320,7 +320,11 @@ class UASMPC:
     def _worst(self, signed_margins: np.ndarray) -> float:
         """Worst margin of the paper's (unsigned) kind from signed ones: inside the overlap
         rectangle the signed margin is below -sqrt(beta) and the unsigned one equals it."""
-        return max(float(signed_margins.min()), -self._radius) if signed_margins.size else np.inf
+        return self._unsigned(float(signed_margins.min())) if signed_margins.size else np.inf
+
+    def _unsigned(self, signed_margin: float) -> float:
+        """The paper's (unsigned) margin of a signed one (clamped at -sqrt(beta))."""
+        return max(signed_margin, -self._radius)
 
     def _worst_margin(self, prob: _Problem, u: np.ndarray) -> float:
         return self._worst(self._margins(prob, u, signed=True))
@@ -469,8 +473,7 @@ class UASMPC:
             self._shifts = N  # nothing left to shift until the next successful solve
         log.info("UA-SMPC fallback %s (%s): %s", kind, status, message)
         # the violation of the plan driven, from the margins already computed when there are
-        # (the smallest signed margin, clamped as _worst clamps it)
-        violation = None if deepest is None else max(0.0, -max(deepest, -self._radius))
+        violation = None if deepest is None else max(0.0, -self._unsigned(deepest))
         plan = self._make_plan(prob, u, status, False, kind, res, message, violation)
         self._prev_plan = plan
         # the next solve starts from this plan (primal only: the old multipliers are stale)
