@@ -4,6 +4,7 @@
     python benchmarks/planner.py --agents 8 --modes 3 --steps 10 --json   # one JSON line
     python benchmarks/planner.py --solver ipopt --agents 8 --modes 3 --steps 10 --json
     python benchmarks/planner.py --recorded            # recorded closed-loop problems: infeasible-step cost
+    python benchmarks/planner.py --recorded --infeasible fallback --max-iter 20 --at-limit iterate
 
 Synthetic cells build the planner once (build time and keep-out kernel origin reported), then
 run ``--solves`` consecutive plan() calls in a scene where A agents move at constant velocity
@@ -160,18 +161,23 @@ def run_cell(agents: int, modes: int, steps: int, policy: str, solves: int, warm
     return out
 
 
-def run_recorded(solver: str, path: Path = RECORDED) -> dict:
+def run_recorded(solver: str, path: Path = RECORDED, infeasible: str = "least_violation", max_iter: int = 100,
+                 at_limit: str = "fallback") -> dict:
     """Replay the recorded closed-loop problems: ``warm`` = each episode's consecutive steps in
     order, warm-started as in closed loop (the first step of each chain is left out, it starts
     cold); ``cold`` = every problem after a reset. Solve time, iterations and Python share by
-    status, and the median cost of an infeasible ('violation') step over a feasible one."""
+    status, and the median cost of an infeasible ('violation') step over a feasible one.
+    ``infeasible``, ``max_iter`` and ``at_limit`` as ``UASMPCConfig``'s; with 'fallback' the steps are also
+    grouped by outcome ('driven': the solver's plan, 'fallback': shifted or brake) and
+    ``fallback_over_solved`` is the median cost of a fallback step over a solved one."""
     sys.path.insert(0, str(path.parent))
     from make_closed_loop_problems import unpack  # the fixture's own reader
 
     data = dict(np.load(path))
     info = data["ref_info"]
     planner = UASMPC(UASMPCConfig(horizon=Horizon(float(info[0, 0]), data["ref_velocities"].shape[1]),
-                                  solver=solver))
+                                  solver=solver, infeasible=infeasible, max_iter=max_iter,
+                                  at_limit=at_limit))
     chains: list[list[int]] = []
     last: dict[str, int] = {}
     for i, src in sorted(enumerate(data["source"]), key=lambda t: (str(t[1]).split(":")[0], int(str(t[1]).split(":")[1]))):
@@ -180,9 +186,11 @@ def run_recorded(solver: str, path: Path = RECORDED) -> dict:
             chains.append([])
         chains[-1].append(i)
         last[name] = int(step)
-    out = {"solver": solver, "problems": int(len(data["ego"]))}
+    out = {"solver": solver, "infeasible": infeasible, "max_iter": max_iter, "at_limit": at_limit,
+           "problems": int(len(data["ego"]))}
     for mode in ("warm", "cold"):
         by_status: dict[str, tuple[list, list, list]] = {}
+        by_outcome: dict[str, tuple[list, list, list]] = {}
         for chain in chains:
             planner.reset()
             for n, i in enumerate(chain):
@@ -191,10 +199,15 @@ def run_recorded(solver: str, path: Path = RECORDED) -> dict:
                 plan, ms, py = _timed_plan(planner, unpack(data, i), mode == "warm")
                 if mode == "warm" and n == 0:
                     continue
-                lists = by_status.setdefault(plan.status, ([], [], []))
-                for target, value in zip(lists, (ms, plan.iterations, py)):
-                    target.append(value)
+                outcome = "driven" if plan.fallback == "none" else "fallback"
+                for lists in (by_status.setdefault(plan.status, ([], [], [])),
+                              by_outcome.setdefault(outcome, ([], [], []))):
+                    for target, value in zip(lists, (ms, plan.iterations, py)):
+                        target.append(value)
         res = {status: _stats(*lists) for status, lists in sorted(by_status.items())}
+        res["by_outcome"] = {k: _stats(*lists) for k, lists in sorted(by_outcome.items())}
+        if "solved" in res and "fallback" in res["by_outcome"]:
+            res["fallback_over_solved"] = res["by_outcome"]["fallback"]["median_ms"] / res["solved"]["median_ms"]
         if "solved" in res and "violation" in res:
             res["violation_over_solved"] = res["violation"]["median_ms"] / res["solved"]["median_ms"]
             res["violation_over_solved_iterations"] = (res["violation"]["median_iterations"]
@@ -216,9 +229,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cold", action="store_true", help="with --json: cold instead of warm starts")
     ap.add_argument("--recorded", action="store_true",
                     help="replay the recorded closed-loop problems (cost of infeasible steps)")
+    ap.add_argument("--infeasible", default="least_violation", choices=["least_violation", "fallback"],
+                    help="with --recorded: the planner's infeasible policy (the closed loop's is fallback)")
+    ap.add_argument("--max-iter", type=int, default=100, help="with --recorded: the solver's iteration limit")
+    ap.add_argument("--at-limit", default="fallback", choices=["fallback", "iterate"],
+                    help="with --recorded: what a step at the iteration limit drives")
     args = ap.parse_args(argv)
+    if args.max_iter < 1:
+        ap.error("--max-iter must be >= 1")
     if args.recorded and not args.json and args.agents is None:
-        print(json.dumps(run_recorded(args.solver)))
+        print(json.dumps(run_recorded(args.solver, infeasible=args.infeasible, max_iter=args.max_iter,
+                                         at_limit=args.at_limit)))
         return 0
     grid_a = [args.agents] if args.agents is not None else [0, 2, 4, 8, 16]
     grid_m = [args.modes] if args.modes is not None else [1, 3, 5]
@@ -228,7 +249,8 @@ def main(argv: list[str] | None = None) -> int:
             ap.error("--json needs --agents, --modes and --steps")
         out = run_cell(grid_a[0], grid_m[0], grid_n[0], args.policy, args.solves, not args.cold, solver=args.solver)
         if args.recorded:
-            out["recorded"] = run_recorded(args.solver)
+            out["recorded"] = run_recorded(args.solver, infeasible=args.infeasible, max_iter=args.max_iter,
+                                           at_limit=args.at_limit)
         print(json.dumps(out))
         return 0
     print(f"UA-SMPC solve time [ms], solver={args.solver}, policy={args.policy}, "

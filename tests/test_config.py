@@ -124,3 +124,18 @@ def test_the_mode_rule_is_configurable_checked_and_reaches_the_learned_predictor
     cfg = load_config(default, [*base, "predictor.mode_rule=max=3", "predictor.calibration=fitted"])
     with pytest.raises(ConfigError, match="mode rule"):
         _make_predictor(cfg, long)
+
+
+def test_the_iteration_limit_policy_reaches_the_planner_and_is_checked():
+    from sumo_uasmpc.sim.loop import _make_planner
+    from sumo_uasmpc.types import Horizon
+
+    default = ROOT / "configs" / "default.yaml"
+    cfg = load_config(default)
+    assert (cfg.planner.max_iter, cfg.planner.at_limit) == (100, "fallback")
+    planner = _make_planner(load_config(default, ["planner.max_iter=20", "planner.at_limit=iterate"]),
+                            Horizon.named("short"))
+    assert (planner.config.max_iter, planner.config.at_limit) == (20, "iterate")
+    with pytest.raises(ConfigError) as err:
+        load_config(default, ["planner.at_limit=best"])
+    assert err.value.field == "planner.at_limit"

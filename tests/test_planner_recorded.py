@@ -250,3 +250,48 @@ def test_fatrop_is_not_started_on_non_finite_problem_data(tmp_path):
     """)
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-2000:]
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "fatrop"])
+def test_a_feasible_iterate_at_the_iteration_limit_is_driven_and_a_violating_one_falls_back(data, solver):
+    """With ``at_limit='iterate'``, at ``max_iter`` the solver's last iterate is driven when it
+    keeps out of every region (status 'max_iter', not a success, no fallback), else the
+    fallback drives. On the recorded problems, solved cold at a limit of 6 iterations: every
+    driven iterate keeps out (margins of the returned controls >= -violation_tol) and respects
+    the velocity box and the per-step change from the current velocity; every limit step that
+    falls back had a violating iterate; no solve runs past the limit; both cases occur."""
+    limit = 6
+    planner = make(data, solver=solver, infeasible="fallback", max_iter=limit, at_limit="iterate")
+    cfg, dt = planner.config, planner.config.horizon.dt
+    driven = fell_back = 0
+    for i in range(len(data["ego"])):
+        planner.reset()
+        inp = unpack(data, i)
+        plan = planner.plan(inp, warm_start=False)
+        assert plan.iterations <= limit + 1  # FATROP counts the initial point as an iteration
+        if plan.status != "max_iter":
+            continue
+        assert not plan.success
+        prob = planner._problem(inp)
+        if plan.fallback == "none":
+            driven += 1
+            u = plan.controls @ prob.rot  # world -> planner frame, (M, N, 2)
+            assert planner._worst_margin(prob, u) >= -cfg.violation_tol
+            assert plan.violation <= cfg.violation_tol
+            assert np.all(u >= np.asarray(cfg.v_min) - 1e-9) and np.all(u <= np.asarray(cfg.v_max) + 1e-9)
+            du = np.diff(np.concatenate([np.broadcast_to(prob.v0, (u.shape[0], 1, 2)), u], axis=1), axis=1)
+            assert np.all(du >= np.asarray(cfg.accel_min) * dt - 1e-9)
+            assert np.all(du <= np.asarray(cfg.accel_max) * dt + 1e-9)
+            np.testing.assert_allclose(plan.controls[:, 0], plan.controls[:1, 0].repeat(u.shape[0], 0), atol=1e-12)
+        else:
+            fell_back += 1
+            prob_iter = planner._backend.solve(prob.step, *_cold_arguments(planner, prob))
+            assert prob_iter.status == "max_iter"
+            assert planner._worst_margin(prob, planner._within_bounds(prob_iter.controls, prob.v0)) < -cfg.violation_tol
+    assert driven >= 5 and fell_back >= 3, (driven, fell_back)
+
+
+def _cold_arguments(planner: UASMPC, prob) -> tuple:
+    """The arguments of a cold solve after ``reset`` (as ``plan(warm_start=False)`` passes them)."""
+    u0, prev, margins = planner._initial_controls(prob, False)
+    return u0, planner.config.penalty * np.maximum(0.0, -margins), prev

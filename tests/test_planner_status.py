@@ -59,10 +59,13 @@ def test_plan_accepts_only_the_vocabulary():
 
 @pytest.mark.parametrize("solver", ["ipopt", "fatrop"])
 def test_iteration_limit_is_max_iter_for_both_solvers(solver):
-    planner = UASMPC(UASMPCConfig(horizon=Horizon(0.3, 10), a_max=2, modes=2, max_iter=1, solver=solver))
-    plan = planner.plan(_moving_scene(0, ego_at((0, 0), 0.0, 10.0)), warm_start=False)
-    assert plan.status == "max_iter" and plan.fallback == "brake" and not plan.success
-    assert plan.solver_message in ("Maximum_Iterations_Exceeded", "fatrop: MaxIterExceeded")
+    for at_limit, fallback in (("fallback", "brake"), ("iterate", "none")):
+        planner = UASMPC(UASMPCConfig(horizon=Horizon(0.3, 10), a_max=2, modes=2, max_iter=1, solver=solver,
+                                      at_limit=at_limit))
+        plan = planner.plan(_moving_scene(0, ego_at((0, 0), 0.0, 10.0)), warm_start=False)
+        # the scene leaves room: with 'iterate' the last iterate keeps out and is driven (not a success)
+        assert plan.status == "max_iter" and plan.fallback == fallback and not plan.success
+        assert plan.solver_message.split(";")[0] in ("Maximum_Iterations_Exceeded", "fatrop: MaxIterExceeded")
 
 
 @pytest.mark.parametrize("solver", ["ipopt", "fatrop"])

@@ -123,6 +123,7 @@ def lane_keeping() -> UASMPC:
         (dict(v_min=(5.0, 0.0), v_max=(1.0, 1.0)), "v_min"),
         (dict(accel_min=(1.0, -1.0)), "accel_min"),
         (dict(max_iter=0), "max_iter"),
+        (dict(at_limit="best"), "at_limit"),
         (dict(tol=0.0), "tol"),
         (dict(solver="snopt"), "solver"),
         (dict(solver="fatrop", policy="feedback"), "solver"),
@@ -495,7 +496,7 @@ def test_feedback_policy_reaches_the_same_optimum(seed):
 
 def test_iteration_limit_falls_back():
     """An iteration limit is a solver failure: the braking fallback (no previous plan), status
-    'max_iter' with IPOPT's own message, no exception."""
+    'max_iter' with IPOPT's own message, no exception (the default ``at_limit='fallback'``)."""
     planner = UASMPC(UASMPCConfig(horizon=H, a_max=2, modes=2, max_iter=1))
     inp = _moving_scene(0, ego_at((0, 0), 0.0, 10.0))
     plan = planner.plan(inp, warm_start=False)
@@ -503,6 +504,25 @@ def test_iteration_limit_falls_back():
     assert plan.status == "max_iter"
     assert plan.solver_message.startswith("Maximum_Iterations_Exceeded")
     assert plan.iterations == 1
+
+
+def test_iteration_limit_drives_a_feasible_iterate():
+    """With ``at_limit='iterate'`` an iteration limit is still not a convergence (success False,
+    status 'max_iter' with IPOPT's own message), but the last iterate, which keeps out of every
+    region here, is driven (no fallback) rather than the brake; the recorded-problem tests cover
+    the violating case."""
+    planner = UASMPC(UASMPCConfig(horizon=H, a_max=2, modes=2, max_iter=1, at_limit="iterate"))
+    inp = _moving_scene(0, ego_at((0, 0), 0.0, 10.0))
+    plan = planner.plan(inp, warm_start=False)
+    assert plan.status == "max_iter" and not plan.success
+    assert plan.solver_message.startswith("Maximum_Iterations_Exceeded")
+    assert plan.iterations == 1
+    prob = planner._problem(inp)
+    assert planner._worst_margin(prob, plan.controls @ prob.rot) >= -planner.config.violation_tol
+    assert plan.fallback == "none" and plan.violation <= planner.config.violation_tol
+    # not the braking fallback's speed profile
+    brake = 10.0 - planner.config.brake_decel * H.dt * np.arange(1, H.steps + 1)
+    assert not np.allclose(np.linalg.norm(plan.controls[0], axis=1), brake, atol=1e-3)
     assert plan.cost_terms["total"] > 0 and np.isfinite(plan.solve_time_ms)
 
 

@@ -171,7 +171,12 @@ class PlannerConfig(Strict):
     (docs/closed_loop.md). The planner library's own default stays 'least_violation' (a caller
     gets the plan); penalty: the exact penalty's weight; max_iter: the iteration limit, which
     is what bounds a solve (a time limit would make results depend on the machine's load:
-    max_cpu_time is only a safety net).
+    max_cpu_time is only a safety net); at_limit: what a step at that limit drives, 'fallback'
+    (default) or 'iterate' (the last iterate when it keeps out of every region, else the
+    fallback). ``max_iter: 20, at_limit: iterate`` bounds an infeasible step to about twice a
+    feasible one, at the price of more fallback steps with the learned predictors
+    (docs/closed_loop.md, "The iteration limit"); the default is unchanged because at 100
+    iterations driving the iterate measured no better.
     lateral_weight: the tracking weight across the reference path is ``lateral_weight`` x q
     (1: the paper's isotropic Q; 10 by default: with an isotropic Q the expected cost trades a
     metre off the lane for a metre of progress, and the plan left the road to pass stopped cars
@@ -196,6 +201,9 @@ class PlannerConfig(Strict):
     infeasible: Literal["least_violation", "fallback"] = "fallback"
     penalty: float = Field(default=1.0e5, gt=0, le=1e9, description="exact-penalty weight of the keep-out slacks")
     max_iter: int = Field(default=100, ge=1, le=10000, description="solver iteration limit per solve")
+    at_limit: Literal["fallback", "iterate"] = Field(
+        default="fallback", description="what a step at the iteration limit drives: the fallback, or the "
+                                        "solver's last iterate when it keeps out of every region")
     max_cpu_time: float = Field(default=5.0, gt=0, le=60,
                                 description="[s] IPOPT time limit per solve (a safety net: max_iter decides)")
     q: float = Field(default=1.0, gt=0, le=1e4, description="tracking weight Q (both axes) [1/m^2]")

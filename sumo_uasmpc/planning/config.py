@@ -10,11 +10,12 @@ import numpy as np
 
 from sumo_uasmpc.types import Horizon
 
-__all__ = ["UASMPCConfig", "SOLVERS", "INFEASIBLE_POLICIES", "EVALUATORS", "KEEPOUT_FRAMES"]
+__all__ = ["UASMPCConfig", "SOLVERS", "INFEASIBLE_POLICIES", "AT_LIMIT_POLICIES", "EVALUATORS", "KEEPOUT_FRAMES"]
 
 SOLVERS = ("ipopt", "fatrop")
 KEEPOUT_FRAMES = ("path", "current")
 INFEASIBLE_POLICIES = ("least_violation", "fallback")
+AT_LIMIT_POLICIES = ("fallback", "iterate")
 EVALUATORS = ("compiled", "interpreted")
 
 
@@ -59,6 +60,10 @@ class UASMPCConfig:
       infeasible: what a step whose best plan still violates a keep-out row by more than
       ``violation_tol`` returns: 'least_violation' (that plan, status 'violation'; needs a
       penalty) or 'fallback' (the previous plan shifted, else braking at ``brake_decel``).
+      at_limit: what a step that stops at ``max_iter`` (or IPOPT's time limit) drives: 'fallback'
+      (the previous plan shifted, else braking) or 'iterate' (the solver's last iterate when it
+      keeps out of every region within ``violation_tol``, else the fallback; with a low
+      ``max_iter`` this bounds a step's time; measured in docs/closed_loop.md).
       violation_tol: keep-out violation [Mahalanobis units] above which a plan counts as violating.
       brake_decel: deceleration of the braking fallback [m/s^2].
     Solver:
@@ -93,6 +98,7 @@ class UASMPCConfig:
     accel_max: tuple[float, float] = (3.0, 4.0)
     penalty: Optional[float] = 1.0e5
     infeasible: str = "least_violation"
+    at_limit: str = "fallback"
     violation_tol: float = 1e-3
     brake_decel: float = 3.0
     solver: str = "ipopt"
@@ -135,6 +141,7 @@ class UASMPCConfig:
         if self.penalty is not None and not (math.isfinite(self.penalty) and self.penalty > 0):
             raise ValueError(f"UASMPCConfig.penalty must be a finite number > 0 or None, got {self.penalty}")
         _choice("infeasible", self.infeasible, INFEASIBLE_POLICIES)
+        _choice("at_limit", self.at_limit, AT_LIMIT_POLICIES)
         if self.infeasible == "least_violation" and self.penalty is None:
             raise ValueError("UASMPCConfig.infeasible='least_violation' needs a penalty (the soft keep-out rows)")
         if not self.violation_tol >= 0:

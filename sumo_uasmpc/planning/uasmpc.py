@@ -55,8 +55,11 @@ Outcome of a step (``Plan.status`` / ``fallback``; ``plan`` never raises on solv
 the solver converged and the plan keeps out of every region: 'solved'. It converged but the
 plan violates a keep-out row by more than ``violation_tol``: 'violation', and with
 ``infeasible='least_violation'`` that plan is returned (success, its ``violation`` logged),
-with ``'fallback'`` the fallback is. The solver failed (iteration or time limit, numerical
-trouble): the fallback, i.e. the previous plan shifted by one step if there is one, it has
+with ``'fallback'`` the fallback is. The solver stopped at its iteration or time limit and
+``at_limit='iterate'``: its last iterate is driven if it keeps out of every region (status
+'max_iter' / 'time_limit', not a success, no fallback), else the fallback. The solver failed
+otherwise (a limit under ``at_limit='fallback'``, numerical trouble, reported infeasibility):
+the fallback, i.e. the previous plan shifted by one step if there is one, it has
 not been shifted N - 1 times already and it keeps out of the regions or goes no deeper into
 them than braking (smallest signed margin), else braking along the reference at ``brake_decel``. A
 signal during a solve raises ``SolveInterrupted`` (a ``KeyboardInterrupt``) instead.
@@ -77,6 +80,9 @@ from sumo_uasmpc.planning.config import UASMPCConfig
 from sumo_uasmpc.planning.keepout import ego_headings, overlap_geometry, reference_headings
 from sumo_uasmpc.planning.status import SolveInterrupted
 from sumo_uasmpc.types import Plan, PlannerInput
+
+#: statuses whose last iterate may be driven when it is feasible (``at_limit='iterate'``)
+_LIMITS = ("max_iter", "time_limit")
 
 log = logging.getLogger(__name__)
 
@@ -418,7 +424,30 @@ class UASMPC:
                 self._prev_plan, self._shifts = plan, 0
                 return plan
             message = f"{message}; keep-out violated by {violation:.3g}"
+        elif res.controls is not None and status in _LIMITS and cfg.at_limit == "iterate":
+            plan = self._feasible_iterate(prob, res, status, message)
+            if plan is not None:
+                return plan
         return self._fallback(inp, prob, status, message, res)
+
+    def _feasible_iterate(self, prob: _Problem, res: SolveResult, status: str, message: str) -> Optional[Plan]:
+        """The solver's last iterate at its iteration or time limit, as the plan to drive, when it
+        keeps out of every region (within ``violation_tol``) once moved into the control bounds;
+        else None. Such a plan is safe by the same test as a converged one, only not optimal; the
+        next step starts from it and goes on converging. So a low ``max_iter`` bounds a step's
+        time and only the slow solves whose iterate still violates become fallbacks (measured
+        in docs/closed_loop.md, "The iteration limit")."""
+        cfg = self.config
+        u = self._within_bounds(res.controls, prob.v0)  # an interior-point iterate may lie a hair outside
+        violation = max(0.0, -self._worst_margin(prob, u))
+        if violation > cfg.violation_tol:
+            return None
+        plan = self._make_plan(prob, u, status, False, "none", res,
+                               f"{message}; feasible iterate driven", violation)
+        warm = None if res.warm is None else {**res.warm, "violated": False}
+        self._prev_sol = {"u_world": plan.controls, "warm": warm}
+        self._prev_plan, self._shifts = plan, 0
+        return plan
 
     def _make_plan(self, prob: _Problem, u: np.ndarray, status: str, success: bool, fallback: str,
                    res: SolveResult, message: str, violation: Optional[float] = None) -> Plan:

@@ -88,7 +88,7 @@ def _make_planner(cfg: RunConfig, horizon: Horizon):
     q, r1, r2 = planner_weights(pc, horizon.dt)
     return UASMPC(UASMPCConfig(horizon=horizon, a_max=pc.a_max, modes=pc.modes, p=pc.p, alpha=pc.alpha,
                                policy=pc.policy, solver=pc.solver, infeasible=pc.infeasible, penalty=pc.penalty,
-                               max_iter=pc.max_iter, max_cpu_time=pc.max_cpu_time,
+                               max_iter=pc.max_iter, at_limit=pc.at_limit, max_cpu_time=pc.max_cpu_time,
                                lateral_weight=pc.lateral_weight, keepout_frame=pc.keepout_frame,
                                Q=(q, q), R1=(r1, r1), R2=(r2, r2)))
 
