@@ -392,7 +392,9 @@ class Plan:
     plan violates a keep-out row: the least-violation plan of an infeasible step); 'max_iter',
     'time_limit', 'infeasible', 'numerical_error' (the solver failed; see ``fallback``);
     success: True when the solver converged and its plan is the one returned;
-    fallback: ``'none'``, ``'shifted'`` (previous plan shifted by one step) or ``'brake'``;
+    fallback: ``'none'``, ``'shifted'`` (previous plan shifted by one step) or ``'brake'``
+    (``'none'`` with success False: the solver's last iterate at its limit, driven because it
+    keeps out of every region, under ``UASMPCConfig.at_limit='iterate'``);
     iterations: solver iterations; solve_time_ms: wall time of the solve [ms];
     cost_terms: {'tracking', 'control', 'smoothness', 'total'} of the returned plan;
     violation: the returned plan's largest keep-out violation, max over agents, modes and steps
