@@ -2,12 +2,14 @@
 
     python benchmarks/sweep.py [SWEEP.yaml] [--workers 1 2] [--json]
     python benchmarks/sweep.py --paper-sample [--workers 1 2]
+    python benchmarks/sweep.py --paper-sample --workers 2 --set planner.max_iter=20 --set planner.at_limit=iterate
 
 ``--paper-sample`` times a stratified 48-run sample of the paper grid
 (``configs/sweeps/paper.yaml`` on the standard suite, generated into a temporary folder): one
 run per suite scenario (every layout, manoeuvre and density), the 12 combinations of
 predictor x horizon x {lowest, highest alpha} each given to 4 scenarios drawn at random (seed
 0), and prints the projected wall time of the whole paper grid for each worker count.
+``--set KEY=VALUE`` (repeatable) adds a config override to every run of the sample.
 
 Runs the grid (default: configs/sweeps/smoke.yaml) once untimed so that the expert
 trajectories are cached (a real sweep pays for them once per scenario and seed), then once per
@@ -42,11 +44,14 @@ PAPER = ROOT / "configs" / "sweeps" / "paper.yaml"
 SUITE = ROOT / "configs" / "suites" / "standard.yaml"
 
 
-def paper_sample(tmp: Path, seed: int = 0):
-    """(the stratified sample of the paper grid, the whole grid's run count); see the docstring."""
+def paper_sample(tmp: Path, seed: int = 0, overrides: tuple[str, ...] = ()):
+    """(the stratified sample of the paper grid, the whole grid's run count); see the docstring.
+    ``overrides``: 'key=value' config overrides added to the sweep's ``set``."""
+    from sumo_uasmpc.config import parse_overrides
     from sumo_uasmpc.scenarios import generate_suite
 
     spec = yaml.safe_load(PAPER.read_text())
+    spec["set"] = {**(spec.get("set") or {}), **dict(parse_overrides(list(overrides)))}
     suite_dir = tmp / "standard"
     generate_suite(SUITE, suite_dir)
     spec.update(name="paper-sample", base=str(ROOT / "configs" / "default.yaml"),
@@ -72,13 +77,17 @@ def main() -> None:
     parser.add_argument("--no-warmup", action="store_true", help="skip the untimed expert-caching pass")
     parser.add_argument("--paper-sample", action="store_true",
                         help="a stratified 48-run sample of configs/sweeps/paper.yaml; project the whole grid")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="with --paper-sample: a config override for every run (repeatable)")
     parser.add_argument("--json", action="store_true", help="one JSON line")
     args = parser.parse_args()
+    if args.overrides and not args.paper_sample:
+        parser.error("--set needs --paper-sample (put overrides of a sweep file in its 'set')")
 
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_sweep_") as tmp:
         if args.paper_sample:
-            sweep, grid_runs = paper_sample(Path(tmp))
+            sweep, grid_runs = paper_sample(Path(tmp), overrides=tuple(args.overrides))
         else:
             sweep, grid_runs = load_sweep(args.sweep), None
         n = len(sweep.runs)
