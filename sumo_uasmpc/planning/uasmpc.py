@@ -418,11 +418,8 @@ class UASMPC:
             if violation > cfg.violation_tol:
                 status = "violation"
             if status == "solved" or cfg.infeasible == "least_violation":
-                plan = self._make_plan(prob, res.controls, status, True, "none", res, message, violation)
-                warm = None if res.warm is None else {**res.warm, "violated": status == "violation"}
-                self._prev_sol = {"u_world": plan.controls, "warm": warm}
-                self._prev_plan, self._shifts = plan, 0
-                return plan
+                return self._adopt(self._make_plan(prob, res.controls, status, True, "none", res, message, violation),
+                                   res, status == "violation")
             message = f"{message}; keep-out violated by {violation:.3g}"
         elif res.controls is not None and status in _LIMITS and cfg.at_limit == "iterate":
             plan = self._feasible_iterate(prob, res, status, message)
@@ -442,9 +439,14 @@ class UASMPC:
         violation = max(0.0, -self._worst_margin(prob, u))
         if violation > cfg.violation_tol:
             return None
-        plan = self._make_plan(prob, u, status, False, "none", res,
-                               f"{message}; feasible iterate driven", violation)
-        warm = None if res.warm is None else {**res.warm, "violated": False}
+        return self._adopt(self._make_plan(prob, u, status, False, "none", res,
+                                           f"{message}; feasible iterate driven", violation), res, False)
+
+    def _adopt(self, plan: Plan, res: SolveResult, violated: bool) -> Plan:
+        """Record a plan of the solver's as the one driven: the next step is warm-started from
+        it (with the solve's warm data; ``violated`` picks IPOPT's restart instance) and a later
+        fallback shifts it."""
+        warm = None if res.warm is None else {**res.warm, "violated": violated}
         self._prev_sol = {"u_world": plan.controls, "warm": warm}
         self._prev_plan, self._shifts = plan, 0
         return plan
