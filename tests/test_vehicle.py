@@ -85,6 +85,40 @@ def test_plan_curve_is_the_rear_axle_tractrix():
     np.testing.assert_allclose(curve.curvature[inner], 1.0 / rear_radius, rtol=0.03)
 
 
+def test_plan_curve_spline_and_window_equal_a_direct_fit():
+    """The cached linear-weights spline equals scipy's clamped cubic spline fitted directly to
+    the plan (to rounding), and a curve sampled over its first ``duration`` seconds has every
+    sample of the whole curve but the last (random curved plans, both horizons' dt)."""
+    from scipy.interpolate import CubicSpline
+
+    from sumo_uasmpc.sim.vehicle import CURVE_SAMPLE
+
+    rng = np.random.default_rng(3)
+    for plan_dt in (0.3, 0.8):
+        for _ in range(5):
+            v = rng.uniform(0.0, 15.0, size=(10, 2)) * np.array([1.0, 0.3])
+            pos = np.vstack([[0.0, 0.0], np.cumsum(v * plan_dt, axis=0)])
+            state = VehicleState.from_center(pos[0], float(rng.uniform(-0.2, 0.2)), float(rng.uniform(0, 15)), P)
+            state = VehicleState(state.x, state.y, state.heading, state.speed, 0.0, 0.1, state.speed * 0.1 / 2.8)
+            whole = plan_curve(pos, plan_dt, state, P, v)
+            t = np.arange(0.0, 10 * plan_dt + 1e-9, CURVE_SAMPLE)
+            direct = CubicSpline(plan_dt * np.arange(11), pos, axis=0,
+                                 bc_type=((1, state.center_velocity(P)), (2, np.zeros(2))))(t)
+            d = P.rear_axle_to_center
+            np.testing.assert_allclose(whole.t, t)
+            # the centre, d ahead of the rear axle along the heading, is the direct spline's
+            centre = whole.xy + d * np.stack([np.cos(whole.heading), np.sin(whole.heading)], axis=1)
+            np.testing.assert_allclose(centre[1:], direct[1:], atol=1e-9)
+            part = plan_curve(pos, plan_dt, state, P, v, duration=1.2)
+            n = len(part.t)
+            assert n == 25
+            for field in ("t", "xy", "heading", "speed", "s"):
+                np.testing.assert_allclose(getattr(part, field), getattr(whole, field)[:n], atol=1e-12, err_msg=field)
+            # the last sample's forward difference is cut off (what the window's end is for)
+            np.testing.assert_allclose(part.curvature[:-1], whole.curvature[:n - 1], atol=1e-12)
+            np.testing.assert_allclose(part.accel[:-1], whole.accel[:n - 1], atol=1e-9)
+
+
 def _ring(radius: float) -> np.ndarray:
     lead = np.stack([np.linspace(-60.0, 0.0, 30), np.full(30, -radius)], axis=1)
     a = np.linspace(-math.pi / 2, 1.5 * math.pi, 200)[1:]

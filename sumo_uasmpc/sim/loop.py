@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -246,10 +247,16 @@ def footprint_contacts(obs: Observation) -> list[int]:
     from sumo_uasmpc.metrics.geometry import footprint, footprints
 
     e = obs.ego
-    ego_fp = footprint(e.position[0], e.position[1], e.heading, e.length, e.width)
     arr = np.array([(a.position[0], a.position[1], a.heading, a.length, a.width) for a in obs.agents])
-    others = footprints(arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], arr[:, 4])
-    return [i for i, o in enumerate(others) if ego_fp.intersects(o)]
+    # two rectangles can touch only if their circumscribed circles do: polygons for those alone
+    reach = 0.5 * (math.hypot(e.length, e.width) + np.hypot(arr[:, 3], arr[:, 4])) + 1e-6
+    near = np.flatnonzero(np.hypot(arr[:, 0] - e.position[0], arr[:, 1] - e.position[1]) <= reach)
+    if len(near) == 0:
+        return []
+    ego_fp = footprint(e.position[0], e.position[1], e.heading, e.length, e.width)
+    sub = arr[near]
+    others = footprints(sub[:, 0], sub[:, 1], sub[:, 2], sub[:, 3], sub[:, 4])
+    return [int(i) for i, o in zip(near, others) if ego_fp.intersects(o)]
 
 
 @dataclass

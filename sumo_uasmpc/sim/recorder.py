@@ -15,7 +15,7 @@ Files are written with ``sumo_uasmpc.files`` (atomically).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Optional
 
 import pandas as pd
@@ -119,7 +119,8 @@ class EpisodeRecorder:
 
     def steps_frame(self) -> pd.DataFrame:
         cols = list(StepRecord.__dataclass_fields__)
-        return pd.DataFrame([asdict(s) for s in self.steps], columns=cols)
+        # the fields are scalars and strings: the instance dict is the record (asdict deep-copies)
+        return pd.DataFrame.from_records([vars(s) for s in self.steps], columns=cols)
 
     def agents_frame(self) -> pd.DataFrame:
         cols = ["t", "agent_id", "x", "y", "heading", "speed", "vx", "vy", "length", "width", "vclass"]

@@ -31,6 +31,7 @@ centre along the heading.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 from typing import Optional
@@ -200,8 +201,25 @@ CURVE_SAMPLE = 0.05
 _STILL = 0.05
 
 
+@functools.lru_cache(maxsize=32)
+def _spline_weights(knots: int, plan_dt: float, samples: int) -> np.ndarray:
+    """(samples, knots + 1) W with spline(k CURVE_SAMPLE) = W @ [y_0 .. y_{knots-1}, v_0]: the
+    cubic spline through values y_i at times i plan_dt with first derivative v_0 at t = 0 and
+    zero second derivative at the end, evaluated at the samples (column j: the spline of the
+    j-th unit data vector; the spline is linear in the data, so W @ data is the same spline)."""
+    times = plan_dt * np.arange(knots)
+    t = CURVE_SAMPLE * np.arange(samples)
+    unit = np.eye(knots + 1)
+    out = np.empty((samples, knots + 1))
+    for j in range(knots + 1):
+        spline = CubicSpline(times, unit[j, :knots], bc_type=((1, unit[j, knots]), (2, 0.0)))
+        out[:, j] = spline(t)
+    out.flags.writeable = False
+    return out
+
+
 def plan_curve(positions: np.ndarray, plan_dt: float, state: VehicleState, params: VehicleParams,
-               controls: Optional[np.ndarray] = None) -> PlannedCurve:
+               controls: Optional[np.ndarray] = None, duration: Optional[float] = None) -> PlannedCurve:
     """The rear-axle reference through one mode's planned centre positions.
 
     positions: (N + 1, 2) [m] planned footprint-centre positions at times k * plan_dt (row 0 =
@@ -215,18 +233,26 @@ def plan_curve(positions: np.ndarray, plan_dt: float, state: VehicleState, param
     a car's rear axle does. Headings point from R to P; curvature is dheading/ds of R.
     controls: (N, 2) [m/s] the mode's planned velocities; with them the speed profile runs
     through (k dt, |u_{k-1}|) from the current speed (see the comment below), else it is the
-    rear axle's speed along the tractrix.
+    rear axle's speed along the tractrix. duration [s]: sample only the first ``duration``
+    seconds of the plan (None: all of it); every sample is the same as in the whole curve
+    (the spline is fitted to the whole plan, and the tractrix runs forward from the rear axle)
+    except the last one's curvature and tractrix speed (forward differences), so sample a
+    little past what is read.
     """
     pos = np.asarray(positions, dtype=float)
-    times = plan_dt * np.arange(len(pos))
+    t_end = plan_dt * (len(pos) - 1)
+    if duration is not None:
+        t_end = min(t_end, float(duration))
+    t = np.arange(0.0, t_end + 1e-9, CURVE_SAMPLE)
     velocity = state.center_velocity(params)
-    spline = CubicSpline(times, pos, axis=0, bc_type=((1, velocity), (2, np.zeros(2))))
-    t = np.arange(0.0, times[-1] + 1e-9, CURVE_SAMPLE)
-    centre = spline(t)
+    # the spline is linear in its data (the positions and the clamped end velocity): one
+    # cached matrix per plan size and sampling instead of a spline fit per step
+    weights = _spline_weights(len(pos), float(plan_dt), len(t))
+    centre = weights @ np.vstack([pos, velocity])  # (K, 2)
     d = params.rear_axle_to_center
     rx, ry = (float(v) for v in state.rear_axle())
     rear_l, heading_l = [(rx, ry)], [float(state.heading)]
-    cl = centre.tolist()  # plain floats: this loop runs every step, over up to 160 samples
+    cl = centre.tolist()  # plain floats: this loop runs every step
     for k in range(1, len(cl)):  # the tractrix: the rear axle trails the centre at distance d
         cx, cy = cl[k]
         ox, oy = cx - rx, cy - ry
@@ -323,6 +349,13 @@ class Tracker:
         self._last_accel = 0.0  # [m/s^2] the previous command (jerk limit)
         if self.params.horizon < 1:
             raise ValueError("TrackerParams.horizon must be >= 1")
+
+    @property
+    def lookahead(self) -> float:
+        """[s] how far ahead of now :meth:`command` reads a curve (the speed preview and the
+        LQR horizon), plus two samples for the finite differences at its end."""
+        tp = self.params
+        return max(tp.speed_preview, self.dt * tp.horizon) + 2.0 * CURVE_SAMPLE
 
     def _steering_rate(self, e0: np.ndarray, speeds: np.ndarray, kappas: np.ndarray) -> float:
         """u_0 of the finite-horizon LQR: e0 (3,) initial errors; speeds, kappas (H,)."""
@@ -428,7 +461,8 @@ class EgoVehicle:
     def drive(self, positions: np.ndarray, plan_dt: float, controls: Optional[np.ndarray] = None) -> VehicleState:
         """One step along a mode's planned centre positions (N + 1, 2) [m] and, if given, its
         planned velocities (N, 2) [m/s] (the speed profile to follow)."""
-        curve = plan_curve(positions, plan_dt, self.state, self.params, controls)
+        # only the part the tracker reads: a long-horizon plan is 8 s, 160 samples of tractrix
+        curve = plan_curve(positions, plan_dt, self.state, self.params, controls, self.tracker.lookahead)
         accel, rate = self.tracker.command(self.state, curve)
         self.state = self.bicycle.step(self.state, accel, rate, self.dt)
         return self.state
