@@ -3,6 +3,7 @@
     python benchmarks/sweep.py [SWEEP.yaml] [--workers 1 2] [--json]
     python benchmarks/sweep.py --paper-sample [--workers 1 2]
     python benchmarks/sweep.py --paper-sample --workers 2 --set planner.max_iter=20 --set planner.at_limit=iterate
+    python benchmarks/sweep.py --workers 2 --runs-per-worker 1      # a fresh process per run
 
 ``--paper-sample`` times a stratified 48-run sample of the paper grid
 (``configs/sweeps/paper.yaml`` on the standard suite, generated into a temporary folder): one
@@ -10,6 +11,8 @@ run per suite scenario (every layout, manoeuvre and density), the 12 combination
 predictor x horizon x {lowest, highest alpha} each given to 4 scenarios drawn at random (seed
 0), and prints the projected wall time of the whole paper grid for each worker count.
 ``--set KEY=VALUE`` (repeatable) adds a config override to every run of the sample.
+``--runs-per-worker N`` sets how many runs a worker process does before a fresh one replaces it
+(the sweep's default, or 1 for a process per run: the cost of the workers' start-up).
 
 Runs the grid (default: configs/sweeps/smoke.yaml) once untimed so that the expert
 trajectories are cached (a real sweep pays for them once per scenario and seed), then once per
@@ -79,6 +82,8 @@ def main() -> None:
                         help="a stratified 48-run sample of configs/sweeps/paper.yaml; project the whole grid")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="with --paper-sample: a config override for every run (repeatable)")
+    parser.add_argument("--runs-per-worker", type=int, default=None, metavar="N",
+                        help="runs per worker process before a fresh one (default: the sweep's; 1: a process per run)")
     parser.add_argument("--json", action="store_true", help="one JSON line")
     args = parser.parse_args()
     if args.overrides and not args.paper_sample:
@@ -95,7 +100,8 @@ def main() -> None:
             run_sweep(sweep, Path(tmp) / "warmup", workers=max(args.workers), progress=False)
         for w in args.workers:
             load0 = os.getloadavg()[0]
-            out = run_sweep(sweep, Path(tmp) / f"w{w}", workers=w, progress=False)
+            out = run_sweep(sweep, Path(tmp) / f"w{w}", workers=w, progress=False,
+                            runs_per_worker=args.runs_per_worker)
             table = out.table
             rows.append({
                 "workers": w,

@@ -279,6 +279,9 @@ CASES: list[tuple[list[str], str]] = [
     (["sweep", SWEEP, "--timeout", "inf", "--out", "{out}"], "--timeout"),
     (["sweep", SWEEP, "--timeout", "-1", "--out", "{out}"], "--timeout"),
     (["sweep", SWEEP, "--address", "x:1", "--out", "{out}"], "--address: only valid with --backend ray"),
+    (["sweep", SWEEP, "--runs-per-worker", "0", "--out", "{out}"], "--runs-per-worker: must be >= 1"),
+    (["sweep", SWEEP, "--backend", "ray", "--runs-per-worker", "2", "--out", "{out}"],
+     "--runs-per-worker: only valid with --backend local"),
     # report
     (["report", "{bad}/nowhere"], "results.parquet: no results table"),
     (["report", "{bad}/sw_corrupt", "--out", "{out}"], "sw_corrupt/results.parquet: not a readable Parquet table"),

@@ -144,7 +144,7 @@ def test_smoke_sweep_end_to_end_with_two_workers(tmp_path, capsys):
     for col in ("package_version", "sumo_version", "python_version", "wall_time_s", "run_time_s",
                 "process_time_s", "started_at", "density", "min_ttc_s", *(c for c in COLS if c != TTC_SHARE)):
         assert df[col].notna().all(), col
-    assert df["worker"].nunique() == 8  # one fresh process per run
+    assert df["worker"].nunique() == 2  # two worker processes, each doing runs one after the other
     assert main(["report", str(out)]) == 0
     _check_against_pandas(df, out / "report")
 

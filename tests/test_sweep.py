@@ -248,6 +248,34 @@ def test_failing_runs_are_recorded_and_the_others_finish(tmp_path, capsys):
     assert all(after[i]["status"] == "failed" for i in raise_ids)
 
 
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_a_worker_runs_several_runs_gives_their_results_and_is_replaced_after_a_failure(tmp_path):
+    """One worker, up to 10 runs each: the two good runs and the first failing one share a
+    process, the failure retires it and the second failing run gets a fresh one; the run done
+    by a used worker is step for step the run a fresh process per run gives."""
+    path = _sweep_file(tmp_path, {"scenario.ego_route": [[], ["no_such_edge"]], "seed": [0, 1]})
+    runs = [r.run_id for r in load_sweep(path).runs]  # ok seed 0, ok seed 1, bad seed 0, bad seed 1
+    used, fresh = tmp_path / "used", tmp_path / "fresh"
+    assert main(["sweep", str(path), "--workers", "1", "--runs-per-worker", "10", "--out", str(used), "--quiet"]) == 1
+    assert main(["sweep", str(path), "--workers", "1", "--runs-per-worker", "1", "--out", str(fresh), "--quiet"]) == 1
+    rec_used, rec_fresh = _records(used), _records(fresh)
+    pid = {i: rec_used[i]["worker"] for i in runs}
+    assert [rec_used[i]["status"] for i in runs] == ["ok", "ok", "failed", "failed"]
+    assert pid[runs[0]] == pid[runs[1]] == pid[runs[2]] != pid[runs[3]]
+    assert len({rec_fresh[i]["worker"] for i in runs}) == 4  # a fresh process per run
+    timing = ["observe_ms", "predict_ms", "plan_ms", "sumo_ms"]
+    for i in runs[:2]:
+        a = pd.read_parquet(used / "runs" / i / "steps.parquet").drop(columns=timing)
+        b = pd.read_parquet(fresh / "runs" / i / "steps.parquet").drop(columns=timing)
+        pd.testing.assert_frame_equal(a, b)
+        sa, sb = rec_used[i]["summary"], rec_fresh[i]["summary"]
+        clocks = {"wall_time_s", "real_time_factor", "plan_time_ms_median", "plan_time_ms_p95",
+                  "predict_time_ms_median"}
+        assert {k: v for k, v in sa.items() if k not in clocks} == {k: v for k, v in sb.items() if k not in clocks}
+    assert rec_used[runs[3]]["error"] == rec_fresh[runs[3]]["error"]
+
+
 def _children(pid: int) -> set[int]:
     out = set()
     for stat in Path("/proc").glob("[0-9]*/stat"):

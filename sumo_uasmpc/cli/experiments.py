@@ -27,6 +27,8 @@ FPS_MAX = 100.0
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``sweep``, ``report`` and ``render`` parsers."""
+    from sumo_uasmpc.experiments.local import DEFAULT_RUNS_PER_WORKER  # standard library only
+
     sweep = sub.add_parser("sweep", help="run a grid of episodes (resumable)",
                            description="Run every grid point of a sweep file; finished runs are skipped.")
     sweep.add_argument("sweep_file", type=Path, help="sweep YAML (base config + grid)")
@@ -38,6 +40,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     sweep.add_argument("--out", type=Path, help="result folder (default: sweeps/<sweep name>)")
     sweep.add_argument("--retry-failed", action="store_true", help="run failed runs again")
     sweep.add_argument("--timeout", type=float, help="[s] kill a run after this long")
+    sweep.add_argument("--runs-per-worker", type=int, metavar="N",
+                       help="local backend: runs a worker process does before a fresh one replaces it "
+                            f"(default {DEFAULT_RUNS_PER_WORKER}; 1: a fresh process per run; a failed run "
+                            "always retires its worker)")
     sweep.add_argument("--quiet", action="store_true", help="no progress bar")
     sweep.set_defaults(handler=_cmd_sweep)
 
@@ -80,6 +86,10 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         raise BadInput("--address: only valid with --backend ray")
     if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
         raise BadInput(f"--timeout: must be a finite number > 0 s (got {args.timeout})")
+    if args.runs_per_worker is not None and args.runs_per_worker < 1:
+        raise BadInput(f"--runs-per-worker: must be >= 1 (got {args.runs_per_worker})")
+    if args.runs_per_worker is not None and args.backend != "local":
+        raise BadInput("--runs-per-worker: only valid with --backend local (Ray starts a process per run)")
     if args.backend == "ray" and importlib.util.find_spec("ray") is None:
         raise BadInput("--backend ray: Ray is not installed (pip install 'sumo-uasmpc[ray]')")
     out = args.out or Path("sweeps") / sweep.name
@@ -88,7 +98,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     args.interrupt_note = f"every finished run is kept in {out}/; run the same command again to resume"
     try:
         outcome = run_sweep(sweep, out, backend=args.backend, workers=args.workers, address=args.address,
-                            retry_failed=args.retry_failed, timeout=args.timeout, progress=not args.quiet)
+                            retry_failed=args.retry_failed, timeout=args.timeout, progress=not args.quiet,
+                            runs_per_worker=args.runs_per_worker)
     except (StoreLocked, RayUnavailable) as exc:
         raise BadInput(str(exc)) from None
     failed = outcome.failed_total

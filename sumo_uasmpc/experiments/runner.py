@@ -56,12 +56,15 @@ def run_sweep(
     retry_failed: bool = False,
     timeout: Optional[float] = None,
     progress: bool = True,
+    runs_per_worker: Optional[int] = None,
 ) -> SweepOutcome:
     """Run every unfinished run of ``sweep`` into ``out`` (see ``store`` for the layout).
 
     Finished runs (a ``record.json`` exists) are skipped; failed ones too unless
     ``retry_failed``. ``workers``: parallel runs (default: the cores; for Ray without
-    ``address``, the CPUs of the local Ray). ``timeout`` [s] per run. Raises ``StoreLocked`` if
+    ``address``, the CPUs of the local Ray). ``timeout`` [s] per run. ``runs_per_worker``
+    (local backend): runs a worker process does before a fresh one replaces it (default
+    ``local.DEFAULT_RUNS_PER_WORKER``; 1: a fresh process per run). Raises ``StoreLocked`` if
     another sweep writes into ``out``, ``RayUnavailable`` if Ray is missing or unreachable (both
     before anything is written). A ``KeyboardInterrupt`` (SIGINT, SIGTERM) stops the workers and
     propagates; every run recorded until then is kept, and the same call resumes.
@@ -76,11 +79,11 @@ def run_sweep(
             stack.enter_context(ray_session(address, workers))
         elif backend != "local":
             raise ValueError(f"unknown backend {backend!r}")
-        return _run(sweep, out, backend, workers, retry_failed, timeout, progress, t_start)
+        return _run(sweep, out, backend, workers, retry_failed, timeout, progress, t_start, runs_per_worker)
 
 
 def _run(sweep: Sweep, out: Path | str, backend: str, workers: Optional[int], retry_failed: bool,
-         timeout: Optional[float], progress: bool, t_start: float) -> SweepOutcome:
+         timeout: Optional[float], progress: bool, t_start: float, runs_per_worker: Optional[int]) -> SweepOutcome:
     """``run_sweep`` once the backend is reachable."""
     from tqdm import tqdm
 
@@ -135,7 +138,10 @@ def _run(sweep: Sweep, out: Path | str, backend: str, workers: Optional[int], re
             if tasks and backend == "local":
                 from sumo_uasmpc.experiments.local import run_local
 
-                run_local(tasks, on_record, workers=workers, timeout=timeout)
+                from sumo_uasmpc.experiments.local import DEFAULT_RUNS_PER_WORKER
+
+                run_local(tasks, on_record, workers=workers, timeout=timeout,
+                          runs_per_worker=runs_per_worker or DEFAULT_RUNS_PER_WORKER)
             elif tasks:
                 from sumo_uasmpc.experiments.ray_backend import run_ray
 

@@ -199,8 +199,9 @@ def results_frame(records: Iterable[dict[str, Any]], keys: list[str]) -> pd.Data
     """The results table: ``run_id, status, error``, the swept keys (dotted names), ``density``,
     every summary metric (union over runs; NaN/None where a run has none, e.g. a failed run),
     timings (``started_at``, ``finished_at`` ISO UTC; ``run_time_s`` episode, ``process_time_s``
-    whole worker, ``cpu_time_s`` worker CPU [s]; ``peak_rss_mb`` [MB] worker peak memory;
-    ``worker`` host:pid) and provenance (package, SUMO, git, Python, config hash).
+    the run in its worker, from dispatch to record (a fresh worker's start-up included),
+    ``cpu_time_s`` the worker's CPU over the run [s]; ``peak_rss_mb`` [MB] the worker's peak
+    memory so far; ``worker`` host:pid) and provenance (package, SUMO, git, Python, config hash).
     Rows are sorted by ``run_id``."""
     rows = [record_row(r, keys) for r in records]
     if not rows:

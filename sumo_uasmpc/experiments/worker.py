@@ -1,8 +1,9 @@
 """One sweep run inside a worker process: run the episode, return its record.
 
-Both backends call :func:`execute_run` in a process of their own (a spawned process for the
-local backend, a Ray worker with ``max_calls=1`` for Ray): libsumo holds one simulation per
-process in global state, so a run never shares its process with another run.
+Both backends call :func:`execute_run` in a process of their own (a spawned worker process
+for the local backend, which runs several runs one after the other and is replaced after a
+failed one; a Ray worker with ``max_calls=1`` for Ray): libsumo holds one simulation per
+process in global state, so two runs never share a process at the same time.
 
 A record is a JSON-able dict: ``run_id``, ``status`` ('ok' | 'failed'), ``error`` (the reason,
 '' when ok), ``params`` (the swept values), ``summary`` (the episode's ``summary.json``, empty
@@ -82,7 +83,8 @@ def _now() -> str:
 
 
 def _peak_rss_mb() -> Optional[float]:
-    """Peak resident memory of this worker process [MB] (libsumo runs in-process, so SUMO is in it)."""
+    """Peak resident memory of this worker process so far [MB] (libsumo runs in-process, so
+    SUMO is in it; a worker that ran earlier runs includes their peaks)."""
     try:
         import resource
 
@@ -93,8 +95,9 @@ def _peak_rss_mb() -> Optional[float]:
 
 
 def _cpu_time_s() -> Optional[float]:
-    """CPU time [s] (user + system) of this worker process so far: with one thread per worker,
-    cpu/wall well below 1 means the cores are shared with other work."""
+    """CPU time [s] (user + system) of this worker process so far (a run's record has the
+    difference over the run: with one thread per worker, cpu/wall well below 1 means the
+    cores are shared with other work)."""
     try:
         import resource
 
@@ -123,7 +126,7 @@ def execute_run(task: RunTask) -> dict[str, Any]:
     from sumo_uasmpc.sumo.runtime import sumo_version
 
     out = Path(task.out_dir)
-    started, t0 = _now(), time.perf_counter()
+    started, t0, cpu0 = _now(), time.perf_counter(), _cpu_time_s()
     status, error, summary = "ok", "", {}
     try:
         result = run_episode(cfg, out, progress=False)
@@ -150,7 +153,7 @@ def execute_run(task: RunTask) -> dict[str, Any]:
         "density": _density(out),
         "timings": {"started_at": started, "finished_at": _now(),
                     "run_time_s": time.perf_counter() - t0, "peak_rss_mb": _peak_rss_mb(),
-                    "cpu_time_s": _cpu_time_s()},
+                    "cpu_time_s": None if cpu0 is None else _cpu_time_s() - cpu0},
         "worker": f"{socket.gethostname()}:{os.getpid()}",
         "provenance": provenance,
     }

@@ -447,10 +447,23 @@ class _Loop:
         )
 
 
+class _NoBar:
+    """The progress bar of an episode that shows none. (A disabled tqdm still makes tqdm's
+    multiprocessing lock, a named semaphore that a sweep worker killed mid-run would leak.)"""
+
+    def update(self, n: float) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
 def _progress_bar(show: bool, total: float):
+    if not show:
+        return _NoBar()
     from tqdm import tqdm
 
-    return tqdm(total=round(total, 1), unit="sim s", disable=not show, leave=False,
+    return tqdm(total=round(total, 1), unit="sim s", leave=False,
                 bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} sim s [{elapsed}<{remaining}]")
 
 
