@@ -266,15 +266,19 @@ def evaluate_predictors(
         if name != "constant_velocity":
             rows += [(f"{name}[{r.label()}]", name, False, r) for r in mode_rules]
     out: dict[str, dict] = {}
+    raw_of: dict[tuple, tuple] = {}  # (predictor, mode rule) -> its uncalibrated forecasts
     for row, name, cal, rule in tqdm(rows, desc="evaluate", unit="row", disable=not progress):
         preds, scales = predictions_for(name, batch, checkpoints, cal, rule, cv_calibration)
+        if not cal:
+            raw_of[(name, rule)] = preds
         out[row] = _metrics(preds, gts, batch, ece_samples, seed)
         if cal:
             from sumo_uasmpc.prediction.calibration import LEVELS
 
             record = calibration_record(name, batch, checkpoints, rule, cv_calibration)
-            if record.method == LEVELS:
-                raw, _ = predictions_for(name, batch, checkpoints, False, rule, cv_calibration)
+            if record.method == LEVELS:  # the raw forecasts, made once (the model is run once per row)
+                raw = raw_of.get((name, rule)) or predictions_for(name, batch, checkpoints, False, rule,
+                                                                   cv_calibration)[0]
                 out[row] = _level_map_metrics(out[row], raw, gts, record, ece_samples, seed)
         if alphas and row == name:
             out[row]["ECE_by_alpha"] = ece_by_alpha(preds, gts, alphas, ece_samples, seed)
