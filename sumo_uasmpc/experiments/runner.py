@@ -136,9 +136,7 @@ def _run(sweep: Sweep, out: Path | str, backend: str, workers: Optional[int], re
 
         try:
             if tasks and backend == "local":
-                from sumo_uasmpc.experiments.local import run_local
-
-                from sumo_uasmpc.experiments.local import DEFAULT_RUNS_PER_WORKER
+                from sumo_uasmpc.experiments.local import DEFAULT_RUNS_PER_WORKER, run_local
 
                 run_local(tasks, on_record, workers=workers, timeout=timeout,
                           runs_per_worker=runs_per_worker or DEFAULT_RUNS_PER_WORKER)
