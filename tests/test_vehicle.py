@@ -199,3 +199,36 @@ def test_tracker_keeps_the_centre_acceleration_comfortable_when_pulling_away_thr
     assert max(uncapped) > 2.4
     assert max(capped) <= TrackerParams().comfort_accel + 1e-6 < 2.4
     assert v_end > 8.0
+
+
+def _straight_plan(x0: float, v0: float, accel: float, plan_dt: float = 0.3, n: int = 10) -> np.ndarray:
+    """(n + 1, 2) centre positions along the x axis from x0 at speed v0 [m/s] under a constant
+    acceleration [m/s^2] that stops at rest (no reversing)."""
+    t = plan_dt * np.arange(n + 1)
+    if accel < 0:
+        t = np.minimum(t, v0 / -accel)
+    return np.stack([x0 + v0 * t + 0.5 * accel * t * t, np.zeros(n + 1)], axis=1)
+
+
+def test_tracker_pulls_away_at_once_after_braking_to_a_stop():
+    """Anti-windup: when the car comes to rest its realised acceleration is 0 while the braking
+    command is still about -3 m/s^2. A plan that says go right then must not spend most of a
+    second ramping that command back up through values that change nothing: the car moves within
+    two steps, and the command still changes by at most comfort_jerk per second from there."""
+    from sumo_uasmpc.sim.vehicle import TrackerParams
+
+    tp = TrackerParams()
+    ego = EgoVehicle(P, VehicleState.from_center(np.zeros(2), 0.0, 6.0, P))
+    for _ in range(60):  # brake at 3 m/s^2 until the car stands
+        ego.drive(_straight_plan(ego.state.center(P)[0], ego.state.speed, -3.0), 0.3)
+        if ego.state.speed == 0.0:
+            break
+    assert ego.state.speed == 0.0 and ego.tracker._last_accel < -2.0
+    commands, speeds = [], []
+    for _ in range(10):
+        ego.drive(_straight_plan(ego.state.center(P)[0], ego.state.speed, 1.5), 0.3)
+        commands.append(ego.tracker._last_accel)
+        speeds.append(ego.state.speed)
+    assert speeds[1] > 0.0
+    assert 0.0 < commands[0] <= tp.comfort_jerk * 0.1 + 1e-12
+    assert np.all(np.abs(np.diff(commands)) <= tp.comfort_jerk * 0.1 + 1e-12)

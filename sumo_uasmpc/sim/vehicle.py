@@ -301,7 +301,9 @@ class TrackerParams:
     stopping_speed). The commanded
     acceleration changes by at most comfort_jerk [m/s^3] per second while it stays within
     [-comfort_decel, max accel] (a new plan does not jolt the car; nuPlan's comfort bound on
-    the longitudinal jerk is 4.13 m/s^3), and by up to emergency_jerk when braking harder.
+    the longitudinal jerk is 4.13 m/s^3), and by up to emergency_jerk when braking harder;
+    the ramp starts from the previous command clipped to what the car can realise (anti-windup:
+    a car that stands does not brake, the bicycle's acceleration limits).
     (A band reaching 3.8 m/s^2 was tried, so that planned stops stay jerk-limited: the slower
     onset of braking it gives caused two at-fault collisions at the zipper merge, so the band
     stays at the reference's own stopping deceleration.) comfort_accel [m/s^2]: while accelerating, the tracker keeps the longitudinal
@@ -392,7 +394,8 @@ class Tracker:
         else:
             accel = a_ref + tp.speed_gain * (v_ref - state.speed)
         jerk = tp.emergency_jerk if accel < -tp.comfort_decel else tp.comfort_jerk
-        accel = float(np.clip(accel, self._last_accel - jerk * self.dt, self._last_accel + jerk * self.dt))
+        base = self._rate_limit_base(state)
+        accel = float(np.clip(accel, base - jerk * self.dt, base + jerk * self.dt))
         # errors of the rear axle against the curve at its nearest point
         here = state.rear_axle()
         k = min(int(np.argmin(np.hypot(*(curve.xy - here).T))), len(curve.t) - 2)
@@ -413,6 +416,17 @@ class Tracker:
         accel = self._centre_accel_capped(state, accel, rate)
         self._last_accel = accel
         return float(accel), rate
+
+    def _rate_limit_base(self, state: VehicleState) -> float:
+        """[m/s^2] the acceleration the jerk limit ramps from: the previous
+        command, clipped to what the car can still realise (anti-windup). A car that stands
+        realises no negative acceleration, and the bicycle clips commands to [-max_decel,
+        max_accel]; ramping a release from a command beyond that (say -3 m/s^2 held while the car
+        stood) spent up to a second on commands that changed nothing. The actuator's lag is not
+        windup: a command ahead of the lagged acceleration still takes effect, so it is kept."""
+        p = self.vehicle
+        low = 0.0 if state.speed <= 0.0 else -p.max_decel
+        return float(np.clip(self._last_accel, low, p.max_accel))
 
     def centre_accel(self, state: VehicleState, accel_cmd: float, rate_cmd: float) -> float:
         """The longitudinal acceleration of the car's centre after one step under these
