@@ -418,15 +418,15 @@ class Tracker:
         return float(accel), rate
 
     def _rate_limit_base(self, state: VehicleState) -> float:
-        """[m/s^2] the acceleration the jerk limit ramps from: the previous
-        command, clipped to what the car can still realise (anti-windup). A car that stands
-        realises no negative acceleration, and the bicycle clips commands to [-max_decel,
-        max_accel]; ramping a release from a command beyond that (say -3 m/s^2 held while the car
-        stood) spent up to a second on commands that changed nothing. The actuator's lag is not
-        windup: a command ahead of the lagged acceleration still takes effect, so it is kept."""
+        """[m/s^2] the acceleration the jerk limit ramps from: the previous command, clipped to
+        what the car can still realise (anti-windup). A car that stands realises no negative
+        acceleration, and the bicycle clips commands to [-max_decel, max_accel]; ramping a release
+        from a command beyond that (say -3 m/s^2 held while the car stood) spent up to a second on
+        commands that changed nothing. The actuator's lag is not windup: a command ahead of the
+        lagged acceleration still takes effect, so it is kept."""
         p = self.vehicle
         low = 0.0 if state.speed <= 0.0 else -p.max_decel
-        return float(np.clip(self._last_accel, low, p.max_accel))
+        return min(max(self._last_accel, low), p.max_accel)  # plain floats: this runs every step
 
     def centre_accel(self, state: VehicleState, accel_cmd: float, rate_cmd: float) -> float:
         """The longitudinal acceleration of the car's centre after one step under these
