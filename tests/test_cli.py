@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from sumo_uasmpc.cli import EXIT_BAD_INPUT, main
+from sumo_uasmpc.cli import EXIT_BAD_INPUT, _edge_values_attached, main
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT = str(ROOT / "configs" / "default.yaml")
@@ -48,12 +48,22 @@ def test_bad_input_exits_2_and_writes_nothing(argv, needle, tmp_path, capsys):
     assert not out.exists()
 
 
+def test_edge_ids_may_start_with_a_dash():
+    assert _edge_values_attached(["run", "--ego-from", "-1#0", "--ego-to", "-2", "--quiet"]) == \
+        ["run", "--ego-from=-1#0", "--ego-to=-2", "--quiet"]
+    # plain ids, a missing value before another option and other options are left alone
+    assert _edge_values_attached(["--ego-from", "a", "--ego-to", "--quiet", "--set", "-x"]) == \
+        ["--ego-from", "a", "--ego-to", "--quiet", "--set", "-x"]
+
+
 @pytest.mark.sumo
 def test_bad_networks_and_edges(tmp_path, capsys):
     cross = _sumo_home() / "tools" / "game" / "cross" / "cross.net.xml"
     cases = [
         (["--net", str(_bad_net(tmp_path)), "--ego-from", "a", "--ego-to", "b"], "broken.net.xml"),
         (["--net", str(cross), "--ego-from", "nope", "--ego-to", "2fo"], "nope"),
+        # an edge id with a leading dash (OSM's reverse ways) is a value, not an option
+        (["--net", str(cross), "--ego-from", "-8034799#3", "--ego-to", "2fo"], "'-8034799#3'"),
         # 1fo leaves the network at node 1: nothing can be reached from it
         (["--net", str(cross), "--ego-from", "1fo", "--ego-to", "2fo"], "1fo"),
         (["--net", str(cross), "--ego-from", "1fi", "--ego-to", "2fo", "--density", "-3"], "density"),

@@ -152,3 +152,30 @@ def test_an_episode_goes_on_after_a_rear_end_contact_and_counts_it(tmp_path):
     assert s["sumo_teleports"] == 0
     after = agents[agents["t"] > steps["t"].iloc[contact[0]] + 1.0]
     assert "rammer" in set(after["agent_id"])  # still in the simulation, not removed
+
+
+def test_traffic_crossing_past_the_route_end_does_not_brake_the_ego(tmp_path):
+    """The ego's route ends where the minor road enters a priority junction; a car crosses the
+    junction on the major road every 1.5 s. Past the route's end the reference runs straight on
+    (the run-out) through the crossing traffic, which the episode never reaches: the ego arrives
+    without braking for it (before ``rules.past_route_end`` it braked at -4.0 m/s^2)."""
+    from sumo_fixtures import cross_net, write_routes
+
+    net = cross_net(tmp_path, arm=150.0)
+    routes = write_routes(
+        tmp_path / "crossing.rou.xml",
+        vtypes=[{"id": "car", "vClass": "passenger", "length": 4.5, "width": 1.8}],
+        vehicles=[{"id": f"x{i}", "type": "car", "depart": 1.5 * i, "departSpeed": "max", "route": ["WC", "CE"]}
+                  for i in range(30)],
+    )
+    cfg = load_config(None, [
+        "scenario.name=null", f"scenario.net={net}", f"scenario.routes=[{routes}]",
+        "scenario.ego_route=[SC]", "scenario.ego_depart=2", "scenario.time_limit=40",
+        "logging.progress=false", "logging.predictions=false",
+    ])
+    result = run_episode(cfg)
+    steps = result.steps
+    assert result.termination == "arrived", result.termination
+    assert (steps["n_agents"] > 0).any()  # the crossing cars were observed
+    assert steps["accel"].min() > -0.5, steps["accel"].min()
+    assert result.summary["ego_is_comfortable"] == 1.0

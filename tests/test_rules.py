@@ -123,3 +123,34 @@ def test_gap_acceptance_continues_the_predictions_past_a_short_horizon():
     assert not rules.passage_conflict(ref, PATH, zone, 87.0, ego, [late[0]], [late[1]], SHORT)
     early = _crossing(arrival=0.5)
     assert not rules.passage_conflict(ref, PATH, zone, 87.0, ego, [early[0]], [early[1]], SHORT)
+
+
+def _moving(agent_id: str, x: float, y: float, vx: float, vy: float, length: float = 4.5):
+    """An agent at (x, y) [m] with a constant-velocity forecast over SHORT, and the forecast."""
+    k = np.arange(1, SHORT.steps + 1)[:, None] * SHORT.dt
+    means = (np.array([x, y]) + k * np.array([vx, vy]))[None]
+    agent = AgentState(agent_id, np.array([x, y]), np.array([vx, vy]), math.atan2(vy, vx) if vx or vy else 0.0,
+                       math.hypot(vx, vy), length, 1.8)
+    return agent, GMMPrediction(agent_id, np.ones(1), means, np.tile(0.02 * np.eye(2), (1, SHORT.steps, 1, 1)),
+                                SHORT.dt)
+
+
+def test_only_agents_that_stay_past_the_route_end_are_dropped():
+    """The route ends at 100 m of a path that runs straight on to 200 m (the run-out). A car
+    crossing the run-out 10 m past the end is past it; a leader standing before the end, a car
+    whose footprint still reaches back over the end, and an oncoming car predicted to pass the
+    end towards the ego are not. With the end beyond ``reach``, nothing is dropped."""
+    path = RoutePath.from_lane_shapes([np.array([[0.0, 0.0], [100.0, 0.0]]), np.array([[100.0, 0.0], [200.0, 0.0]])])
+    cases = {
+        "crossing": (_moving("crossing", 110.0, -20.0, 0.0, 10.0), True),
+        "leader": (_moving("leader", 95.0, 0.0, 0.0, 0.0), False),
+        "straddling": (_moving("straddling", 102.0, 0.0, 0.0, 0.0), False),
+        "oncoming": (_moving("oncoming", 115.0, 1.6, -10.0, 0.0), False),
+        "gone_ahead": (_moving("gone_ahead", 103.0, 0.0, 10.0, 0.0), True),
+    }
+    agents = [c[0][0] for c in cases.values()]
+    preds = [c[0][1] for c in cases.values()]
+    got = rules.past_route_end(path, 100.0, 60.0, agents, preds)
+    assert dict(zip(cases, got)) == {name: c[1] for name, c in cases.items()}
+    assert rules.past_route_end(path, 100.0, 60.0, agents, preds, reach=30.0) == [False] * len(agents)
+    assert rules.past_route_end(path, 100.0, 60.0, [], []) == []

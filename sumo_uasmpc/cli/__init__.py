@@ -105,9 +105,35 @@ def _interrupted(args: argparse.Namespace, signum: int) -> int:
     return exit_status(signum)
 
 
+#: options whose value is a SUMO edge id, which may start with a dash (OSM imports name the
+#: reverse direction of way 123 "-123#0"); argparse would take such a value for an option
+EDGE_OPTIONS = ("--ego-from", "--ego-to")
+
+
+def _edge_values_attached(argv: Sequence[str]) -> list[str]:
+    """``--ego-from -123#0`` as ``--ego-from=-123#0``: a value after an edge option that starts
+    with a single dash is the edge id (a missing value followed by a ``--`` option still fails)."""
+    out: list[str] = []
+    it = iter(argv)
+    for tok in it:
+        if tok in EDGE_OPTIONS:
+            nxt = next(it, None)
+            if nxt is not None and nxt.startswith("-") and not nxt.startswith("--") and len(nxt) > 1:
+                out.append(f"{tok}={nxt}")
+                continue
+            out.append(tok)
+            if nxt is not None:
+                out.append(nxt)
+            continue
+        out.append(tok)
+    return out
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point; returns the exit status."""
     from sumo_uasmpc import signals
+
+    argv = _edge_values_attached(sys.argv[1:] if argv is None else argv)
 
     args = argparse.Namespace()
     new: list[Path] = []

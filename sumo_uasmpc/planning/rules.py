@@ -10,6 +10,10 @@ never as changes to the optimisation problem (numpy only, no SUMO):
 * **leaders** (``leader_stop_point``): an agent ahead in the ego's lane moving its way sets a
   Gipps-style safe stop point behind it;
 * **followers** (``followers``, ``is_follower``) are not given to the planner as obstacles;
+* **past the route's end** (``past_route_end``): an agent that is, and is predicted to stay,
+  entirely beyond the end of the ego's route is not given to the planner either: the episode
+  ends on arrival there, so the straight run-out that keeps the reference defined past the end
+  is never driven, and traffic crossing it (a route that ends at a junction) is no obstacle;
 * **junction gate** (``JunctionGate``): where the ego must give way (a minor road, a
   permissive green, a roundabout entry: ``LinkAhead.must_yield``), it enters the
   junction only when the planner's plan into it is *clear*: solved without violation or
@@ -39,7 +43,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from sumo_uasmpc.planning.reference import RoutePath
-from sumo_uasmpc.types import AgentState, EgoState, Horizon, Observation, Plan, ReferenceTrajectory
+from sumo_uasmpc.types import AgentState, EgoState, GMMPrediction, Horizon, Observation, Plan, ReferenceTrajectory
 
 __all__ = [
     "COMFORT_DECEL",
@@ -50,6 +54,7 @@ __all__ = [
     "is_follower",
     "junction_zones",
     "leader_stop_point",
+    "past_route_end",
     "plan_is_clear",
     "passage_conflict",
     "signal_stop",
@@ -194,6 +199,32 @@ def is_follower(path: RoutePath, s_now: float, ego: EgoState, agent: AgentState,
                 reach: float = 50.0) -> bool:
     """:func:`followers` of one agent."""
     return followers(path, s_now, ego, [agent], reach)[0]
+
+
+def past_route_end(path: RoutePath, route_end: float, s_now: float, agents: Sequence[AgentState],
+                   predictions: Sequence[GMMPrediction], reach: float = 100.0) -> list[bool]:
+    """Per agent: True for an agent whose footprint lies past the route's end, at arc length
+    ``route_end`` [m] of ``path`` (the route with its run-out), now and at every predicted step
+    of every mode (``predictions[i]`` is agent i's forecast).
+
+    The ego's front bumper never passes ``route_end`` (the episode ends on arrival), so such an
+    agent cannot meet it; but the run-out past the end is part of the planner's reference, and a
+    keep-out region on it (a car crossing the junction where the route ends) made the plan brake
+    hard for a conflict that is never reached. An agent counts as past the end when every point
+    (position and forecast means) projects, on the whole path, at least its footprint's
+    half-diagonal beyond ``route_end``; one that the forecast brings back before the end (an
+    oncoming car) stays an obstacle. Nothing is computed while the route's end is more than
+    ``reach`` [m] ahead of the ego at ``s_now`` [m] (all False); the projection searches the
+    path from ``reach`` before the end on, which holds all the ego has still to drive (a point
+    nearer an earlier part of the route than to that is no obstacle on it either).
+    """
+    if not agents or route_end - s_now > reach:
+        return [False] * len(agents)
+    pts = [np.vstack([a.position[None], p.means.reshape(-1, 2)]) for a, p in zip(agents, predictions)]
+    window = max(reach, path.length - route_end)
+    s = np.split(path.project_many(np.vstack(pts), s_hint=route_end, window=window),
+                 np.cumsum([len(x) for x in pts])[:-1])
+    return [bool(float(si.min()) - 0.5 * math.hypot(a.length, a.width) > route_end) for a, si in zip(agents, s)]
 
 
 @dataclass(frozen=True)

@@ -358,7 +358,8 @@ class _Loop:
         predictions = self.predictor.predict(obs, self.horizon)
         t1 = time.perf_counter()
         behind = rules.followers(self.path, s_now, obs.ego, obs.agents)
-        keep = [i for i, follows in enumerate(behind) if not follows][: cfg.planner.a_max]
+        past = rules.past_route_end(self.path, self.route_end, s_now, obs.agents, predictions)
+        keep = [i for i, (follows, gone) in enumerate(zip(behind, past)) if not (follows or gone)][: cfg.planner.a_max]
         agents = tuple(obs.agents[i] for i in keep)
         kept = tuple(predictions[i] for i in keep)
         stops = [p for p in (rules.signal_stop(obs, s_now),
