@@ -32,11 +32,13 @@ def plain_net(
     nodes: dict[str, tuple[float, float, str]],
     edges: Sequence[tuple[str, str, str, int, int, float]],
     sidewalks: bool = False,
+    crossings: bool = False,
 ) -> Path:
     """Build ``<tmp>/<name>.net.xml`` with netconvert.
 
     nodes: id -> (x [m], y [m], type); edges: (id, from, to, priority, lanes, speed [m/s]);
-    sidewalks: let netconvert add a sidewalk (lane index 0, pedestrians only) to every edge.
+    sidewalks: let netconvert add a sidewalk (lane index 0, pedestrians only) to every edge;
+    crossings: and zebra crossings with walking areas at the junctions.
     """
     nod = ET.Element("nodes")
     for nid, (x, y, typ) in nodes.items():
@@ -51,7 +53,8 @@ def plain_net(
     subprocess.run(
         [sumo_tool("netconvert"), "-n", str(nod_file), "-e", str(edg_file), "-o", str(out),
          "--no-turnarounds", "true", "--offset.disable-normalization", "true"]
-        + (["--sidewalks.guess", "true"] if sidewalks else []),
+        + (["--sidewalks.guess", "true"] if sidewalks else [])
+        + (["--crossings.guess", "true", "--walkingareas", "true"] if crossings else []),
         check=True, capture_output=True,
     )
     return out
@@ -68,7 +71,8 @@ def straight_net(
     )
 
 
-def cross_net(tmp: Path, arm: float = 200.0, speed: float = 13.89, sidewalks: bool = False) -> Path:
+def cross_net(tmp: Path, arm: float = 200.0, speed: float = 13.89, sidewalks: bool = False,
+              crossings: bool = False) -> Path:
     """An unsignalised priority cross junction ``C`` at (0, 0).
 
     Major road west-east (edges WC, CE, EC, CW; priority 3), minor road south-north (SC, CN,
@@ -79,7 +83,7 @@ def cross_net(tmp: Path, arm: float = 200.0, speed: float = 13.89, sidewalks: bo
     edges = [(a + b, a, b, p, 1, speed) for a, b, p in
              [("W", "C", 3), ("C", "E", 3), ("E", "C", 3), ("C", "W", 3),
               ("S", "C", 1), ("C", "N", 1), ("N", "C", 1), ("C", "S", 1)]]
-    return plain_net(tmp, "cross", nodes, edges, sidewalks=sidewalks)
+    return plain_net(tmp, "cross", nodes, edges, sidewalks=sidewalks, crossings=crossings)
 
 
 def grid_net(tmp: Path, number: int = 3, length: float = 100.0) -> Path:

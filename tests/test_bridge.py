@@ -489,3 +489,22 @@ def test_follower_waits_behind_an_ego_stopped_off_centre_inside_a_junction(tmp_p
         assert libsumo.vehicle.getSpeed("follower") < 0.1  # it came up and stopped
         assert len(gaps) > 100 and min(gaps) > 0.5  # never touched the ego
         assert gaps[-1] < 15.0  # and waits close behind it
+
+
+def test_road_surfaces_are_the_junction_shapes_and_the_walking_areas(tmp_path: Path) -> None:
+    """The junction polygons come from SUMO's node shapes (internal junctions left out), the
+    walking areas from the lanes SUMO names ':<node>_w<i>_0' (four corners at a cross junction
+    with crossings); most of each corner lies inside the node's shape, which is why the
+    drivable area takes them out of it."""
+    from shapely import Polygon
+
+    net = cross_net(tmp_path, sidewalks=True, crossings=True)
+    with SumoBridge(SumoRun(net), EgoSpec(("WC", "CE"), depart_pos="20")) as bridge:
+        bridge.start()
+        nodes, walks = bridge.road_surfaces()
+        centre = np.array(libsumo.junction.getShape("C"))[:, :2]
+    assert any(n.shape == centre.shape and np.allclose(n, centre) for n in nodes)
+    assert len(nodes) == 5  # C and the four dead ends; no internal junction
+    corners = [w for w in walks if Polygon(w).centroid.distance(Polygon(centre).centroid) < 15.0]
+    assert len(corners) == 4
+    assert all(Polygon(w).intersection(Polygon(centre)).area > 0.5 * Polygon(w).area for w in corners)

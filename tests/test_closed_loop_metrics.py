@@ -485,3 +485,25 @@ def test_comfort_from_the_vehicle_state_uses_nuplans_rear_axle_shift():
     derived = EpisodeLog(ego=ego, agents=log.agents, expert=log.expert, route=ROUTE, drivable=DRIVABLE,
                          comfort="derived")
     np.testing.assert_allclose(comfort_series(derived)["lon_acceleration"], 0.0, atol=1e-9)  # constant speed
+
+
+def test_the_drivable_area_holds_the_junction_surface_but_not_its_walking_areas():
+    """A right-angle corner: lane A along +x to x = 0, lane B along -y from y = 0 (3.2 m wide),
+    a junction polygon covering the square corner between them, and a walking area at its
+    outer tip. A car swinging wide through the corner is on the road surface (nuPlan's
+    drivable area holds intersections whole), but not where pedestrians walk, and without the
+    junction's shape the corner would be off the road."""
+    from shapely import Point
+
+    from sumo_uasmpc.sim.setup import drivable_geometry
+
+    lanes = [("A_0", np.array([[-50.0, 0.0], [-3.0, 0.0]]), 3.2), ("B_0", np.array([[0.0, -3.0], [0.0, -50.0]]), 3.2)]
+    route = np.array([[-50.0, 0.0], [0.0, 0.0], [0.0, -50.0]])
+    node = np.array([[-3.0, -1.6], [-3.0, 1.6], [1.6, 1.6], [1.6, -3.0], [-1.6, -3.0]])
+    walk = np.array([[0.6, 0.6], [1.6, 0.6], [1.6, 1.6], [0.6, 1.6]])
+    with_node = drivable_geometry(lanes, route, junctions=[node], walkingareas=[walk])
+    lanes_only = drivable_geometry(lanes, route)
+    wide = Point(0.0, 0.0)  # the corner's middle: 3 m from both lanes' ends, inside the node
+    assert with_node.distance(wide) == 0.0 and lanes_only.distance(wide) > cl.DRIVABLE_TOLERANCE_M
+    assert with_node.distance(Point(1.4, 1.4)) > 0.0  # the walking area is not road
+    assert with_node.distance(Point(-20.0, 0.0)) == 0.0 and with_node.distance(Point(-20.0, 5.0)) > 3.0

@@ -162,6 +162,15 @@ def test_tracker_follows_a_20_m_ring_and_a_90_degree_turn_at_10_m_s(shape, plan_
     assert _follow(points, 10.0, plan_dt) <= 0.3
 
 
+@pytest.mark.parametrize("radius, speed, bound", [(4.0, 2.0, 0.35), (4.0, 3.0, 0.35), (6.0, 3.0, 0.15)])
+def test_tracker_follows_a_junction_turn_at_the_cars_own_turning_circle(radius, speed, bound):
+    """A 90-degree turn of 4 m radius (the bicycle's circle at 35 degrees) or 6 m at junction
+    speeds: the wheels turn at 0.7 rad/s at most, so the turn must be begun and unwound early.
+    With the 1 s LQR horizon (nuPlan's) the car ran 1.0-1.7 m wide and then overshot to the
+    other side (0.35 m at 6 m); the 2 s horizon keeps it within ``bound``."""
+    assert _follow(_turn(radius), speed, 0.3) <= bound
+
+
 def _pull_away_through_turn(tracker) -> tuple[list[float], float]:
     """From a stop 6 m before a 10 m-radius 90-degree turn, plans that accelerate at 1.5 m/s^2
     towards 10 m/s along it (what the reference asks after a stop line). Returns the centre's

@@ -175,6 +175,8 @@ def run_episode(
         recorder = EpisodeRecorder(keep_predictions=cfg.logging.predictions)
         termination = "error: SUMO did not start"
         path = lanes = None
+        junctions: list = []
+        walkingareas: list = []
         teleports = 0
         wall0 = time.perf_counter()
         # observe a few more agents than the planner takes: followers are left out of the plan
@@ -185,6 +187,7 @@ def run_episode(
             route = bridge.route_lane_shapes()
             path, route_end = _route_path(route)
             lanes = bridge.lane_shapes()
+            junctions, walkingareas = bridge.road_surfaces()
             loop = _Loop(cfg, horizon, bridge, path, route_end,
                          rules.junction_zones(path, [(r[0], r[1]) for r in route]), predictor, planner, recorder,
                          on_step)
@@ -206,7 +209,8 @@ def run_episode(
         if len(steps) and path is not None:
             episode_log = EpisodeLog(
                 ego=steps, agents=agents_df, expert=expert, route=path.points,
-                drivable=drivable_geometry(lanes, path.points), dt=cfg.scenario.step_length,
+                drivable=drivable_geometry(lanes, path.points, junctions=junctions, walkingareas=walkingareas),
+                dt=cfg.scenario.step_length,
                 sumo_collisions=int(steps["sumo_collision"].sum()),
                 lanes=lane_polygons(lanes, path.points), rear_axle_to_center=cfg.ego.rear_axle_to_center,
             )

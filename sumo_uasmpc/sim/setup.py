@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -121,11 +121,16 @@ def _user_network(cfg: RunConfig, work: Path) -> ResolvedScenario:
 
 
 def drivable_geometry(lanes: list[tuple[str, np.ndarray, float]], route: np.ndarray,
-                      margin: float = 60.0):
-    """Union of the lane polygons (centreline buffered by half the lane width, flat caps) of
-    every lane within ``margin`` [m] of the route's bounding box. Junction interiors are covered
-    by the internal lanes; the 0.3 m tolerance of the metric absorbs the seams."""
-    from shapely import LineString, box, unary_union
+                      margin: float = 60.0, junctions: Sequence[np.ndarray] = (),
+                      walkingareas: Sequence[np.ndarray] = ()):
+    """The road surface near the route: the union of the lane polygons (centreline buffered by
+    half the lane width, flat caps) of every lane within ``margin`` [m] of the route's bounding
+    box, and of the ``junctions``' polygons ((P, 2) [m] outlines, SUMO's node shapes) less the
+    ``walkingareas`` (the pedestrians' corners inside them). nuPlan's drivable area holds the
+    intersections whole; their internal lanes alone leave out the corners a car swinging wide
+    through a tight turn uses (an OSM right turn of 2.4 m radius, which the car's 4 m turning
+    circle cannot follow). The 0.3 m tolerance of the metric absorbs the seams."""
+    from shapely import LineString, Polygon, box, make_valid, unary_union
 
     lo, hi = route.min(axis=0) - margin, route.max(axis=0) + margin
     area = box(lo[0], lo[1], hi[0], hi[1])
@@ -135,6 +140,16 @@ def drivable_geometry(lanes: list[tuple[str, np.ndarray, float]], route: np.ndar
         if line is None or not line.intersects(area):
             continue
         polys.append(line.buffer(width / 2.0, cap_style="flat", join_style="round"))
+
+    def near(shapes: Sequence[np.ndarray]) -> list:
+        out = [make_valid(Polygon(s)) for s in shapes if len(s) >= 3]
+        return [p for p in out if p.intersects(area)]
+
+    nodes = near(junctions)
+    if nodes:
+        walks = near(walkingareas)
+        surface = unary_union(nodes)
+        polys.append(surface.difference(unary_union(walks)) if walks else surface)
     return unary_union(polys)
 
 

@@ -311,9 +311,13 @@ class TrackerParams:
     quantity nuPlan's comfort metric bounds at 2.40 m/s^2), at or below this (it lowers a
     positive acceleration, never brakes for it): steering out of a turn while accelerating
     otherwise adds up to 1 m/s^2 to the rear axle's 1.5.
-    Lateral (a finite-horizon LQR over ``horizon`` steps of the tracker's dt, nuPlan's
-    tracking_horizon 10): q_lateral [1/m^2], q_heading [1/rad^2], q_steering [1/rad^2] on the
-    errors, r_steering_rate [s^2/rad^2] on the input (nuPlan: [1, 10, 0] and 1).
+    Lateral (a finite-horizon LQR over ``horizon`` steps of the tracker's dt): q_lateral
+    [1/m^2], q_heading [1/rad^2], q_steering [1/rad^2] on the errors, r_steering_rate
+    [s^2/rad^2] on the input (nuPlan: [1, 10, 0] and 1). The horizon is 2 s where nuPlan's
+    tracking_horizon is 1 s: its bicycle has no steering-rate limit, ours turns the wheels at
+    0.7 rad/s, so a tight turn (an OSM junction's 2.4 m right turn, tighter than the car's 4 m
+    circle) must be begun and unwound earlier; with 1 s the car ran 0.9 m wide and then
+    overshot 1.2-2.0 m to the other side on three user networks, with 2 s 0.3-0.5 m.
     """
 
     speed_gain: float = 2.0
@@ -324,7 +328,7 @@ class TrackerParams:
     comfort_decel: float = 3.0
     comfort_accel: float = 2.1
     emergency_jerk: float = 15.0
-    horizon: int = 10
+    horizon: int = 20
     q_lateral: float = 1.0
     q_heading: float = 10.0
     q_steering: float = 0.0

@@ -43,6 +43,7 @@ import contextlib
 import io
 import logging
 import math
+import re
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,6 +69,8 @@ log = logging.getLogger(__name__)
 
 EGO_TYPE = "ego_type"
 EGO_ROUTE_ID = "ego_route"
+#: SUMO's name of a walking area's lane: ":<node>_w<index>_0"
+WALKINGAREA_LANE = re.compile(r"^:.+_w\d+_0$")
 
 #: The bridge whose simulation is running in this process (libsumo allows only one).
 _ACTIVE: Optional["SumoBridge"] = None
@@ -648,6 +651,20 @@ class SumoBridge:
         if vclass is None:
             return list(self._lane_cache)
         return [s for s in self._lane_cache if self._permits(s[0], vclass)]
+
+    def road_surfaces(self) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """(junction polygons, walking-area polygons), each (P, 2) [m]: the outline of every
+        junction of the network (SUMO's node shape: the road surface between its stop lines,
+        including the corners its internal lanes do not cover) and of every walking area (the
+        pedestrians' corners, which a node's shape also covers where there are sidewalks).
+        Internal junctions (ids starting with ':') and shapes of fewer than 3 points are left out."""
+        self._require()
+        ls = self._ls
+        with self._call("reading junction shapes"):
+            nodes = [np.array(ls.junction.getShape(j), dtype=float)[:, :2]
+                     for j in ls.junction.getIDList() if not j.startswith(":")]
+        walks = [shape for lane, shape, _ in self.lane_shapes(vclass=None) if WALKINGAREA_LANE.match(lane)]
+        return [n for n in nodes if len(n) >= 3], [w for w in walks if len(w) >= 3]
 
     def _permits(self, lane: str, vclass: str) -> bool:
         ls = self._ls
