@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: setup
-	$(BIN)/sumo-uasmpc run configs/default.yaml --out runs/demo
+	$(BIN)/sumo-uasmpc run configs/default.yaml --out runs/demo --force
 
 test: setup
 	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q
