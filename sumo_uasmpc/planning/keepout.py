@@ -66,7 +66,8 @@ def motion_headings(start: np.ndarray, means: np.ndarray, heading: np.ndarray, d
 
 
 #: [m] distance over which the ego's heading error is assumed to settle onto the reference's
-#: (the tracker's 1 s preview at about 5 m/s: ``sim/vehicle.py``)
+#: (chosen for the tracker's former 1 s preview at about 5 m/s, ``sim/vehicle.py``; kept with
+#: its 2 s preview, which settles no later)
 EGO_HEADING_SETTLE = 5.0
 
 

@@ -297,8 +297,8 @@ class TrackerParams:
     Longitudinal: speed_gain [1/s] proportional speed correction; speed_preview [s] how far
     ahead the reference speed and acceleration are read (the acceleration lag);
     stopping_speed [m/s] and stopping_gain [1/s]: nuPlan's stopping controller (a = -gain v
-    when both the reference at the end of the tracking horizon and the ego are slower than
-    stopping_speed). The commanded
+    when both the reference at the end of the tracking horizon, ``horizon`` steps: 2 s here,
+    1 s in nuPlan, and the ego are slower than stopping_speed). The commanded
     acceleration changes by at most comfort_jerk [m/s^3] per second while it stays within
     [-comfort_decel, max accel] (a new plan does not jolt the car; nuPlan's comfort bound on
     the longitudinal jerk is 4.13 m/s^3), and by up to emergency_jerk when braking harder;
