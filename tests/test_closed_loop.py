@@ -24,6 +24,15 @@ STEP_COLUMNS = {
 }
 
 
+def _net_config(net, routes, ego_edge: str, depart: float, time_limit: float):
+    """A run config on a test network: the ego on one edge, the given route file, no logging extras."""
+    return load_config(None, [
+        "scenario.name=null", f"scenario.net={net}", f"scenario.routes=[{routes}]",
+        f"scenario.ego_route=[{ego_edge}]", f"scenario.ego_depart={depart}", f"scenario.time_limit={time_limit}",
+        "logging.progress=false", "logging.predictions=false",
+    ])
+
+
 @pytest.fixture(autouse=True)
 def _private_cache(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("SUMO_UASMPC_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
@@ -94,11 +103,7 @@ def test_ego_stops_before_a_stalled_car_and_a_follower_waits_behind(tmp_path):
             {"id": "follower", "type": "car", "depart": 4, "departSpeed": "max", "route": ["AB"]},
         ],
     )
-    cfg = load_config(None, [
-        "scenario.name=null", f"scenario.net={net}", f"scenario.routes=[{routes}]",
-        "scenario.ego_route=[AB]", "scenario.ego_depart=1", "scenario.time_limit=30",
-        "logging.progress=false", "logging.predictions=false",
-    ])
+    cfg = _net_config(net, routes, "AB", depart=1, time_limit=30)
     result = run_episode(cfg)
     steps = result.steps
     assert result.termination == "time_limit", result.termination
@@ -132,11 +137,7 @@ def test_an_episode_goes_on_after_a_rear_end_contact_and_counts_it(tmp_path):
             {"id": "rammer", "type": "car", "depart": 4, "departSpeed": "max", "route": ["AB"]},
         ],
     )
-    cfg = load_config(None, [
-        "scenario.name=null", f"scenario.net={net}", f"scenario.routes=[{routes}]",
-        "scenario.ego_route=[AB]", "scenario.ego_depart=1", "scenario.time_limit=40",
-        "logging.progress=false", "logging.predictions=false",
-    ])
+    cfg = _net_config(net, routes, "AB", depart=1, time_limit=40)
 
     def ram(index: int, _t: float) -> None:
         if index == 250:  # the ego has been standing behind the stalled car for a while
@@ -168,11 +169,7 @@ def test_traffic_crossing_past_the_route_end_does_not_brake_the_ego(tmp_path):
         vehicles=[{"id": f"x{i}", "type": "car", "depart": 1.5 * i, "departSpeed": "max", "route": ["WC", "CE"]}
                   for i in range(30)],
     )
-    cfg = load_config(None, [
-        "scenario.name=null", f"scenario.net={net}", f"scenario.routes=[{routes}]",
-        "scenario.ego_route=[SC]", "scenario.ego_depart=2", "scenario.time_limit=40",
-        "logging.progress=false", "logging.predictions=false",
-    ])
+    cfg = _net_config(net, routes, "SC", depart=2, time_limit=40)
     result = run_episode(cfg)
     steps = result.steps
     assert result.termination == "arrived", result.termination
