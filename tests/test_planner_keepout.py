@@ -81,11 +81,13 @@ def test_points_outside_the_keepout_never_overlap_the_agent(frame):
     """Tiny covariances: the keep-out region is the overlap rectangle. An ego centre outside it
     at step k, the ego at its expected heading there (the reference's plus its current heading
     error, settling: ``ego_headings``) and the agent at its predicted motion's, must not
-    overlap the agent's footprint. The path frame guarantees this at every step of a turn; the paper's rectangle,
-    frozen at the current headings, misses overlaps once the two have turned (counted, and
-    expected)."""
+    overlap the agent's footprint. The path frame guarantees this at every step of a turn, for
+    cars, buses and pedestrians (its box is the smaller of the ego-frame and agent-frame
+    bounds); the paper's rectangle, frozen at the current headings, misses overlaps once the two
+    have turned (counted, and expected)."""
     rng = np.random.default_rng(3)
-    misses = checked = 0
+    misses = checked = agent_frame = 0
+    sizes = ((4.5, 1.8), (12.0, 2.5), (0.3, 0.5))  # car, bus, pedestrian (length, width) [m]
     pos = turn(radius=10.0, speed=8.0)  # ~1.4 rad over the horizon
     ref_h = reference_headings(pos, None, 0.0)
     for _ in range(300):
@@ -99,8 +101,9 @@ def test_points_outside_the_keepout_never_overlap_the_agent(frame):
         a_start_prev = means[0, 0, 0] - DT * speed * np.array([np.cos(a_heading), np.sin(a_heading)])
         err = float(rng.uniform(-0.3, 0.3))  # the ego's heading now, off the reference's
         expected = ego_headings(ref_h, pos, ref_h[0] + err)  # its heading at each step
-        half, angle = overlap_geometry(frame, 4.5, 1.8, ref_h[0] + err, expected, 4.5, 1.8, a_heading, a_start_prev,
-                                       means, DT)
+        a_len, a_wid = sizes[int(rng.integers(0, len(sizes)))]
+        half, angle = overlap_geometry(frame, 4.5, 1.8, ref_h[0] + err, expected, a_len, a_wid, a_heading,
+                                       a_start_prev, means, DT)
         ego_c = pos[k + 1] + rng.normal(0, 2.5, 2)
         prob = SimpleNamespace(mu=means, cov=np.broadcast_to(1e-8 * np.eye(2), (1, 1, N, 2, 2)), half=half,
                                angle=angle)  # the part of the planner's problem margins_of reads
@@ -109,11 +112,12 @@ def test_points_outside_the_keepout_never_overlap_the_agent(frame):
             continue  # inside the keep-out: nothing is claimed
         checked += 1
         ego_fp = footprint(ego_c[0], ego_c[1], expected[k], 4.5, 1.8)
-        agent_fp = footprint(means[0, 0, k, 0], means[0, 0, k, 1], a_heading, 4.5, 1.8)
+        agent_fp = footprint(means[0, 0, k, 0], means[0, 0, k, 1], a_heading, a_len, a_wid)
         misses += ego_fp.intersects(agent_fp)
+        agent_frame += not np.isclose(angle[0, 0, k], expected[k])
     assert checked > 150
     if frame == "path":
-        assert misses == 0
+        assert misses == 0 and agent_frame > 10  # the buses' boxes mostly in their own frame
     else:
         assert misses > 0
 
@@ -157,3 +161,25 @@ def test_lateral_weight_follows_turns_and_brakes_rather_than_swerves():
     (swerve, fast), (offset, slow) = pedestrian_crossing(1.0), pedestrian_crossing(10.0)
     assert offset < swerve - 0.5
     assert slow < fast - 2.0
+
+
+@pytest.mark.parametrize("heading_error", [0.1, 0.3])
+def test_a_bus_in_the_opposite_lane_does_not_stall_an_ego_still_in_its_turn(heading_error):
+    """A 12 m bus stands in the opposite lane (3.5 m to the left, facing the ego); the ego,
+    slow and still ``heading_error`` rad into its turn, follows a straight reference at 4 m/s.
+    In the ego's frame the bus's bounding box is 0.5 m wider at 0.3 rad and the ego stalled
+    (first control 0.01 m/s, measured before the agent-frame box); bounded in the bus's own
+    frame, the same Minkowski sum leaves the lane free."""
+    pl = UASMPC(UASMPCConfig(horizon=Horizon(DT, N), a_max=2, modes=1, lateral_weight=10.0, max_iter=300))
+    ego = ego_at((0.0, 0.0), heading_error, 0.5, 4.5, 1.8)
+    still = agent("bus", (9.0, 3.5), (0.0, 0.0), 12.0, 2.5)
+    bus = type(still)("bus", still.position, still.velocity, np.pi, 0.0, 12.0, 2.5)
+    ref = straight_ref((0.0, 0.0), 0.0, 4.0)
+    inp = PlannerInput(ego, (bus,), (cv_prediction(bus, 0.02),), ref)
+    plan = pl.plan(inp)
+    assert plan.status == "solved" and plan.violation == 0.0
+    assert np.hypot(*plan.control) > 1.0  # accelerating from 0.5 m/s, not stalled
+    assert np.linalg.norm(plan.positions[0, -1] - ref.positions[-1]) < 0.5
+    half, _ = overlap_geometry("path", 4.5, 1.8, heading_error, np.full(N, heading_error), 12.0, 2.5, np.pi,
+                               bus.position, np.broadcast_to(bus.position, (1, 1, N, 2)), DT)
+    assert np.allclose(half[0, 0, 0], overlap_half_extents(12.0, 2.5, 4.5, 1.8, heading_error))  # the bus's frame

@@ -8,8 +8,11 @@ the lane the ego turns into (a pedestrian waiting at the kerb blocks a right tur
 along it. ``UASMPCConfig.keepout_frame='path'`` therefore aligns the rectangle of step k with
 the ego's *reference* heading at step k and sizes it with the agent's *predicted* heading at
 step k (the direction of its predicted mean motion); ``'current'`` is the paper's rectangle.
-In both cases the rectangle is the bounding box, in the ego's frame of that step, of the
-Minkowski sum of the two footprints (``collision.overlap_half_extents``).
+With 'current' the rectangle is the bounding box, in the ego's frame, of the Minkowski sum of
+the two footprints (``collision.overlap_half_extents``); with 'path' it is the smaller (by
+area) of that box and the box in the agent's frame of that step (footprints' roles swapped):
+both contain the sum, and the agent's frame is much tighter for a long agent at a small angle
+(a bus beside an ego still in its turn).
 
 All functions work in any frame as long as every input is in the same one (the planner uses
 its own frame, the renderers the world frame). Angles [rad], positions [m].
@@ -28,6 +31,7 @@ __all__ = ["KEEPOUT_FRAMES", "reference_headings", "motion_headings", "ego_headi
 
 _STILL_STEP = 1e-3  # [m] reference displacements below this carry the previous heading
 _STILL_SPEED = 0.5  # [m/s] predicted mean speeds below this carry the previous heading
+_TIGHTER = 1e-6  # the agent-frame box is taken only when its area is smaller by more than this share
 
 
 def _carry(angles: np.ndarray, moving: np.ndarray, start: np.ndarray) -> np.ndarray:
@@ -96,7 +100,9 @@ def overlap_geometry(frame: str, ego_length: float, ego_width: float, ego_headin
     its trailing dimensions), ``agent_position`` to S + (2,). ``ref_headings`` (N,): the ego
     reference's headings (``reference_headings``), used by ``frame='path'``; ``'current'``
     uses ``ego_heading`` and ``agent_heading`` for every step (the paper). For 'path' the
-    planner passes the ego's expected headings (``ego_headings``) as ``ref_headings``."""
+    planner passes the ego's expected headings (``ego_headings``) as ``ref_headings``, and a
+    row's rectangle is aligned with the ego's heading or with the agent's predicted one,
+    whichever bounds the Minkowski sum with the smaller area."""
     means = np.asarray(means, float)
     shape = means.shape[:-1]  # S + (N,)
     lead = shape[:-1]
@@ -106,10 +112,17 @@ def overlap_geometry(frame: str, ego_length: float, ego_width: float, ego_headin
         angle = np.full(shape, float(ego_heading))
         rel = np.broadcast_to((a_head - ego_heading)[..., None], shape)
     elif frame == "path":
-        ref = np.asarray(ref_headings, float)
-        angle = np.broadcast_to(ref, shape)
+        ego_angle = np.broadcast_to(np.asarray(ref_headings, float), shape)
         start = np.broadcast_to(np.asarray(agent_position, float), lead + (2,))
-        rel = motion_headings(start, means, a_head, dt) - angle
+        agent_angle = motion_headings(start, means, a_head, dt)
+        rel = agent_angle - ego_angle
+        in_ego = overlap_half_extents_array(ego_length, ego_width, a_len, a_wid, rel)
+        # the same Minkowski sum bounded in the agent's frame: tighter for a long agent at a
+        # small angle (a 12 m bus beside an ego 10 degrees into its turn: 1 m narrower)
+        in_agent = overlap_half_extents_array(a_len, a_wid, ego_length, ego_width, rel)
+        agent_box = np.prod(in_agent, axis=-1) < np.prod(in_ego, axis=-1) * (1.0 - _TIGHTER)
+        half = np.where(agent_box[..., None], in_agent, in_ego)
+        return half, np.where(agent_box, agent_angle, ego_angle)
     else:
         raise ValueError(f"keep-out frame must be one of {'|'.join(KEEPOUT_FRAMES)}, got {frame!r}")
     return overlap_half_extents_array(ego_length, ego_width, a_len, a_wid, rel), np.array(angle)

@@ -36,8 +36,9 @@ Decisions taken where the paper is silent (all documented in docs/planner.md):
   agents than A_max: the nearest are used; a neighbour keeps its slot from step to step.
 * **Overlap rectangle** (``keepout``): ``keepout_frame='path'`` (default) aligns the rectangle
   of step k with the reference's heading at step k and sizes it with the agent's predicted
-  heading (mean motion); ``'current'`` is the paper's, from both current headings, axis-aligned
-  in the planner frame for every step.
+  heading (mean motion), or with the agent's predicted heading where that box is smaller
+  (a long agent at a small angle); ``'current'`` is the paper's, from both current headings,
+  axis-aligned in the planner frame for every step.
 * **Lateral weight**: ``lateral_weight`` multiplies the tracking weight across the reference
   (the normal n_k) for every step; 1 is the paper's cost. With Q isotropic (the default) the
   tracking term is then Q_1 along the path and lambda Q_2 across it: turns are followed
