@@ -104,6 +104,21 @@ def test_the_feedback_policy_takes_ipopt_and_refuses_fatrop():
     assert err.value.field == "planner.solver"
 
 
+def test_the_rescue_solver_is_the_other_one_and_reaches_the_planner():
+    from sumo_uasmpc.sim.loop import _make_planner
+    from sumo_uasmpc.types import Horizon
+
+    default = ROOT / "configs" / "default.yaml"
+    assert load_config(default).planner.rescue == "none"
+    cfg = load_config(default, ["planner.rescue=ipopt"])
+    assert _make_planner(cfg, Horizon.named("short")).config.rescue == "ipopt"
+    for sets in (["planner.rescue=fatrop"], ["planner.solver=ipopt", "planner.rescue=ipopt"],
+                 ["planner.policy=feedback", "planner.rescue=fatrop"]):
+        with pytest.raises(ConfigError) as err:
+            load_config(default, sets)
+        assert err.value.field == "planner.rescue", sets
+
+
 def test_the_mode_rule_is_configurable_checked_and_reaches_the_learned_predictor():
     from sumo_uasmpc.prediction.learned import DEFAULT_MODE_RULE
     from sumo_uasmpc.prediction.modes import ModeRule

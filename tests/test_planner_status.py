@@ -224,3 +224,29 @@ def test_warm_start_multipliers_shift_one_step_and_follow_their_agent():
     old_acc = NLPLayout.get(prev["lam_g"], lay.g, "accU")
     assert np.array_equal(NLPLayout.get(lam_g, lay.g, "acc0"), old_acc[0, 0])
     assert np.array_equal(NLPLayout.get(lam_g, lay.g, "accU")[:, :-1], old_acc[:, 1:])
+
+
+@pytest.mark.parametrize("solver, rescue, extra", [("fatrop", "ipopt", "fatrop_extra"), ("ipopt", "fatrop", "ipopt_extra")])
+def test_the_rescue_solver_plans_a_step_the_first_stopped_on(solver, rescue, extra):
+    """The first solver is held to 2 iterations (its own options), the rescue solver is not:
+    without a rescue the step brakes; with one it is solved, and its plan is exactly the rescue
+    solver's own cold solve from the same start (the first solver's time and iterations are
+    added); where both fail the first solver's status stands."""
+    base = dict(horizon=Horizon(0.3, 10), a_max=2, modes=2, solver=solver, **{extra: (("max_iter", 2),)})
+    inp = _moving_scene(0, ego_at((0, 0), 0.0, 10.0))
+    alone = UASMPC(UASMPCConfig(**base)).plan(inp, warm_start=False)
+    assert alone.status == "max_iter" and alone.fallback == "brake"
+    rescued = UASMPC(UASMPCConfig(**base, rescue=rescue)).plan(inp, warm_start=False)
+    reference = UASMPC(UASMPCConfig(horizon=base["horizon"], a_max=2, modes=2, solver=rescue)).plan(inp, warm_start=False)
+    assert rescued.status == reference.status == "solved" and rescued.fallback == "none" and rescued.success
+    np.testing.assert_allclose(rescued.controls, reference.controls, atol=1e-9)
+    assert rescued.iterations == reference.iterations + alone.iterations and "rescued by " + rescue in rescued.solver_message
+    both_fail = UASMPC(UASMPCConfig(**{**base, "max_iter": 1}, rescue=rescue)).plan(inp, warm_start=False)
+    assert both_fail.status == "max_iter" and both_fail.fallback == "brake" and "rescue failed" in both_fail.solver_message
+
+
+def test_rescue_must_be_the_other_solver():
+    with pytest.raises(ValueError, match="rescue"):
+        UASMPCConfig(solver="fatrop", rescue="fatrop")
+    with pytest.raises(ValueError, match="rescue"):
+        UASMPCConfig(solver="ipopt", rescue="newton")

@@ -176,7 +176,10 @@ class PlannerConfig(Strict):
     fallback). ``max_iter: 20, at_limit: iterate`` bounds an infeasible step to about twice a
     feasible one, at the price of more fallback steps with the learned predictors
     (docs/closed_loop.md, "The iteration limit"); the default is unchanged because at 100
-    iterations driving the iterate measured no better.
+    iterations driving the iterate measured no better. rescue: 'none' (default) or the other
+    solver, which re-solves a step the first stopped at its iteration limit (or failed on
+    numerically) from the same start; its plan drives when it converged (docs/closed_loop.md,
+    "Rescuing a failed solve").
     lateral_weight: the tracking weight across the reference path is ``lateral_weight`` x q
     (1: the paper's isotropic Q; 10 by default: with an isotropic Q the expected cost trades a
     metre off the lane for a metre of progress, and the plan left the road to pass stopped cars
@@ -204,6 +207,9 @@ class PlannerConfig(Strict):
     at_limit: Literal["fallback", "iterate"] = Field(
         default="fallback", description="what a step at the iteration limit drives: the fallback, or the "
                                         "solver's last iterate when it keeps out of every region")
+    rescue: Literal["none", "ipopt", "fatrop"] = Field(
+        default="none", description="the other solver, which re-solves a step the first stopped at its iteration "
+                                    "limit or failed on numerically ('none': the fallback drives)")
     max_cpu_time: float = Field(default=5.0, gt=0, le=60,
                                 description="[s] IPOPT time limit per solve (a safety net: max_iter decides)")
     q: float = Field(default=1.0, gt=0, le=1e4, description="tracking weight Q (both axes) [1/m^2]")
@@ -225,9 +231,14 @@ class PlannerConfig(Strict):
         error naming planner.solver)."""
         if isinstance(data, dict) and data.get("policy") == "feedback":
             if "solver" not in data:
-                return {**data, "solver": "ipopt"}
+                data = {**data, "solver": "ipopt"}
             if data["solver"] == "fatrop":
                 raise FieldProblem("solver", "'fatrop' solves policy 'mode_controls' only; use 'ipopt' for 'feedback'")
+            if data.get("rescue") == "fatrop":
+                raise FieldProblem("rescue", "'fatrop' solves policy 'mode_controls' only")
+        if isinstance(data, dict) and data.get("rescue") not in (None, "none") and \
+                data.get("rescue") == data.get("solver", cls.model_fields["solver"].default):
+            raise FieldProblem("rescue", f"must be the other solver than planner.solver ({data['rescue']!r}), or 'none'")
         return data
 
 

@@ -79,6 +79,10 @@ class UASMPCConfig:
       mu_init, mu_init_cold: initial barrier parameter of warm starts (small: they begin close to
       the solution) and of cold starts.
       ipopt_extra, fatrop_extra: further solver options as (name, value) pairs.
+      rescue: None, or the other solver ('ipopt' | 'fatrop'), which re-solves a step the first
+      one stopped at its iteration or time limit or failed on numerically, from the same start
+      (cold, primal only); its plan is taken when it converged. Built with the first; a rescued
+      step costs both solves (measured in docs/closed_loop.md, "Rescuing a failed solve").
     """
 
     horizon: Horizon = field(default_factory=lambda: Horizon(0.3, 10))
@@ -112,6 +116,7 @@ class UASMPCConfig:
     mu_init_cold: float = 0.1
     ipopt_extra: tuple[tuple[str, object], ...] = ()
     fatrop_extra: tuple[tuple[str, object], ...] = ()
+    rescue: Optional[str] = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.horizon, Horizon):
@@ -163,6 +168,12 @@ class UASMPCConfig:
         for name in ("mu_init", "mu_init_cold"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"UASMPCConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.rescue is not None:
+            _choice("rescue", self.rescue, SOLVERS)
+            if self.rescue == self.solver:
+                raise ValueError(f"UASMPCConfig.rescue must be the other solver than {self.solver!r}, or None")
+            if self.rescue == "fatrop" and self.policy != "mode_controls":
+                raise ValueError("UASMPCConfig.rescue='fatrop' supports policy='mode_controls' only")
         for name in ("ipopt_extra", "fatrop_extra"):
             object.__setattr__(self, name, tuple((str(k), v) for k, v in getattr(self, name)))
 

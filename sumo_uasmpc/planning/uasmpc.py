@@ -69,7 +69,7 @@ signal during a solve raises ``SolveInterrupted`` (a ``KeyboardInterrupt``) inst
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Optional
 
 import numpy as np
@@ -84,6 +84,8 @@ from sumo_uasmpc.types import Plan, PlannerInput
 
 #: statuses whose last iterate may be driven when it is feasible (``at_limit='iterate'``)
 _LIMITS = ("max_iter", "time_limit")
+#: statuses after which ``UASMPCConfig.rescue``'s solver tries the step again
+_RESCUED = _LIMITS + ("numerical_error",)
 
 log = logging.getLogger(__name__)
 
@@ -161,6 +163,9 @@ class UASMPC:
         self.build_count = 0
         self._radius = chi2_radius(self.config.p)
         self._backend = self._build()
+        self._rescue = None
+        if self.config.rescue is not None:
+            self._rescue = make_backend(replace(self.config, solver=self.config.rescue, rescue=None))
         self.reset()
 
     # ------------------------------------------------------------------ public API
@@ -199,6 +204,8 @@ class UASMPC:
         u0, prev, margins = self._initial_controls(prob, warm_start)
         slacks = self.config.penalty * np.maximum(0.0, -margins) if self.config.soft else None
         res = self._backend.solve(prob.step, u0, slacks, prev)
+        if self._rescue is not None and res.status in _RESCUED:
+            res = self._rescued(prob, u0, slacks, res)
         self._last_solver_s = res.seconds
         return self._outcome(inp, prob, res)
 
@@ -406,6 +413,17 @@ class UASMPC:
             if worst > best_worst:
                 best, best_worst = (np.broadcast_to(c, (M, N, 2)).copy(), m), worst
         return best
+
+    def _rescued(self, prob: _Problem, u0: np.ndarray, slacks: Optional[np.ndarray], first: SolveResult) -> SolveResult:
+        """The rescue solver's result for a step the first solver did not converge on, from the
+        same start (no duals: the first solver's are not the second's), when it converged; else
+        the first result. Either way the step's time and iterations are both solves'."""
+        second = self._rescue.solve(prob.step, u0, slacks, None)
+        both = dict(seconds=first.seconds + second.seconds, iterations=first.iterations + max(0, second.iterations))
+        if second.status == "solved" and second.controls is not None:
+            log.debug("UA-SMPC %s rescued a %s step", self._rescue.name, first.status)
+            return replace(second, message=f"{first.message}; rescued by {self._rescue.name}: {second.message}", **both)
+        return replace(first, message=f"{first.message}; rescue failed: {second.message}", **both)
 
     def _outcome(self, inp: PlannerInput, prob: _Problem, res: SolveResult) -> Plan:
         """The plan of a solve: the solver's, or the fallback (see the module docstring)."""

@@ -91,6 +91,7 @@ def _make_planner(cfg: RunConfig, horizon: Horizon):
                                policy=pc.policy, solver=pc.solver, infeasible=pc.infeasible, penalty=pc.penalty,
                                max_iter=pc.max_iter, at_limit=pc.at_limit, max_cpu_time=pc.max_cpu_time,
                                lateral_weight=pc.lateral_weight, keepout_frame=pc.keepout_frame,
+                               rescue=None if pc.rescue == "none" else pc.rescue,
                                Q=(q, q), R1=(r1, r1), R2=(r2, r2)))
 
 
