@@ -167,7 +167,7 @@ def test_lateral_weight_follows_turns_and_brakes_rather_than_swerves():
 def test_a_bus_in_the_opposite_lane_does_not_stall_an_ego_still_in_its_turn(heading_error):
     """A 12 m bus stands in the opposite lane (3.5 m to the left, facing the ego); the ego,
     slow and still ``heading_error`` rad into its turn, follows a straight reference at 4 m/s.
-    In the ego's frame the bus's bounding box is 0.5 m wider at 0.3 rad and the ego stalled
+    In the ego's frame the bus's bounding box is 1.1 m wider (half-width) at 0.3 rad and the ego stalled
     (first control 0.01 m/s, measured before the agent-frame box); bounded in the bus's own
     frame, the same Minkowski sum leaves the lane free."""
     pl = UASMPC(UASMPCConfig(horizon=Horizon(DT, N), a_max=2, modes=1, lateral_weight=10.0, max_iter=300))

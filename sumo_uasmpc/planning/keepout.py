@@ -118,7 +118,7 @@ def overlap_geometry(frame: str, ego_length: float, ego_width: float, ego_headin
         rel = agent_angle - ego_angle
         in_ego = overlap_half_extents_array(ego_length, ego_width, a_len, a_wid, rel)
         # the same Minkowski sum bounded in the agent's frame: tighter for a long agent at a
-        # small angle (a 12 m bus beside an ego 10 degrees into its turn: 1 m narrower)
+        # small angle (a 12 m bus 0.3 rad off the ego's heading: half-width 2.8 m, not 3.9 m)
         in_agent = overlap_half_extents_array(a_len, a_wid, ego_length, ego_width, rel)
         agent_box = np.prod(in_agent, axis=-1) < np.prod(in_ego, axis=-1) * (1.0 - _TIGHTER)
         half = np.where(agent_box[..., None], in_agent, in_ego)
