@@ -295,3 +295,44 @@ def _cold_arguments(planner: UASMPC, prob) -> tuple:
     """The arguments of a cold solve after ``reset`` (as ``plan(warm_start=False)`` passes them)."""
     u0, prev, margins = planner._initial_controls(prob, False)
     return u0, planner.config.penalty * np.maximum(0.0, -margins), prev
+
+
+def _chains(data) -> list[list[int]]:
+    """The recorded problems as consecutive-step chains per episode, in step order."""
+    chains: list[list[int]] = []
+    last: dict[str, int] = {}
+    for i in sorted(range(len(data["source"])), key=lambda i: (str(data["source"][i]).split(":")[0],
+                                                                 int(str(data["source"][i]).split(":")[1]))):
+        name, step = str(data["source"][i]).split(":")
+        if last.get(name) != int(step) - 1:
+            chains.append([])
+        chains[-1].append(i)
+        last[name] = int(step)
+    return chains
+
+
+@pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
+def test_under_the_fallback_policy_infeasible_chains_restart_from_the_least_violation_plan(data, solver):
+    """With ``infeasible='fallback'`` (the closed loop's default) a step whose converged plan
+    violates a region drives the fallback, and the next step is warm-started from that
+    least-violation plan rather than from the fallback: on the recorded warm-started chains
+    the infeasible steps converge instead of running into the iteration limit (at most 2 at
+    the limit; 6 with FATROP, 4 with IPOPT when the fallback was the warm start) and take at
+    most 45 iterations at the median (55 / 59.5 then). Counted, never timed."""
+    planner = make(data, solver=solver, infeasible="fallback")
+    statuses, iterations = [], []
+    for chain in _chains(data):
+        planner.reset()
+        for i in chain:
+            plan = planner.plan(unpack(data, i))
+            statuses.append(plan.status)
+            iterations.append(plan.iterations)
+            if plan.status == "violation":
+                assert plan.fallback in ("shifted", "brake") and not plan.success
+                # what the next step starts from: the solver's plan, not the one driven
+                assert not np.allclose(planner._prev_sol["u_world"], plan.controls)
+    statuses, iterations = np.array(statuses), np.array(iterations)
+    infeasible = statuses != "solved"
+    assert infeasible.sum() >= 20
+    assert (statuses == "max_iter").sum() <= 2, dict(zip(*np.unique(statuses, return_counts=True)))
+    assert np.median(iterations[infeasible]) <= 45, np.median(iterations[infeasible])

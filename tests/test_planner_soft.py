@@ -169,3 +169,19 @@ def test_fallback_policy_brakes_on_a_violating_plan():
     assert plan.status == "violation" and not plan.success and plan.fallback == "brake"
     assert "keep-out violated by" in plan.solver_message
     assert plan.violation > 0 and np.all(np.diff(np.linalg.norm(plan.controls[0], axis=1)) <= 1e-9)
+
+
+@pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
+def test_after_a_violating_plan_the_next_solve_starts_from_it_not_from_the_fallback(solver):
+    """The fallback drives, but the solver's least-violation plan is what the next step is
+    warm-started from: solving the same blocked scene again finds the same plan (the same
+    violation, the same fallback) in about the iterations of the first, cold solve (12 / 16
+    here), where starting from the braking fallback took 27 / 28."""
+    planner = lane_keeping(infeasible="fallback", solver=solver)
+    first = planner.plan(blocked(10.0), warm_start=False)
+    assert first.status == "violation" and first.fallback == "brake"
+    for _ in range(2):
+        again = planner.plan(blocked(10.0))
+        assert again.status == "violation" and again.fallback == "brake"
+        assert again.violation == pytest.approx(first.violation, rel=1e-6)
+        assert again.iterations <= 1.25 * first.iterations, (again.iterations, first.iterations)

@@ -49,8 +49,11 @@ and ``'feedback'`` (the paper's h + K gains, lifted; IPOPT only). With determini
 the gains only multiply known vectors, so both reach the same optimal controls and cost (tested).
 
 Warm start: the previous solution rotated into the new planner frame and shifted by one step
-(last control repeated); IPOPT also gets its multipliers shifted likewise. A badly infeasible
-shift (a cut-in) is replaced by the best of three simple guesses, solved cold.
+(last control repeated); IPOPT also gets its multipliers shifted likewise. After a step whose
+converged plan violated a region and was replaced by the fallback (``infeasible='fallback'``),
+the previous solution is that least-violation plan, not the fallback driven; after any other
+fallback it is the fallback plan (primal only). A badly infeasible shift (a cut-in) is replaced
+by the best of three simple guesses, solved cold.
 
 Outcome of a step (``Plan.status`` / ``fallback``; ``plan`` never raises on solver trouble):
 the solver converged and the plan keeps out of every region: 'solved'. It converged but the
@@ -440,6 +443,12 @@ class UASMPC:
                 return self._adopt(self._make_plan(prob, res.controls, status, True, "none", res, message, violation),
                                    res, status == "violation")
             message = f"{message}; keep-out violated by {violation:.3g}"
+            plan = self._fallback(inp, prob, status, message, res)
+            # the fallback drives, but the next solve starts from this step's least-violation
+            # optimum (the next problem is mostly this one 0.1 s later): from the fallback plan
+            # FATROP ran into its iteration limit on most such chains (docs/planner.md)
+            self._keep_warm(res.controls @ prob.rot.T, res, True)
+            return plan
         elif res.controls is not None and status in _LIMITS and cfg.at_limit == "iterate":
             plan = self._feasible_iterate(prob, res, status, message)
             if plan is not None:
@@ -465,10 +474,15 @@ class UASMPC:
         """Record a plan of the solver's as the one driven: the next step is warm-started from
         it (with the solve's warm data; ``violated`` picks IPOPT's restart instance) and a later
         fallback shifts it."""
-        warm = None if res.warm is None else {**res.warm, "violated": violated}
-        self._prev_sol = {"u_world": plan.controls, "warm": warm}
+        self._keep_warm(plan.controls, res, violated)
         self._prev_plan, self._shifts = plan, 0
         return plan
+
+    def _keep_warm(self, u_world: np.ndarray, res: SolveResult, violated: bool) -> None:
+        """Warm-start the next solve from controls ``u_world`` (M, N, 2), world frame, with the
+        solve's warm data (``violated`` picks IPOPT's restart instance)."""
+        warm = None if res.warm is None else {**res.warm, "violated": violated}
+        self._prev_sol = {"u_world": u_world, "warm": warm}
 
     def _make_plan(self, prob: _Problem, u: np.ndarray, status: str, success: bool, fallback: str,
                    res: SolveResult, message: str, violation: Optional[float] = None) -> Plan:
