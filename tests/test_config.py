@@ -119,6 +119,22 @@ def test_the_rescue_solver_is_the_other_one_and_reaches_the_planner():
         assert err.value.field == "planner.rescue", sets
 
 
+def test_the_warm_shift_reaches_the_planner_as_the_replan_period():
+    from sumo_uasmpc.sim.loop import _make_planner
+    from sumo_uasmpc.types import Horizon
+
+    default = ROOT / "configs" / "default.yaml"
+    assert load_config(default).planner.warm_shift == "step"
+    assert _make_planner(load_config(default), Horizon.named("long")).config.replan_period is None
+    cfg = load_config(default, ["planner.warm_shift=replan"])
+    assert _make_planner(cfg, Horizon.named("long")).config.replan_period == pytest.approx(0.1)
+    slow = load_config(default, ["planner.warm_shift=replan", "scenario.step_length=0.5"])
+    assert _make_planner(slow, Horizon.named("short")).config.replan_period == pytest.approx(0.3)  # at most dt
+    with pytest.raises(ConfigError) as err:
+        load_config(default, ["planner.warm_shift=half"])
+    assert err.value.field == "planner.warm_shift"
+
+
 def test_the_mode_rule_is_configurable_checked_and_reaches_the_learned_predictor():
     from sumo_uasmpc.prediction.learned import DEFAULT_MODE_RULE
     from sumo_uasmpc.prediction.modes import ModeRule

@@ -133,6 +133,8 @@ def lane_keeping() -> UASMPC:
         (dict(penalty=float("inf")), "penalty"),
         (dict(evaluator="jit"), "evaluator"),
         (dict(violation_tol=-1.0), "violation_tol"),
+        (dict(replan_period=0.0), "replan_period"),
+        (dict(replan_period=0.31), "replan_period"),
     ],
 )
 def test_config_validation_names_the_field(kwargs, field):
@@ -547,3 +549,50 @@ def test_warm_start_is_moved_into_the_velocity_box_and_rate_bound_step_by_step(s
                     ref[j, k, c] = prev
         np.testing.assert_array_equal(got, ref)
         assert np.all(got >= np.asarray(cfg.v_min)) and np.all(got <= np.asarray(cfg.v_max))
+
+
+# ---------------------------------------------------------------------------- warm start shift
+def _following(ego_x: float, ego_v: float, t: float) -> PlannerInput:
+    """Long horizon (10 x 0.8 s): the ego on y = 0 wants 12 m/s behind a car doing 7 m/s that
+    was 30 m ahead at t = 0 (one mode, variance growing along the horizon)."""
+    lead_x = 30.0 + 7.0 * t
+    car = agent("c", (lead_x, 0.0), (7.0, 0.0))
+    k = np.arange(1, 11)
+    means = np.stack([lead_x + 7.0 * 0.8 * k, np.zeros(10)], 1)[None]
+    covs = np.broadcast_to((0.05 + 0.05 * k)[None, :, None, None] * np.eye(2), (1, 10, 2, 2)).copy()
+    xs = ego_x + 12.0 * 0.8 * np.arange(11)
+    pos = np.stack([xs, np.zeros(11)], 1)
+    ref = ReferenceTrajectory(pos, np.diff(pos, axis=0) / 0.8, 0.8, 14.0, 12.0)
+    return PlannerInput(ego_at((ego_x, 0.0), 0.0, ego_v), (car,), (GMMPrediction("c", np.ones(1), means, covs, 0.8),), ref)
+
+
+def _iterations_following(solver: str, replan_period) -> tuple[int, list]:
+    """Warm-started iterations over 60 re-plans 0.1 s apart (the first, cold, left out), the ego
+    driving each plan's first control for 0.1 s; and the plans' first controls."""
+    planner = UASMPC(UASMPCConfig(horizon=Horizon(0.8, 10), a_max=1, modes=1, solver=solver,
+                                  replan_period=replan_period, infeasible="fallback"))
+    x, v, total, controls = 0.0, 10.0, 0, []
+    for step in range(60):
+        plan = planner.plan(_following(x, v, 0.1 * step))
+        assert plan.status == "solved"
+        total += plan.iterations if step else 0
+        controls.append(plan.control)
+        v = float(plan.control[0])
+        x += 0.1 * v
+    return total, controls
+
+
+@pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
+def test_a_warm_start_shifted_by_the_replan_period_converges_in_fewer_iterations(solver):
+    """Re-planned every 0.1 s on 0.8 s steps, the previous plan moved on by 1/8 of a step, not
+    by a whole one: the same car following takes at least a fifth fewer iterations (FATROP 310
+    against 510, IPOPT 229 against 400 when measured) and drives the same (first controls
+    within 0.05 m/s: both converge to the optimum to the solver's tolerance). A replan period
+    of dt is the default shift exactly. Counted, never timed."""
+    step, step_controls = _iterations_following(solver, None)
+    replan, replan_controls = _iterations_following(solver, 0.1)
+    assert replan <= 0.8 * step, (replan, step)
+    np.testing.assert_allclose(np.array(replan_controls), np.array(step_controls), atol=0.05)
+    same, same_controls = _iterations_following(solver, 0.8)
+    assert same == step
+    np.testing.assert_array_equal(np.array(same_controls), np.array(step_controls))

@@ -222,6 +222,10 @@ class PlannerConfig(Strict):
     keepout_frame: Literal["path", "current"] = Field(
         default="path", description="overlap rectangles follow the reference and predicted headings ('path') "
                                     "or use the current headings for the whole horizon ('current', the paper)")
+    warm_shift: Literal["step", "replan"] = Field(
+        default="step", description="the warm start shifts the previous plan by one planner step dt ('step') or "
+                                    "by the re-planning period scenario.step_length ('replan': fewer iterations "
+                                    "on the long horizon, measured in docs/planner.md)")
 
     @model_validator(mode="before")
     @classmethod

@@ -79,6 +79,12 @@ class UASMPCConfig:
       mu_init, mu_init_cold: initial barrier parameter of warm starts (small: they begin close to
       the solution) and of cold starts.
       ipopt_extra, fatrop_extra: further solver options as (name, value) pairs.
+      replan_period: [s] time between two ``plan`` calls, by which the warm start shifts the
+      previous plan (its controls blended with the next step's, weight replan_period / dt);
+      None: one planner step dt, the textbook receding-horizon shift (what a caller that applies
+      each plan for dt gets). The closed loop re-plans every SUMO step (0.1 s): with
+      ``planner.warm_shift: replan`` it passes that (docs/planner.md). IPOPT's multipliers keep
+      the one-step shift.
       rescue: None, or the other solver ('ipopt' | 'fatrop'), which re-solves a step the first
       one stopped at its iteration or time limit or failed on numerically, from the same start
       (cold, primal only); its plan is taken when it converged. Built with the first; a rescued
@@ -117,6 +123,7 @@ class UASMPCConfig:
     ipopt_extra: tuple[tuple[str, object], ...] = ()
     fatrop_extra: tuple[tuple[str, object], ...] = ()
     rescue: Optional[str] = None
+    replan_period: Optional[float] = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.horizon, Horizon):
@@ -174,6 +181,9 @@ class UASMPCConfig:
                 raise ValueError(f"UASMPCConfig.rescue must be the other solver than {self.solver!r}, or None")
             if self.rescue == "fatrop" and self.policy != "mode_controls":
                 raise ValueError("UASMPCConfig.rescue='fatrop' supports policy='mode_controls' only")
+        if self.replan_period is not None and not (0.0 < self.replan_period <= self.horizon.dt + 1e-12):
+            raise ValueError(f"UASMPCConfig.replan_period must be in (0, dt = {self.horizon.dt}] s or None, "
+                             f"got {self.replan_period!r}")
         for name in ("ipopt_extra", "fatrop_extra"):
             object.__setattr__(self, name, tuple((str(k), v) for k, v in getattr(self, name)))
 

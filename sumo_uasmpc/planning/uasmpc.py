@@ -361,7 +361,12 @@ class UASMPC:
         if prev is None:
             return self._cold_start(prob)
         u_prev = np.einsum("ba,mkb->mka", prob.rot, prev["u_world"])  # world -> current planner frame
-        u = np.concatenate([u_prev[:, 1:], u_prev[:, -1:]], axis=1)
+        u = np.concatenate([u_prev[:, 1:], u_prev[:, -1:]], axis=1)  # shifted by one step dt
+        if self.config.replan_period is not None and self.config.replan_period < self.config.horizon.dt:
+            # re-planned after replan_period < dt: the plan's piecewise-constant controls moved
+            # on by that fraction of a step, blended (0.1 s of a 0.8 s step: 1/8 of the next one)
+            f = self.config.replan_period / self.config.horizon.dt
+            u = (1.0 - f) * u_prev + f * u
         u[:, 0] = u[0, 0]  # the new shared first control: the most likely mode's
         u = self._within_bounds(u, prob.v0)
         margins = self._margins(prob, u, signed=True)

@@ -92,6 +92,7 @@ def _make_planner(cfg: RunConfig, horizon: Horizon):
                                max_iter=pc.max_iter, at_limit=pc.at_limit, max_cpu_time=pc.max_cpu_time,
                                lateral_weight=pc.lateral_weight, keepout_frame=pc.keepout_frame,
                                rescue=None if pc.rescue == "none" else pc.rescue,
+                               replan_period=min(cfg.scenario.step_length, horizon.dt) if pc.warm_shift == "replan" else None,
                                Q=(q, q), R1=(r1, r1), R2=(r2, r2)))
 
 
