@@ -171,21 +171,14 @@ def run_recorded(solver: str, path: Path = RECORDED, infeasible: str = "least_vi
     grouped by outcome ('driven': the solver's plan, 'fallback': shifted or brake) and
     ``fallback_over_solved`` is the median cost of a fallback step over a solved one."""
     sys.path.insert(0, str(path.parent))
-    from make_closed_loop_problems import unpack  # the fixture's own reader
+    from make_closed_loop_problems import chains as episode_chains, unpack  # the fixture's own readers
 
     data = dict(np.load(path))
     info = data["ref_info"]
     planner = UASMPC(UASMPCConfig(horizon=Horizon(float(info[0, 0]), data["ref_velocities"].shape[1]),
                                   solver=solver, infeasible=infeasible, max_iter=max_iter,
                                   at_limit=at_limit))
-    chains: list[list[int]] = []
-    last: dict[str, int] = {}
-    for i, src in sorted(enumerate(data["source"]), key=lambda t: (str(t[1]).split(":")[0], int(str(t[1]).split(":")[1]))):
-        name, step = str(src).split(":")
-        if last.get(name) != int(step) - 1:
-            chains.append([])
-        chains[-1].append(i)
-        last[name] = int(step)
+    chains = episode_chains(data)
     out = {"solver": solver, "infeasible": infeasible, "max_iter": max_iter, "at_limit": at_limit,
            "problems": int(len(data["ego"]))}
     for mode in ("warm", "cold"):

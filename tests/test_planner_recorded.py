@@ -17,7 +17,7 @@ from sumo_uasmpc.types import Horizon
 
 DATA = Path(__file__).parent / "data"
 sys.path.insert(0, str(DATA))
-from make_closed_loop_problems import unpack  # noqa: E402  (the fixture's own reader)
+from make_closed_loop_problems import chains, unpack  # noqa: E402  (the fixture's own readers)
 
 
 @pytest.fixture(scope="module")
@@ -297,20 +297,6 @@ def _cold_arguments(planner: UASMPC, prob) -> tuple:
     return u0, planner.config.penalty * np.maximum(0.0, -margins), prev
 
 
-def _chains(data) -> list[list[int]]:
-    """The recorded problems as consecutive-step chains per episode, in step order."""
-    chains: list[list[int]] = []
-    last: dict[str, int] = {}
-    for i in sorted(range(len(data["source"])), key=lambda i: (str(data["source"][i]).split(":")[0],
-                                                                 int(str(data["source"][i]).split(":")[1]))):
-        name, step = str(data["source"][i]).split(":")
-        if last.get(name) != int(step) - 1:
-            chains.append([])
-        chains[-1].append(i)
-        last[name] = int(step)
-    return chains
-
-
 @pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
 def test_under_the_fallback_policy_infeasible_chains_restart_from_the_least_violation_plan(data, solver):
     """With ``infeasible='fallback'`` (the closed loop's default) a step whose converged plan
@@ -321,7 +307,7 @@ def test_under_the_fallback_policy_infeasible_chains_restart_from_the_least_viol
     most 45 iterations at the median (55 / 59.5 then). Counted, never timed."""
     planner = make(data, solver=solver, infeasible="fallback")
     statuses, iterations = [], []
-    for chain in _chains(data):
+    for chain in chains(data):
         planner.reset()
         for i in chain:
             plan = planner.plan(unpack(data, i))

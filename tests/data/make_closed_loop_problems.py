@@ -104,6 +104,20 @@ def unpack(data, i: int, dt: float | None = None) -> PlannerInput:
     return PlannerInput(ego, tuple(agents), tuple(preds), ref)
 
 
+def chains(data) -> list[list[int]]:
+    """The problems' indices as runs of consecutive steps of one episode, in step order (what a
+    warm-started replay walks; a gap in an episode's steps starts a new chain)."""
+    out: list[list[int]] = []
+    last: dict[str, int] = {}
+    for i, src in sorted(enumerate(data["source"]), key=lambda t: (str(t[1]).split(":")[0], int(str(t[1]).split(":")[1]))):
+        name, step = str(src).split(":")
+        if last.get(name) != int(step) - 1:
+            out.append([])
+        out[-1].append(i)
+        last[name] = int(step)
+    return out
+
+
 def record(predictor: str, density: float | None) -> tuple[list[PlannerInput], list[str]]:
     """Run one default episode with ``predictor`` (and background traffic at ``density``
     veh/h/lane when given); return the kept inputs and their labels."""
