@@ -175,6 +175,27 @@ def test_history_stride(tmp_path: Path) -> None:
         assert positions[6][0] > positions[3][0] > positions[0][0]  # it drives off
 
 
+def test_a_lane_change_is_a_continuous_sideways_motion_not_a_jump(tmp_path: Path) -> None:
+    # SUMO's default moves a changing vehicle a whole lane (3.2 m here) within one step
+    net = straight_net(tmp_path, lanes=2)
+    vtypes = [*VTYPES, {"id": "slow", "vClass": "passenger", "length": 4.5, "width": 1.8, "maxSpeed": 3, "sigma": 0}]
+    vehicles = [{"id": "slow1", "type": "slow", "depart": 0, "departSpeed": 3, "departPos": 80, "departLane": 0,
+                 "route": ["AB"]},
+                {"id": "fast1", "type": "car", "depart": 0, "departSpeed": 12, "departPos": 30, "departLane": 0,
+                 "route": ["AB"]}]
+    rou = write_routes(tmp_path / "t.rou.xml", vehicles, vtypes)
+    with SumoBridge(SumoRun(net, (rou,)), EgoSpec(("AB",), depart_pos="5", depart_lane="1")) as bridge:
+        bridge.start()
+        lateral = []
+        for _ in range(150):
+            fast = next(a for a in bridge.all_agents() if a.agent_id == "fast1")
+            lateral.append(fast.position[1])
+            hold(bridge, 1)
+    steps = np.abs(np.diff(lateral))
+    assert max(lateral) - min(lateral) > 2.5  # it did change lanes (overtaking the slow car)
+    assert steps.max() < 0.3 and np.sum(steps > 0.01) >= 15  # over many steps, never a jump
+
+
 def test_inject_moves_ego_exactly(tmp_path: Path) -> None:
     net = straight_net(tmp_path, lanes=2, speed=11.0)
     with SumoBridge(SumoRun(net), EgoSpec(("AB",), depart_pos="50", depart_lane="0")) as bridge:

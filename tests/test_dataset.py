@@ -191,6 +191,23 @@ def test_perception_variant_keeps_the_split_and_the_motion_and_changes_only_the_
 
 
 @pytest.mark.sumo
+def test_one_split_built_alone_is_the_full_builds_split(dataset, tmp_path):
+    from sumo_uasmpc.cli import main
+
+    out = tmp_path / "test_only"
+    assert main(["dataset", "--scenarios", "four_way_signalized:left", "--seeds", "1000-1002", "--densities", "400",
+                 "--duration", "30", "--warmup", "3", "--sample-every", "0.5", "--splits", "test",
+                 "--out", str(out), "--quiet"]) == 0
+    base, alone = load_manifest(dataset), load_manifest(out)
+    assert [(e["source"], e["split"]) for e in alone["sources"]] == \
+        [(e["source"], e["split"]) for e in base["sources"] if e["split"] == "test"]
+    for h in ("short", "long"):
+        a, b = load_split(dataset, "test", h), load_split(out, "test", h)
+        np.testing.assert_array_equal(a.future, b.future)
+        np.testing.assert_array_equal(a.node_probs, b.node_probs)
+
+
+@pytest.mark.sumo
 def test_load_split_draws_a_seeded_share_of_every_shard(dataset):
     full = load_split(dataset, "train", "long")
     part = load_split(dataset, "train", "long", max_samples=len(full) // 2, seed=3)

@@ -43,7 +43,7 @@ from sumo_uasmpc.scenarios import layouts as lay  # noqa: E402
 from sumo_uasmpc.scenarios import traffic as tr  # noqa: E402
 from sumo_uasmpc.scenarios.vtypes import VEHICLE_CLASSES  # noqa: E402
 from sumo_uasmpc.sim.setup import resolve_scenario  # noqa: E402
-from sumo_uasmpc.sumo.runtime import sumo_binary  # noqa: E402
+from sumo_uasmpc.sumo.runtime import safety_arguments, sumo_binary  # noqa: E402
 
 pytestmark = pytest.mark.sumo
 
@@ -52,10 +52,7 @@ SHIPPED = REPO / "networks"
 NAMES = sorted(default_scenario_names())
 MEDIUM = tr.DENSITY_LEVELS["urban"]["medium"]  # [veh/h/lane] the defaults' density
 CROSS_NET = Path(sumo.SUMO_HOME) / "tools" / "game" / "cross" / "cross.net.xml"
-SAFETY = [
-    "--step-length", "0.1", "--collision.action", "warn", "--collision.mingap-factor", "0",
-    "--collision.check-junctions", "true", "--time-to-teleport", "-1", "--no-step-log", "true",
-]  # fmt: skip
+SAFETY = ["--step-length", "0.1", *safety_arguments(), "--no-step-log", "true"]  # the project's options
 
 
 # ------------------------------------------------------------------------------------ helpers

@@ -181,13 +181,14 @@ def _dataset_sources(args: argparse.Namespace) -> tuple[list, Optional[dict], di
     """(sources, fixed split or None, DatasetConfig of a --like dataset or {})."""
     from sumo_uasmpc.cli import BadInput
     from sumo_uasmpc.config.run import SEED_MAX
-    from sumo_uasmpc.datasets.sources import SPLITS, Source, sources_from_suite
+    from sumo_uasmpc.datasets.sources import SPLITS, Source, assign_splits, sources_from_suite
 
     given = [bool(args.suite), bool(args.scenarios), bool(args.like)]
     if sum(given) != 1:
         raise BadInput("dataset: give exactly one of --suite FILE, --scenarios LAYOUT:MANEUVER[,...] or --like DIR")
-    if args.splits and not args.like:
-        raise BadInput("--splits: only valid together with --like")
+    keep = {s.strip() for s in args.splits.split(",") if s.strip()} if args.splits else set(SPLITS)
+    if not keep or not keep <= set(SPLITS):
+        raise BadInput(f"--splits: expected a comma list of {', '.join(SPLITS)}, got {args.splits!r}")
     if args.like:
         from sumo_uasmpc.datasets.store import MANIFEST_NAME, load_manifest
 
@@ -195,9 +196,6 @@ def _dataset_sources(args: argparse.Namespace) -> tuple[list, Optional[dict], di
             manifest = load_manifest(args.like)
         except (FileNotFoundError, ValueError) as exc:
             raise BadInput(f"--like: {exc}") from None
-        keep = {s.strip() for s in args.splits.split(",") if s.strip()} if args.splits else set(SPLITS)
-        if not keep or not keep <= set(SPLITS):
-            raise BadInput(f"--splits: expected a comma list of {', '.join(SPLITS)}, got {args.splits!r}")
         entries = [e for e in manifest["sources"] if e["split"] in keep]
         if not entries:
             raise BadInput(f"--splits: no source of {args.like} is in {sorted(keep)}")
@@ -217,11 +215,20 @@ def _dataset_sources(args: argparse.Namespace) -> tuple[list, Optional[dict], di
                 raise
             raise BadInput(f"--seeds: {exc}") from None
         _check_sources_count(len(sources), "--suite, --seeds")
+    else:
+        names = _scenario_names(args.scenarios)
+        densities = _density_list(args.densities)
+        _check_sources_count(len(names) * len(seeds) * len(densities), "--seeds, --densities")
+        sources = [Source(n, s, d) for n in names for d in densities for s in seeds]
+    if keep == set(SPLITS):
         return sources, None, {}
-    names = _scenario_names(args.scenarios)
-    densities = _density_list(args.densities)
-    _check_sources_count(len(names) * len(seeds) * len(densities), "--seeds, --densities")
-    return [Source(n, s, d) for n in names for d in densities for s in seeds], None, {}
+    # Some splits only: the split of the whole source list, so a test split built alone holds
+    # exactly the sources a full build would put in test.
+    split_of = assign_splits(sources, args.val_fraction, args.test_fraction)
+    sources = [s for s in sources if split_of[s.name] in keep]
+    if not sources:
+        raise BadInput(f"--splits: no source is in {sorted(keep)} (too few seeds per scenario?)")
+    return sources, {s.name: split_of[s.name] for s in sources}, {}
 
 
 def _cmd_dataset(args: argparse.Namespace) -> int:
@@ -577,7 +584,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ds.add_argument("--scenarios", help="comma list of LAYOUT:MANEUVER (with --densities)")
     ds.add_argument("--like", type=Path, help="a dataset folder: its sources and split again (with --splits and "
                     "--perception-noise: a perception variant, e.g. of the test split)")
-    ds.add_argument("--splits", help="with --like: comma list of the splits to rebuild (default all)")
+    ds.add_argument("--splits", help="comma list of the splits to build (default all); the split is the one of "
+                    "all the sources, e.g. --suite FILE --seeds 1000-1011 --splits test")
     ds.add_argument("--seeds", default="1000-1009", help="traffic/SUMO/perception seeds, e.g. 1000-1009 "
                     "(never the suite's own scenario seeds)")
     ds.add_argument("--densities", default="low,medium,high", help="with --scenarios: suite levels or veh/h/lane")

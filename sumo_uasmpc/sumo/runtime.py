@@ -9,8 +9,12 @@ import time, so importing the package never fails without SUMO.
 figures (SUMO's ``Simulation/Safety.md``): collisions are reported and the vehicles stay
 (``--collision.action warn``, never the default teleport that hides them), only physical contact
 counts (``--collision.mingap-factor 0``), junctions are checked, nothing is teleported for being
-stuck (``--time-to-teleport -1``). The bridge, scenario ``.sumocfg`` files and the expert check
-all take them from here.
+stuck (``--time-to-teleport -1``), and a lane change moves a vehicle sideways over 3 s
+(``--lanechange.duration 3``): by default SUMO moves it a whole lane (3.5 m here) within one
+0.1 s step, a cut-in no predictor can see coming and no planner can answer, and in recorded
+data the 0.3 s forecast errors of such steps were the heaviest tail (1.2 % of samples off by
+more than 0.5 m, up to 5.6 m). The bridge, scenario ``.sumocfg`` files, the dataset recordings
+and the expert check all take them from here.
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ SAFETY_OPTIONS: tuple[tuple[str, str], ...] = (
     ("collision.mingap-factor", "0"),
     ("collision.check-junctions", "true"),
     ("time-to-teleport", "-1"),
+    ("lanechange.duration", "3"),  # [s] continuous lane changes (see the module docstring)
 )
 
 
