@@ -11,8 +11,8 @@ figures (SUMO's ``Simulation/Safety.md``): collisions are reported and the vehic
 counts (``--collision.mingap-factor 0``), junctions are checked, nothing is teleported for being
 stuck (``--time-to-teleport -1``), and a lane change moves a vehicle sideways over 3 s
 (``--lanechange.duration 3``): by default SUMO moves it a whole lane (3.5 m here) within one
-0.1 s step, a cut-in no predictor can see coming and no planner can answer. The bridge, scenario ``.sumocfg`` files, the dataset recordings
-and the expert check all take them from here.
+0.1 s step, a cut-in no predictor can see coming and no planner can answer. The bridge,
+scenario ``.sumocfg`` files, the dataset recordings and the expert check all take them from here.
 """
 
 from __future__ import annotations
