@@ -137,6 +137,29 @@ def test_sigterm_mid_training_exits_143_and_keeps_the_previous_checkpoint(tiny_d
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.pt", "train.yaml"]
 
 
+@pytest.mark.sumo
+def test_train_seed_option_gives_another_model_and_the_same_seed_the_same_one(tiny_data, tmp_path, capsys):
+    """`train --seed N` overrides train.seed (weights, batches, the training subset): seed 1
+    trains other weights than the config's seed 0, and one seed trained twice gives the same
+    weights bit for bit (one torch thread); a seed out of range is exit 2 naming train.seed."""
+    torch.set_num_threads(1)
+    cfg = _config(tmp_path, tiny_data, **{"train.max_iterations": 20, "train.eval_every": 10,
+                                          "max_train_samples": 400})
+    weights = {}
+    for name, seed in (("a", None), ("b", 1), ("c", 1)):
+        argv = ["train", str(cfg), "--out", str(tmp_path / f"{name}.pt"), "--quiet"]
+        assert main(argv + ([] if seed is None else ["--seed", str(seed)])) == 0
+        record = torch.load(tmp_path / f"{name}.pt", weights_only=True)
+        assert record["train_config"]["seed"] == (0 if seed is None else seed)
+        weights[name] = record["state_dict"]
+    assert all(torch.equal(weights["b"][k], weights["c"][k]) for k in weights["b"])
+    assert any(not torch.equal(weights["a"][k], weights["b"][k]) for k in weights["a"])
+    capsys.readouterr()
+    assert main(["train", str(cfg), "--out", str(tmp_path / "d.pt"), "--seed", "-1"]) == EXIT_BAD_INPUT
+    assert capsys.readouterr().err.strip().startswith(f"error: {cfg}: train.seed:")
+    assert not (tmp_path / "d.pt").exists()
+
+
 @pytest.mark.parametrize(
     "change, field",
     [({"model.latnt_k": 3}, "model.latnt_k"), ({"train.lr": -1.0}, "train.lr"), ({"train.epochs": 3}, "train.epochs"),

@@ -282,7 +282,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from sumo_uasmpc.config.training import load_train_config
     from sumo_uasmpc.files import check_output_file
 
-    cfg = load_train_config(args.config, {"data": args.data, "out": args.out})
+    cfg = load_train_config(args.config, {"data": args.data, "out": args.out, "train.seed": args.seed})
     if args.out is None:  # --out was checked before the command started; the config's out now
         check_output_file(cfg.out, f"out of {args.config}")
 
@@ -603,6 +603,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     tr.add_argument("config", type=Path, help="training config, e.g. configs/train/haicu_short.yaml")
     tr.add_argument("--data", type=Path, help="dataset folder (overrides the config's data)")
     tr.add_argument("--out", type=Path, help="checkpoint file (overrides the config's out)")
+    tr.add_argument("--seed", type=int, help="training seed: initial weights, batches and the training "
+                    "subset (overrides the config's train.seed)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(handler=_cmd_train)
 

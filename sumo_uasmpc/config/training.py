@@ -100,13 +100,23 @@ class TrainFileConfig(Strict):
 
 def load_train_config(path: Path, overrides: Optional[dict[str, Any]] = None) -> TrainFileConfig:
     """Read and validate a training config; ``overrides`` replace top-level keys (e.g. the
-    CLI's ``--data``/``--out``). Raises ``ConfigError(file, field, message)``."""
+    CLI's ``--data``/``--out``; a dotted key such as ``train.seed`` replaces a nested one).
+    Raises ``ConfigError(file, field, message)``."""
     source = str(path)
     path = Path(path)
     if not path.is_file():
         raise ConfigError(source, "", "training config file not found")
     data = read_mapping(path, lambda msg: ConfigError(source, "", msg))
-    data.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    for key, value in (overrides or {}).items():
+        if value is None:
+            continue
+        *parents, leaf = key.split(".")
+        node = data
+        for part in parents:
+            child = node.get(part)
+            node[part] = child = dict(child) if isinstance(child, dict) else {}
+            node = child
+        node[leaf] = value
     try:
         return TrainFileConfig.model_validate(data)
     except ValidationError as exc:
