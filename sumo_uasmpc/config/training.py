@@ -27,6 +27,7 @@ from typing import Any, Literal, Optional
 from pydantic import Field, ValidationError
 
 from sumo_uasmpc.config import ConfigError
+from sumo_uasmpc.config.run import set_dotted
 from sumo_uasmpc.config.base import Strict, first_problem
 from sumo_uasmpc.config.run import SEED_MAX
 from sumo_uasmpc.config.yamlfile import read_mapping
@@ -108,15 +109,8 @@ def load_train_config(path: Path, overrides: Optional[dict[str, Any]] = None) ->
         raise ConfigError(source, "", "training config file not found")
     data = read_mapping(path, lambda msg: ConfigError(source, "", msg))
     for key, value in (overrides or {}).items():
-        if value is None:
-            continue
-        *parents, leaf = key.split(".")
-        node = data
-        for part in parents:
-            child = node.get(part)
-            node[part] = child = dict(child) if isinstance(child, dict) else {}
-            node = child
-        node[leaf] = value
+        if value is not None:
+            set_dotted(data, key, value, source)
     try:
         return TrainFileConfig.model_validate(data)
     except ValidationError as exc:
