@@ -377,7 +377,8 @@ class PlannerInput:
 
 #: The planner's per-step statuses (``Plan.status``); ``sumo_uasmpc.planning.status`` maps each
 #: solver's own codes onto them.
-PLAN_STATUSES: tuple[str, ...] = ("solved", "violation", "max_iter", "time_limit", "infeasible", "numerical_error")
+PLAN_STATUSES: tuple[str, ...] = ("solved", "violation", "max_iter", "time_limit", "stalled", "infeasible",
+                                  "numerical_error")
 
 
 @dataclass(frozen=True)
@@ -390,11 +391,12 @@ class Plan:
     mode_weights: (Xi,) cost weights p^j used for the expectation;
     status: one of ``PLAN_STATUSES``: 'solved'; 'violation' (the solver converged, but its best
     plan violates a keep-out row: the least-violation plan of an infeasible step); 'max_iter',
-    'time_limit', 'infeasible', 'numerical_error' (the solver failed; see ``fallback``);
+    'time_limit', 'stalled' (the solver stopped unconverged: at its limit, or its steps became
+    too small), 'infeasible', 'numerical_error' (the solver failed; see ``fallback``);
     success: True when the solver converged and its plan is the one returned;
     fallback: ``'none'``, ``'shifted'`` (previous plan shifted by one step) or ``'brake'``
-    (``'none'`` with success False: the solver's last iterate at its limit, driven because it
-    keeps out of every region, under ``UASMPCConfig.at_limit='iterate'``);
+    (``'none'`` with success False: the solver's last iterate at its limit or stall, driven
+    because it keeps out of every region, under ``UASMPCConfig.at_limit='iterate'``);
     iterations: solver iterations; solve_time_ms: wall time of the solve [ms];
     cost_terms: {'tracking', 'control', 'smoothness', 'total'} of the returned plan;
     violation: the returned plan's largest keep-out violation, max over agents, modes and steps

@@ -163,10 +163,10 @@ def test_the_iteration_limit_policy_reaches_the_planner_and_is_checked():
 
     default = ROOT / "configs" / "default.yaml"
     cfg = load_config(default)
-    assert (cfg.planner.max_iter, cfg.planner.at_limit) == (100, "fallback")
-    planner = _make_planner(load_config(default, ["planner.max_iter=20", "planner.at_limit=iterate"]),
+    assert (cfg.planner.max_iter, cfg.planner.at_limit) == (100, "iterate")
+    planner = _make_planner(load_config(default, ["planner.max_iter=20", "planner.at_limit=fallback"]),
                             Horizon.named("short"))
-    assert (planner.config.max_iter, planner.config.at_limit) == (20, "iterate")
+    assert (planner.config.max_iter, planner.config.at_limit) == (20, "fallback")
     with pytest.raises(ConfigError) as err:
         load_config(default, ["planner.at_limit=best"])
     assert err.value.field == "planner.at_limit"

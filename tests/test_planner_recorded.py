@@ -291,6 +291,35 @@ def test_a_feasible_iterate_at_the_iteration_limit_is_driven_and_a_violating_one
     assert driven >= 5 and fell_back >= 3, (driven, fell_back)
 
 
+def test_a_stalled_fatrop_solve_is_an_unconverged_stop_and_its_feasible_iterate_is_driven(data):
+    """FATROP's StopAtTinyStep is status 'stalled', handled like an iteration limit: replaying
+    the recorded episodes warm (the closed loop's way) a step stalls; with ``at_limit='iterate'``
+    its last iterate keeps out of every region and is driven (not a success, no fallback), with
+    'fallback' the same step, from the same warm start, falls back. The two replays agree up to
+    that step."""
+    found = 0
+    for chain in chains(data):
+        replays = {}
+        for at_limit in ("iterate", "fallback"):
+            planner = make(data, solver="fatrop", infeasible="fallback", at_limit=at_limit)
+            plans = []
+            for i in chain:
+                plans.append(planner.plan(unpack(data, i)))
+                if plans[-1].status == "stalled":
+                    break
+            replays[at_limit] = (planner, plans)
+        (it_planner, it_plans), (_, fb_plans) = replays["iterate"], replays["fallback"]
+        if it_plans[-1].status != "stalled":
+            continue
+        found += 1
+        assert [p.status for p in fb_plans] == [p.status for p in it_plans]
+        stalled, other = it_plans[-1], fb_plans[-1]
+        assert stalled.solver_message.startswith("fatrop: StopAtTinyStep") and not stalled.success
+        assert stalled.fallback == "none" and stalled.violation <= it_planner.config.violation_tol
+        assert other.fallback in ("shifted", "brake") and not other.success
+    assert found >= 1
+
+
 def _cold_arguments(planner: UASMPC, prob) -> tuple:
     """The arguments of a cold solve after ``reset`` (as ``plan(warm_start=False)`` passes them)."""
     u0, prev, margins = planner._initial_controls(prob, False)

@@ -36,12 +36,13 @@ def test_solver_codes_map_onto_the_vocabulary():
     assert ipopt_status("Maximum_Iterations_Exceeded") == "max_iter"
     assert ipopt_status("Maximum_CpuTime_Exceeded") == "time_limit"
     assert ipopt_status("Infeasible_Problem_Detected") == "infeasible"
-    for raw in ("Restoration_Failed", "Invalid_Number_Detected", "Search_Direction_Becomes_Too_Small",
-                "NonIpopt_Exception_Thrown", "something new"):
+    assert ipopt_status("Search_Direction_Becomes_Too_Small") == "stalled"
+    for raw in ("Restoration_Failed", "Invalid_Number_Detected", "NonIpopt_Exception_Thrown", "something new"):
         assert ipopt_status(raw) == "numerical_error"
     names = {fatrop_status(i)[1]: fatrop_status(i)[0] for i in range(len(FATROP_FLAGS))}
     assert names["Success"] == names["StopAtAcceptablePoint"] == "solved"
     assert names["MaxIterExceeded"] == "max_iter" and names["LocalInfeasibility"] == "infeasible"
+    assert names["StopAtTinyStep"] == "stalled"
     assert names["ErrorInStepComputation"] == "numerical_error"
     assert fatrop_status(-1) == ("numerical_error", "exception (-1)")
     assert set(names.values()) <= set(PLAN_STATUSES)

@@ -171,12 +171,13 @@ class PlannerConfig(Strict):
     (docs/closed_loop.md). The planner library's own default stays 'least_violation' (a caller
     gets the plan); penalty: the exact penalty's weight; max_iter: the iteration limit, which
     is what bounds a solve (a time limit would make results depend on the machine's load:
-    max_cpu_time is only a safety net); at_limit: what a step at that limit drives, 'fallback'
-    (default) or 'iterate' (the last iterate when it keeps out of every region, else the
-    fallback). ``max_iter: 20, at_limit: iterate`` bounds an infeasible step to about twice a
-    feasible one, at the price of more fallback steps with the learned predictors
-    (docs/closed_loop.md, "The iteration limit"); the default is unchanged because at 100
-    iterations driving the iterate measured no better. rescue: 'none' (default) or the other
+    max_cpu_time is only a safety net); at_limit: what a step drives whose solver stopped
+    unconverged (at that limit, or stalled: FATROP's tiny steps), 'iterate' (default: the last
+    iterate when it keeps out of every region, the same test a converged plan passes, else the
+    fallback) or 'fallback'. Chosen by measurement (HAICU-style, alpha 1, long, the six medium
+    scenarios, seeds 0-2: fallback steps 8.7 % -> 4.4 %, every run arrives; docs/closed_loop.md,
+    "The iteration limit"). ``max_iter: 20`` bounds an infeasible step to about twice a feasible
+    one, at the price of more fallback steps with the learned predictors. rescue: 'none' (default) or the other
     solver, which re-solves a step the first stopped at its iteration limit (or failed on
     numerically) from the same start; its plan drives when it converged (docs/closed_loop.md,
     "Rescuing a failed solve").
@@ -205,8 +206,9 @@ class PlannerConfig(Strict):
     penalty: float = Field(default=1.0e5, gt=0, le=1e9, description="exact-penalty weight of the keep-out slacks")
     max_iter: int = Field(default=100, ge=1, le=10000, description="solver iteration limit per solve")
     at_limit: Literal["fallback", "iterate"] = Field(
-        default="fallback", description="what a step at the iteration limit drives: the fallback, or the "
-                                        "solver's last iterate when it keeps out of every region")
+        default="iterate", description="what a step whose solver stopped unconverged (iteration limit, stall) "
+                                       "drives: the solver's last iterate when it keeps out of every region, "
+                                       "or the fallback")
     rescue: Literal["none", "ipopt", "fatrop"] = Field(
         default="none", description="the other solver, which re-solves a step the first stopped at its iteration "
                                     "limit or failed on numerically ('none': the fallback drives)")

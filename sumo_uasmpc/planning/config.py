@@ -60,10 +60,11 @@ class UASMPCConfig:
       infeasible: what a step whose best plan still violates a keep-out row by more than
       ``violation_tol`` returns: 'least_violation' (that plan, status 'violation'; needs a
       penalty) or 'fallback' (the previous plan shifted, else braking at ``brake_decel``).
-      at_limit: what a step that stops at ``max_iter`` (or IPOPT's time limit) drives: 'fallback'
-      (the previous plan shifted, else braking) or 'iterate' (the solver's last iterate when it
-      keeps out of every region within ``violation_tol``, else the fallback; with a low
-      ``max_iter`` this bounds a step's time; measured in docs/closed_loop.md).
+      at_limit: what a step drives whose solver stopped unconverged, at ``max_iter`` (or IPOPT's
+      time limit) or stalled (status 'stalled': its steps became too small to progress):
+      'fallback' (the previous plan shifted, else braking) or 'iterate' (the solver's last
+      iterate when it keeps out of every region within ``violation_tol``, else the fallback;
+      with a low ``max_iter`` this bounds a step's time; measured in docs/closed_loop.md).
       violation_tol: keep-out violation [Mahalanobis units] above which a plan counts as violating.
       brake_decel: deceleration of the braking fallback [m/s^2].
     Solver:

@@ -7,8 +7,11 @@
 * ``violation``: the solver converged but the best plan it found violates a keep-out row by
   more than ``violation_tol`` (the least-violation plan of an infeasible step);
 * ``max_iter``: the iteration limit was hit; ``time_limit``: IPOPT's CPU-time limit was hit;
+* ``stalled``: the solver stopped because its steps became too small to make progress (FATROP
+  ``StopAtTinyStep``, IPOPT ``Search_Direction_Becomes_Too_Small``): like a limit, an
+  unconverged stop whose last iterate may still be a safe plan (``UASMPCConfig.at_limit``);
 * ``infeasible``: the solver reported (local) infeasibility (only with hard keep-out rows);
-* ``numerical_error``: anything else (restoration failure, tiny steps, invalid numbers,
+* ``numerical_error``: anything else (restoration failure, invalid numbers,
   evaluation errors).
 
 The raw solver message goes to ``Plan.solver_message``. A signal that arrives during a solve
@@ -35,6 +38,7 @@ _IPOPT = {
     "Maximum_CpuTime_Exceeded": "time_limit",
     "Maximum_WallTime_Exceeded": "time_limit",
     "Infeasible_Problem_Detected": "infeasible",
+    "Search_Direction_Becomes_Too_Small": "stalled",
 }
 
 #: FATROP's ``IpSolverReturnFlag`` (CasADi stats ``fatrop.return_flag``), in enum order
@@ -44,7 +48,7 @@ FATROP_FLAGS = (
     "InternalError", "Unknown",
 )
 _FATROP = {"Success": "solved", "StopAtAcceptablePoint": "solved", "MaxIterExceeded": "max_iter",
-           "LocalInfeasibility": "infeasible"}
+           "StopAtTinyStep": "stalled", "LocalInfeasibility": "infeasible"}
 
 
 class SolveInterrupted(KeyboardInterrupt):

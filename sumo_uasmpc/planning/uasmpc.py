@@ -59,9 +59,10 @@ Outcome of a step (``Plan.status`` / ``fallback``; ``plan`` never raises on solv
 the solver converged and the plan keeps out of every region: 'solved'. It converged but the
 plan violates a keep-out row by more than ``violation_tol``: 'violation', and with
 ``infeasible='least_violation'`` that plan is returned (success, its ``violation`` logged),
-with ``'fallback'`` the fallback is. The solver stopped at its iteration or time limit and
-``at_limit='iterate'``: its last iterate is driven if it keeps out of every region (status
-'max_iter' / 'time_limit', not a success, no fallback), else the fallback. The solver failed
+with ``'fallback'`` the fallback is. The solver stopped unconverged, at its iteration or time
+limit or stalled (steps too small to progress), and ``at_limit='iterate'``: its last iterate is
+driven if it keeps out of every region (status 'max_iter' / 'time_limit' / 'stalled', not a
+success, no fallback), else the fallback. The solver failed
 otherwise (a limit under ``at_limit='fallback'``, numerical trouble, reported infeasibility):
 the fallback, i.e. the previous plan shifted by one step if there is one, it has
 not been shifted N - 1 times already and it keeps out of the regions or goes no deeper into
@@ -86,7 +87,7 @@ from sumo_uasmpc.planning.status import SolveInterrupted
 from sumo_uasmpc.types import Plan, PlannerInput
 
 #: statuses whose last iterate may be driven when it is feasible (``at_limit='iterate'``)
-_LIMITS = ("max_iter", "time_limit")
+_LIMITS = ("max_iter", "time_limit", "stalled")  # unconverged stops: ``at_limit`` decides
 #: statuses after which ``UASMPCConfig.rescue``'s solver tries the step again
 _RESCUED = _LIMITS + ("numerical_error",)
 
