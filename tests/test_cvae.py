@@ -36,6 +36,7 @@ from sumo_uasmpc.metrics.prediction import nll_batch
 from sumo_uasmpc.prediction.learned import gmm_predictions
 from sumo_uasmpc.prediction.training import (
     TrainConfig,
+    ema_update,
     evaluate,
     load_checkpoint,
     save_checkpoint,
@@ -377,3 +378,33 @@ def test_buffer_class_probs_repeat_the_latest_record_before_a_gap():
     np.testing.assert_array_equal(every, np.stack([vec(0), vec(1), vec(2)]))
     gaps = buffer.class_probs("a", np.array([-0.2, 0.3, 0.4, 0.5, 0.6]))
     np.testing.assert_array_equal(gaps, np.stack([vec(0), vec(2), vec(2), vec(5), vec(6)]))
+
+
+def test_ema_update_is_the_exponential_average_with_its_warm_up():
+    average, model = _random_model("probs", seed=0), _random_model("probs", seed=1)
+    before = [p.detach().clone() for p in average.parameters()]
+    current = [p.detach().clone() for p in model.parameters()]
+    assert ema_update(average, model, 0.999, iteration=0) == pytest.approx(0.1)  # (1 + 0) / (10 + 0)
+    for a, b0, w in zip(average.parameters(), before, current):
+        assert torch.allclose(a, 0.1 * b0 + 0.9 * w, atol=1e-7)
+    again = [p.detach().clone() for p in average.parameters()]
+    assert ema_update(average, model, 0.99, iteration=10_000) == 0.99  # past the warm-up: the decay
+    for a, b0, w in zip(average.parameters(), again, current):
+        assert torch.allclose(a, 0.99 * b0 + 0.01 * w, atol=1e-7)
+
+
+def test_training_with_a_weight_average_validates_and_keeps_the_average(tmp_path: Path):
+    data = make_data(range(30))
+    val = make_data(range(1000, 1010))
+    plain = train(_train_config(data, "probs", max_iterations=40, eval_every=20), data, val, tmp_path / "p.pt",
+                  progress=False)
+    ema = train(_train_config(data, "probs", max_iterations=40, eval_every=20, ema_decay=0.95), data, val,
+                tmp_path / "e.pt", progress=False)
+    # the average does not change the optimisation (same seed): only what is scored and kept
+    assert [r["train_loss"] for r in ema["history"]] == [r["train_loss"] for r in plain["history"]]
+    assert [r["val_nll"] for r in ema["history"]] != [r["val_nll"] for r in plain["history"]]
+    kept = load_checkpoint(tmp_path / "e.pt")
+    assert evaluate(kept.model, val, 100.0)["nll"] == pytest.approx(ema["best_val"], abs=1e-5)
+    assert kept.train_config["ema_decay"] == 0.95
+    with pytest.raises(ValueError, match="ema_decay"):
+        _train_config(data, "probs", ema_decay=0.5)

@@ -14,7 +14,8 @@ and the dotted field)::
     model: {...}              # ModelConfig overrides (widths, latent_k, covariance floor, dropout)
     train: {...}              # TrainConfig fields (batch_size, lr, KL schedule and free bits,
                               #  mutual information, logit clip, max_iterations, eval_every,
-                              #  patience, min_delta: the early-stopping rule; seed)
+                              #  patience, min_delta: the early-stopping rule; seed; ema_decay:
+                              #  0 = off, or validate and keep a weight average)
 
 Relative ``data`` and ``out`` paths resolve against the current working directory.
 """
@@ -24,7 +25,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal, Optional
 
-from pydantic import Field, ValidationError
+from pydantic import Field, ValidationError, field_validator
 
 from sumo_uasmpc.config import ConfigError
 from sumo_uasmpc.config.run import set_dotted
@@ -83,6 +84,15 @@ class TrainSection(Strict):
     seed: int = Field(default=0, ge=0, le=SEED_MAX)
     max_seconds: float = Field(default=0.0, ge=0, le=BUDGET_MAX,
                                description="[s] safety cap on wall time, 0 = none")
+    ema_decay: float = Field(default=0.0, ge=0, lt=1,
+                             description="0 = off, else in [0.9, 1): validate and keep a weight average")
+
+    @field_validator("ema_decay")
+    @classmethod
+    def _ema_range(cls, value: float) -> float:
+        if value != 0.0 and value < 0.9:
+            raise ValueError("must be 0 (off) or in [0.9, 1)")
+        return value
 
 
 class TrainFileConfig(Strict):

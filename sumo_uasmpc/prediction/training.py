@@ -23,6 +23,7 @@ missing, corrupted or written by incompatible code.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import logging
@@ -39,7 +40,7 @@ from sumo_uasmpc.files import atomic_write
 from sumo_uasmpc.prediction.cvae import CVAE, ModelConfig, batch_to_tensors
 from sumo_uasmpc.prediction.features import FeatureConfig, TrajectoryBatch
 
-__all__ = ["FORMAT_VERSION", "Checkpoint", "TrainConfig", "evaluate", "kl_weight", "load_checkpoint",
+__all__ = ["FORMAT_VERSION", "Checkpoint", "TrainConfig", "ema_update", "evaluate", "kl_weight", "load_checkpoint",
            "logit_clip", "read_checkpoint_data", "save_checkpoint", "schema_hash", "train", "update_checkpoint"]
 
 log = logging.getLogger(__name__)
@@ -62,7 +63,11 @@ class TrainConfig:
     validations; patience [validations] without an improvement of at least ``min_delta``
     [nats] before stopping; max_val_batches: validation batch size; seed; feature: the feature
     config the data was built with (stored for inference); max_seconds [s]: a safety cap on
-    the wall time (0 = none; the stopping rule is ``patience``, not this).
+    the wall time (0 = none; the stopping rule is ``patience``, not this); ema_decay: 0 (off)
+    or the decay d in [0.9, 1) of an exponential moving average of the weights, updated after
+    every step as ``ema = d' ema + (1 - d') w`` with ``d' = min(d, (1 + it) / (10 + it))`` (the
+    usual warm-up, so early iterates do not linger); validation, early stopping and the saved
+    checkpoint then use the averaged weights (``ema_update``).
     """
 
     model: ModelConfig
@@ -88,6 +93,7 @@ class TrainConfig:
     seed: int = 0
     feature: FeatureConfig = field(default_factory=FeatureConfig)
     max_seconds: float = 0.0
+    ema_decay: float = 0.0
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or not self.lr > 0 or not self.kl_divisor > 0 or not self.clip_divisor > 0:
@@ -96,6 +102,8 @@ class TrainConfig:
             raise ValueError("TrainConfig: max_iterations, eval_every, patience must be >= 1, min_delta >= 0")
         if not self.max_seconds >= 0:
             raise ValueError(f"TrainConfig.max_seconds must be >= 0, got {self.max_seconds}")
+        if not (self.ema_decay == 0.0 or 0.9 <= self.ema_decay < 1.0):
+            raise ValueError(f"TrainConfig.ema_decay must be 0 (off) or in [0.9, 1), got {self.ema_decay}")
 
 
 def _sigmoid_schedule(start: float, final: float, crossover: float, divisor: float, iteration: int) -> float:
@@ -213,6 +221,22 @@ def load_checkpoint(path: Path, device: str = "cpu") -> Checkpoint:
                       data.get("calibration"))
 
 
+@torch.no_grad()
+def ema_update(average: CVAE, model: CVAE, decay: float, iteration: int) -> float:
+    """One step of the weight average (``TrainConfig.ema_decay``): every parameter of
+    ``average`` becomes ``d' average + (1 - d') model`` with ``d' = min(decay, (1 + iteration) /
+    (10 + iteration))``; buffers are copied. Returns d'. Why: the validation NLL of the raw
+    weights jumps 0.1-0.3 nats between validations late in training (the learning rate is still
+    6-9e-4 there), so early stopping and the kept checkpoint picked noise; the average does not
+    jump."""
+    d = min(decay, (1.0 + iteration) / (10.0 + iteration))
+    for p_avg, p in zip(average.parameters(), model.parameters()):
+        p_avg.lerp_(p.detach(), 1.0 - d)  # d p_avg + (1 - d) p
+    for b_avg, b in zip(average.buffers(), model.buffers()):
+        b_avg.copy_(b)
+    return d
+
+
 def _select(tensors: dict[str, torch.Tensor], idx: torch.Tensor) -> dict[str, torch.Tensor]:
     return {k: v.index_select(0, idx) for k, v in tensors.items()}
 
@@ -271,6 +295,9 @@ def train(
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
     model = CVAE(config.model)
+    # the averaged weights validated and saved (None: the raw weights are)
+    average = copy.deepcopy(model).requires_grad_(False) if config.ema_decay > 0 else None
+    scored = model if average is None else average
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     floor = config.min_lr / config.lr
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda it: max(config.lr_decay ** it, floor))
@@ -305,6 +332,8 @@ def train(
                 torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
             opt.step()
             sched.step()
+            if average is not None:
+                ema_update(average, model, config.ema_decay, it)
             opt_seconds += time.perf_counter() - t_it
             total += float(loss.detach()) * len(idx)
             count += len(idx)
@@ -312,7 +341,7 @@ def train(
             bar.update(1)
             out_of_time = config.max_seconds > 0 and time.perf_counter() - t0 > config.max_seconds
             if it % config.eval_every == 0 or it == config.max_iterations or out_of_time:
-                val = evaluate(model, val_tensors, config.kl_max)
+                val = evaluate(scored, val_tensors, config.kl_max)
                 row = {"iteration": it, "epoch": epoch, "train_loss": total / max(count, 1), "kl_weight": beta,
                        "val_nll": val["nll"], "val_loss": val["loss"],
                        "seconds": round(time.perf_counter() - t0, 1)}
@@ -327,7 +356,7 @@ def train(
                     stale += 1
                 if val["nll"] < best:
                     best, best_it = val["nll"], it
-                    save_checkpoint(out_path, model, config, {**val, "iteration": it})
+                    save_checkpoint(out_path, scored, config, {**val, "iteration": it})
                 if stale >= config.patience:
                     stopped_by = "patience"
                     break
@@ -337,7 +366,7 @@ def train(
     finally:
         bar.close()
     if best_it < 0:  # every validation gave NaN: still leave a checkpoint to inspect
-        save_checkpoint(out_path, model, config, {**val, "iteration": it})
+        save_checkpoint(out_path, scored, config, {**val, "iteration": it})
     return {
         "checkpoint": str(out_path), "best_iteration": best_it, "best_val": best, "history": history,
         "initial_val": initial, "train_seconds": time.perf_counter() - t0, "iterations": it,
