@@ -175,7 +175,7 @@ class PlannerConfig(Strict):
     unconverged (at that limit, or stalled: FATROP's tiny steps), 'iterate' (default: the last
     iterate when it keeps out of every region, the same test a converged plan passes, else the
     fallback) or 'fallback'. Chosen by measurement (HAICU-style, alpha 1, long, the six medium
-    scenarios, seeds 0-2: fallback steps 8.7 % -> 4.4 %, every run arrives; docs/closed_loop.md,
+    scenarios, seeds 0-5: fallback steps 6.9 % -> 5.1 %, score 0.55 -> 0.70; docs/closed_loop.md,
     "The iteration limit"). ``max_iter: 20`` bounds an infeasible step to about twice a feasible
     one, at the price of more fallback steps with the learned predictors. rescue: 'none' (default) or the other
     solver, which re-solves a step the first stopped at its iteration limit (or failed on
