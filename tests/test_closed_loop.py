@@ -1,6 +1,7 @@
 """The closed loop on real SUMO (libsumo), real IPOPT: episodes, files, faults."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -176,3 +177,29 @@ def test_traffic_crossing_past_the_route_end_does_not_brake_the_ego(tmp_path):
     assert (steps["n_agents"] > 0).any()  # the crossing cars were observed
     assert steps["accel"].min() > -0.5, steps["accel"].min()
     assert result.summary["ego_is_comfortable"] == 1.0
+
+
+def test_a_lane_shift_tighter_than_the_car_stays_on_the_road(tmp_path):
+    """SUMO's sumolib example network (a netconvert 0.13 grid, written by nobody here): where
+    ``0/1_to_1/1`` widens to two lanes, the route's lane shifts 3.3 m sideways within 3 m (a
+    kink SUMO's drivers follow exactly). Smoothed as other routes, the centreline asked for a
+    3.2 m turning radius there, the car's is 4.25 m, and the ego's front corner left the road by
+    0.5 m; the bounded-curvature centreline spreads the shift out and the ego stays on it."""
+    import sumo
+
+    from sumo_fixtures import write_routes
+
+    net = Path(sumo.SUMO_HOME) / "tools" / "sumolib" / "scenario" / "scenarios" / "net.net.xml"
+    if not net.is_file():
+        pytest.skip("sumolib's example network is not in this SUMO wheel")
+    routes = write_routes(tmp_path / "empty.rou.xml", vtypes=[], vehicles=[])
+    cfg = load_config(None, [
+        "scenario.name=null", f"scenario.net={net}", f"scenario.routes=[{routes}]",
+        "scenario.ego_route=[0/1_to_1/1, 0/1_to_1/1.-100]", "scenario.ego_depart=0", "scenario.time_limit=60",
+        "planner.horizon=long", "logging.progress=false", "logging.predictions=false",
+    ])
+    result = run_episode(cfg)
+    s = result.summary
+    assert result.termination == "arrived", result.termination
+    assert s["drivable_area_compliance"] == 1.0 and s["ego_is_comfortable"] == 1.0, s
+    assert s["max_route_offset_m"] < 1.0

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from sumo_uasmpc.planning.reference import (DEFAULT_SMOOTHING, RoutePath, reference_trajectory, speed_profile,
-                                            waypoints)
+from sumo_uasmpc.planning.reference import (DEFAULT_SMOOTHING, WIDEN_TO, RoutePath, reference_trajectory,
+                                            speed_profile, waypoints)
 from sumo_uasmpc.types import EgoState, Horizon
 
 SHORT, LONG = Horizon.named("short"), Horizon.named("long")
@@ -356,6 +356,48 @@ def test_smoothing_stays_close_keeps_the_ends_and_makes_headings_continuous(shap
     # Far from the corner the smoothed path is the raw one.
     for p in raw.point_at(np.array([30.0, raw.length - 30.0])):
         assert path.frenet(p)[1] == pytest.approx(0.0, abs=1e-9)
+
+
+LANE_SHIFT = [np.array([[0.0, 0.0], [100.0, 0.0]]), np.array([[100.0, 0.0], [103.0, -3.3]]),
+              np.array([[103.0, -3.3], [200.0, -3.3]])]  # a lane shift of 3.3 m in 3 m, as in old SUMO nets
+
+
+@pytest.mark.parametrize("shapes,radius", [(curve_shapes(5, radius=2.5), 2.5), (LANE_SHIFT, None),
+                                           ([np.array([[0.0, 0.0], [100.0, 0.0]]),
+                                             np.array([[100.0, 0.0], [100.0, 100.0]])], 0.0)],
+                         ids=["tight_corner", "lane_shift", "sharp_vertex"])
+def test_turns_tighter_than_the_car_are_spread_out_and_the_rest_is_unchanged(shapes, radius):
+    """With ``max_curvature``, a corner of 2.5 m radius, a 90 deg vertex and a 3.3 m lane shift
+    in 3 m (each far tighter than a car's 4.25 m turning circle after the default smoothing)
+    become paths the car can drive, while everything beyond the wider kernels' reach is the
+    default path point for point."""
+    limit = 0.2  # [1/m] (the closed loop passes the default car's 1 / 4.25 m)
+    base = RoutePath.from_lane_shapes(shapes)
+    wide = RoutePath.from_lane_shapes(shapes, max_curvature=limit)
+    fine = np.arange(0.0, wide.length, 0.05)
+    assert np.max(base.curvature(np.arange(0.0, base.length, 0.05))) > 1.3 * limit
+    assert np.max(wide.curvature(fine)) <= WIDEN_TO * limit * 1.05
+    assert max_heading_step(wide) <= 1.1 * limit * 0.25  # no jumps: at most kappa x the 0.25 m spacing
+    np.testing.assert_allclose(wide.points[[0, -1]], base.points[[0, -1]], atol=1e-12)
+    # beyond 2 x 16.75 m of the kink (reach and ramp of the widest kernel) nothing moved
+    for x in (10.0, 40.0):
+        assert wide.frenet(base.point_at(x))[1] == pytest.approx(0.0, abs=1e-9)
+        assert wide.frenet(base.point_at(base.length - x))[1] == pytest.approx(0.0, abs=1e-9)
+    # The moving average cuts a corner inwards: at a 90 deg vertex any path of curvature
+    # <= 0.2 /m passes at least 5 (sqrt 2 - 1) = 2.07 m from the vertex, at the 2.5 m corner
+    # 1.04 m; this one 2.5 and 2.3 m. The lane shift is spread out within 0.6 m of the lanes.
+    assert np.max(raw_distance(wide, wide.point_at(fine[::5]))) < (0.7 if radius is None else 2.6)
+
+
+def test_a_bound_the_route_meets_changes_nothing():
+    """Turns of 10 m and 5.5 m radius (0.1 and 0.18 /m) under a 0.2 /m bound: the very same
+    polyline (a turn the car can drive is not widened)."""
+    for shapes in (curve_shapes(91), curve_shapes(5), curve_shapes(91, radius=5.5)):
+        base = RoutePath.from_lane_shapes(shapes)
+        same = RoutePath.from_lane_shapes(shapes, max_curvature=0.2)
+        assert np.array_equal(base.points, same.points) and np.array_equal(base.s, same.s)
+    with pytest.raises(ValueError, match="max_curvature"):
+        RoutePath.from_lane_shapes(curve_shapes(5), max_curvature=0.0)
 
 
 def test_curvature_of_an_arc_and_of_straights():

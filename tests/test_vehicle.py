@@ -50,6 +50,24 @@ def test_bicycle_with_constant_steering_drives_the_kinematic_circle():
     assert state.speed == pytest.approx(v)
 
 
+def test_the_footprint_centre_at_full_lock_drives_the_tightest_centre_circle():
+    """At the largest steering angle the footprint centre (``rear_axle_to_center`` ahead of
+    the rear axle) runs on the circle of curvature ``max_centre_curvature()``: the bound the
+    route centreline is held to (times the loop's share)."""
+    bike = KinematicBicycle(P)
+    state = VehicleState(0.0, 0.0, 0.0, 3.0, 0.0, P.max_steering_angle)
+    centres = []
+    for _ in range(300):
+        state = bike.step(state, 0.0, P.max_steering_angle, 0.1)
+        centres.append((state.x + P.rear_axle_to_center * math.cos(state.heading),
+                        state.y + P.rear_axle_to_center * math.sin(state.heading)))
+    pts = np.array(centres)
+    middle = np.array([0.0, P.wheelbase / math.tan(P.max_steering_angle)])  # the turn's centre
+    np.testing.assert_allclose(np.hypot(*(pts - middle).T), 1.0 / P.max_centre_curvature(), rtol=2e-3)
+    assert P.max_centre_curvature(0.85) == pytest.approx(0.85 * P.max_centre_curvature())
+    assert 1.0 / P.max_centre_curvature() == pytest.approx(4.25, abs=0.01)
+
+
 def test_bicycle_stops_and_stays_stopped_when_braking():
     bike = KinematicBicycle(P)
     state = VehicleState(0.0, 0.0, 0.0, 3.0)

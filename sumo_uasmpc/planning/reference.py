@@ -42,6 +42,14 @@ MIN_SEGMENT = 1e-3
 DEFAULT_SMOOTHING = 2.75
 #: Spacing [m] at which the route is resampled before smoothing (the smoothed polyline's spacing).
 SMOOTHING_SPACING = 0.25
+#: Wider smoothing windows, as multiples of the default, tried in turn where the smoothed
+#: centreline is tighter than ``RoutePath.max_curvature`` (lane kinks of OSM and old networks
+#: and lane shifts of 3 m in 3 m, which SUMO's drivers follow and a car cannot; up to 16.5 m).
+WIDER_SMOOTHING = (1.25, 1.5, 1.75, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0)
+#: A turn widened for ``RoutePath.max_curvature`` is brought to this share of it; turns within
+#: the bound are left alone. 1: every wider window cuts the corner further inwards, and 0.85
+#: (steering left over for the tracker) cut two urban corners off the road (docs/reference.md).
+WIDEN_TO = 1.0
 #: Arc-length window [m] of the curvature estimate kappa(s) = |heading change over w| / w.
 CURVATURE_WINDOW = 1.0
 #: Cell size [m] of the speed-cap grid (each cell holds the minimum cap over it).
@@ -98,10 +106,68 @@ def _moving_average(pts: np.ndarray, half: int) -> np.ndarray:
     return out
 
 
-def _smooth(pts: np.ndarray, s: np.ndarray, window: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+def _grid_curvature(pts: np.ndarray, ds: float) -> np.ndarray:
+    """|curvature| [1/m] at each point of a polyline (n, 2) resampled about every ``ds`` [m]:
+    the unwrapped heading change between the segments about ``CURVATURE_WINDOW`` apart around
+    the point, divided by the arc length between their midpoints (smoothing pulls the points
+    of a curve closer together than ``ds``), clamped at the ends. (n,)."""
+    vec = np.diff(pts, axis=0)
+    theta = np.unwrap(np.arctan2(vec[:, 1], vec[:, 0]))  # (n-1,) heading of segment i
+    seg = np.hypot(vec[:, 0], vec[:, 1])
+    mid = np.cumsum(seg) - 0.5 * seg  # (n-1,) arc length of each segment's midpoint
+    m = max(int(round(CURVATURE_WINDOW / (2.0 * ds))), 1)
+    i = np.arange(len(pts))
+    lo, hi = np.maximum(i - m, 0), np.minimum(i + m - 1, len(theta) - 1)  # segments around point i
+    return np.abs(theta[hi] - theta[lo]) / np.maximum(mid[hi] - mid[lo], 1e-9)
+
+
+def _blend_weight(mask: np.ndarray, reach: int) -> np.ndarray:
+    """1 within ``reach`` samples of a True of ``mask`` (n,), then a smoothstep down to 0 over
+    the next ``reach`` samples; 0 elsewhere. (n,) in [0, 1]."""
+    idx = np.flatnonzero(mask)
+    if len(idx) == 0:
+        return np.zeros(len(mask))
+    pos = np.arange(len(mask))
+    j = np.clip(np.searchsorted(idx, pos), 1, len(idx) - 1) if len(idx) > 1 else np.zeros(len(mask), dtype=int)
+    dist = np.abs(pos - idx[j]) if len(idx) == 1 else np.minimum(np.abs(pos - idx[j - 1]), np.abs(pos - idx[j]))
+    x = np.clip((2.0 * reach - dist) / max(reach, 1), 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _widen_tight_turns(res: np.ndarray, base: np.ndarray, half: int, ds: float,
+                       max_curvature: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where the smoothed polyline ``base`` (n, 2) (the resampled input ``res`` (n, 2), spacing
+    ``ds`` [m], moving averages of 2 ``half`` + 1 samples) turns tighter than ``max_curvature``
+    [1/m], blend in the same smoothing with wider windows (``WIDER_SMOOTHING`` times the
+    width, the narrowest that brings the turn to ``WIDEN_TO`` of the bound): a car that cannot turn as tightly as a lane's kink
+    starts its turn earlier and spreads it out, as a driver does. Each wider curve is blended
+    in within the reach of its kernel around the tight points, so away from them the path is
+    ``base`` exactly; where even the widest window is too tight it is used as it is.
+    Returns (points (n, 2), blend weight (n,) in [0, 1]: 0 where the points are ``base``'s)."""
+    out, used = base, np.zeros(len(base))
+    tight = _grid_curvature(out, ds) > max_curvature
+    for factor in WIDER_SMOOTHING:
+        if not tight.any():
+            break
+        h = max(int(round(half * factor)), half + 1)
+        wide = _moving_average(_moving_average(res, h), h)
+        # the double average reaches 2 h samples: beyond the tight points' reach (and a ramp
+        # as long) the wide curve differs from the current one only through other vertices
+        b = _blend_weight(tight, 2 * h + 1)
+        out = (1.0 - b)[:, None] * out + b[:, None] * wide
+        used = np.maximum(used, b)
+        kappa = _grid_curvature(out, ds)
+        # a widened turn goes on to WIDEN_TO of the bound; a turn the car can drive is not touched
+        tight = (kappa > max_curvature) | ((used > 0.0) & (kappa > WIDEN_TO * max_curvature))
+    return out, used
+
+
+def _smooth(pts: np.ndarray, s: np.ndarray, window: float, spacing: float,
+            max_curvature: Optional[float] = None) -> tuple[np.ndarray, np.ndarray]:
     """Resample the polyline (pts (M, 2), arc length s (M,)) uniformly at <= ``spacing`` [m] and
     apply a moving average of width ``window`` [m] twice (a triangular kernel: the result has a
-    continuous heading and a continuous, piecewise-linear curvature).
+    continuous heading and a continuous, piecewise-linear curvature). With ``max_curvature``
+    [1/m], turns tighter than that are spread out with wider windows (``_widen_tight_turns``).
     Returns (smoothed points (n', 2), their arc length along the *input* polyline (n',)); the
     interior points of straight runs untouched by the smoothing are dropped."""
     n = max(int(math.ceil(s[-1] / spacing)), 1)
@@ -110,6 +176,10 @@ def _smooth(pts: np.ndarray, s: np.ndarray, window: float, spacing: float) -> tu
     res[0], res[-1] = pts[0], pts[-1]
     half = int(round((window / (s[-1] / n) - 1.0) / 2.0))
     out = _moving_average(_moving_average(res, half), half)
+    widened = np.zeros(n + 1, dtype=bool)
+    if max_curvature is not None and half > 0 and n > 2:
+        out, used = _widen_tight_turns(res, out, half, s[-1] / n, max_curvature)
+        widened = used > 0.0
     # Where no input vertex is within the kernel's reach (2 half samples each way) the points
     # are exactly on the input segment: keep only the ends of such straight runs, so straight
     # roads stay 2-point segments (small arrays for projection and for the metrics' route).
@@ -118,9 +188,9 @@ def _smooth(pts: np.ndarray, s: np.ndarray, window: float, spacing: float) -> tu
     if len(inner):
         j = np.searchsorted(inner, sigma)
         near = np.minimum(np.abs(sigma - inner[np.maximum(j - 1, 0)]), np.abs(inner[np.minimum(j, len(inner) - 1)] - sigma))
-        straight = near > reach
+        straight = (near > reach) & ~widened
     else:
-        straight = np.ones(n + 1, dtype=bool)
+        straight = ~widened
     interior = np.r_[False, straight[:-2] & straight[1:-1] & straight[2:], False]
     return out[~interior], sigma[~interior]
 
@@ -135,6 +205,10 @@ class RoutePath:
     ``smoothing`` is 0, the polyline is resampled every <= ``SMOOTHING_SPACING`` m and smoothed by
     a moving average of width ``smoothing`` [m] applied twice (end points kept, straight runs
     away from vertices left as single segments; see ``_smooth`` and ``DEFAULT_SMOOTHING``).
+    ``max_curvature`` [1/m] (optional, with smoothing): where the smoothed polyline is still
+    tighter than this (the car's tightest turn), wider windows spread the turn out locally
+    until it asks for ``WIDEN_TO`` of it (``WIDER_SMOOTHING``); elsewhere the path is the
+    same, point for point.
 
     points: (M, 2) [m] the final polyline all geometry refers to (M >= 2); s: (M,) [m]
     cumulative arc length, s[0] = 0, s[-1] = ``length``.
@@ -154,6 +228,7 @@ class RoutePath:
     min_segment: float = MIN_SEGMENT  # [m]
     speed_limits: Optional[np.ndarray] = field(default=None, kw_only=True, repr=False)  # (M_in,) [m/s]
     smoothing: float = field(default=DEFAULT_SMOOTHING, kw_only=True)  # [m], 0 = off
+    max_curvature: Optional[float] = field(default=None, kw_only=True)  # [1/m], None = any
     raw_points: np.ndarray = field(init=False, repr=False)  # (M0, 2) cleaned input polyline
     s: np.ndarray = field(init=False, repr=False)
     _seg_vec: np.ndarray = field(init=False, repr=False)  # (M-1, 2) segment vectors [m]
@@ -177,6 +252,8 @@ class RoutePath:
             raise ValueError(f"RoutePath.min_segment must be > 0, got {self.min_segment}")
         if not (self.smoothing >= 0 and math.isfinite(self.smoothing)):
             raise ValueError(f"RoutePath.smoothing must be a finite window >= 0 [m], got {self.smoothing}")
+        if self.max_curvature is not None and not (self.max_curvature > 0 and math.isfinite(self.max_curvature)):
+            raise ValueError(f"RoutePath.max_curvature must be a finite number > 0 [1/m] or None, got {self.max_curvature}")
         limits = None
         if self.speed_limits is not None:
             limits = np.array(self.speed_limits, dtype=float).reshape(-1)
@@ -188,7 +265,7 @@ class RoutePath:
         raw_pts = raw[keep]
         raw_s = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(raw_pts, axis=0).T))))
         if self.smoothing > 0:
-            pts, sigma = _smooth(raw_pts, raw_s, float(self.smoothing), SMOOTHING_SPACING)
+            pts, sigma = _smooth(raw_pts, raw_s, float(self.smoothing), SMOOTHING_SPACING, self.max_curvature)
             seg = np.hypot(*np.diff(pts, axis=0).T)
             if np.any(seg < self.min_segment):  # only in degenerate folds (e.g. tight hairpins)
                 k = _clean_indices(pts, self.min_segment)
@@ -270,9 +347,11 @@ class RoutePath:
     @staticmethod
     def from_lane_shapes(shapes: Sequence[np.ndarray], min_segment: float = MIN_SEGMENT, *,
                          speed_limits: Optional[Sequence[float]] = None,
-                         smoothing: float = DEFAULT_SMOOTHING) -> "RoutePath":
+                         smoothing: float = DEFAULT_SMOOTHING,
+                         max_curvature: Optional[float] = None) -> "RoutePath":
         """Concatenate lane shapes (each (M_i, 2) [m], in driving order) into one path;
-        ``speed_limits`` [m/s]: optionally one per shape (the lane's limit)."""
+        ``speed_limits`` [m/s]: optionally one per shape (the lane's limit); ``smoothing`` and
+        ``max_curvature``: see the class."""
         if len(shapes) == 0:
             raise ValueError("RoutePath.from_lane_shapes: no shapes given")
         arrs = [np.asarray(sh, dtype=float).reshape(-1, 2) for sh in shapes]
@@ -281,7 +360,8 @@ class RoutePath:
             if len(speed_limits) != len(arrs):
                 raise ValueError(f"RoutePath.from_lane_shapes: {len(arrs)} shapes but {len(speed_limits)} speed limits")
             limits = np.concatenate([np.full(len(a), float(v)) for a, v in zip(arrs, speed_limits)])
-        return RoutePath(np.concatenate(arrs), min_segment, speed_limits=limits, smoothing=smoothing)
+        return RoutePath(np.concatenate(arrs), min_segment, speed_limits=limits, smoothing=smoothing,
+                         max_curvature=max_curvature)
 
     @property
     def length(self) -> float:

@@ -187,7 +187,7 @@ def run_episode(
         try:
             bridge.start()
             route = bridge.route_lane_shapes()
-            path, route_end = _route_path(route)
+            path, route_end = _route_path(route, vehicle_params(cfg).max_centre_curvature())
             lanes = bridge.lane_shapes()
             junctions, walkingareas = bridge.road_surfaces()
             loop = _Loop(cfg, horizon, bridge, path, route_end,
@@ -228,18 +228,21 @@ def run_episode(
     return EpisodeResult(summary, steps, agents_df, out_dir, termination)
 
 
-def _route_path(route: list[tuple[str, np.ndarray, float]]) -> tuple[RoutePath, float]:
+def _route_path(route: list[tuple[str, np.ndarray, float]],
+                max_curvature: Optional[float] = None) -> tuple[RoutePath, float]:
     """The route centreline (lane shapes in driving order) with a straight run-out of
     ``RUNOUT`` metres past the route's end, and the arc length [m] of the real end. The
     episode ends on arrival at the real end, so the reference has no reason to stop there
-    (the SUMO expert does not stop either); the run-out keeps its positions defined."""
+    (the SUMO expert does not stop either); the run-out keeps its positions defined.
+    ``max_curvature`` [1/m]: turns of the smoothed centreline tighter than this are spread out
+    (``RoutePath.max_curvature``; the loop passes the ego's tightest turn)."""
     shapes = [r[1] for r in route]
     limits = [r[2] for r in route]
     last = np.asarray(shapes[-1], dtype=float)
     seg = last[-1] - last[-2] if len(last) > 1 else np.array([1.0, 0.0])
     direction = seg / max(float(np.hypot(*seg)), 1e-9)
     path = RoutePath.from_lane_shapes([*shapes, np.stack([last[-1], last[-1] + RUNOUT * direction])],
-                                      speed_limits=[*limits, limits[-1]])
+                                      speed_limits=[*limits, limits[-1]], max_curvature=max_curvature)
     return path, float(path.project(last[-1], s_hint=path.length - RUNOUT, window=5.0))
 
 

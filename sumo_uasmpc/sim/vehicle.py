@@ -88,6 +88,13 @@ class VehicleParams:
         if self.rear_axle_to_center > self.length / 2:
             raise ValueError("VehicleParams.rear_axle_to_center must lie within the footprint (<= length / 2)")
 
+    def max_centre_curvature(self, share: float = 1.0) -> float:
+        """[1/m] the curvature of the tightest circle the footprint centre can drive, times
+        ``share``: the rear axle turns on R = wheelbase / tan(max_steering_angle) and the centre,
+        ``rear_axle_to_center`` ahead of it, on sqrt(R^2 + b^2) (4.25 m for the defaults)."""
+        r = self.wheelbase / math.tan(self.max_steering_angle)
+        return share / math.hypot(r, self.rear_axle_to_center)
+
 
 @dataclass(frozen=True)
 class VehicleState:
