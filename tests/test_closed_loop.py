@@ -203,3 +203,37 @@ def test_a_lane_shift_tighter_than_the_car_stays_on_the_road(tmp_path):
     assert result.termination == "arrived", result.termination
     assert s["drivable_area_compliance"] == 1.0 and s["ego_is_comfortable"] == 1.0, s
     assert s["max_route_offset_m"] < 1.0
+
+
+def test_cars_on_a_bridge_over_the_route_are_not_neighbours(tmp_path):
+    """A road crossing the ego's route with no junction (a bridge: the two edges cross in the
+    plane, as in OSM imports without elevations; SUMO lets their vehicles pass through each
+    other). Its edge is found as another level and its cars are never observed (without the
+    rule up to 9 are, planned around and scored for contact); a road that shares a junction with
+    the route is not another level."""
+    from sumo_fixtures import plain_net, write_routes
+
+    from sumo_uasmpc.sim.setup import grade_separated_edges
+
+    nodes = {"W": (-200.0, 0.0, "priority"), "E": (200.0, 0.0, "priority"),
+             "S": (0.0, -200.0, "priority"), "N": (0.0, 200.0, "priority")}
+    net = plain_net(tmp_path, "bridge", nodes, [("WE", "W", "E", 3, 1, 13.89), ("SN", "S", "N", 1, 1, 13.89)])
+    routes = write_routes(
+        tmp_path / "over.rou.xml",
+        vtypes=[{"id": "car", "vClass": "passenger", "length": 4.5, "width": 1.8}],
+        vehicles=[{"id": f"b{i}", "type": "car", "depart": 1.0 * i, "departSpeed": "max", "route": ["SN"]}
+                  for i in range(40)],
+    )
+    lane = lambda e: (f"{e}_0", np.array([nodes[e[0]][:2], nodes[e[1]][:2]]), 3.2)  # noqa: E731
+    assert grade_separated_edges([lane("WE"), lane("SN")], ["WE_0"], [], {"WE": ("W", "E"), "SN": ("S", "N")}) \
+        == frozenset({"SN"})
+    # a road that meets the route at a junction is at grade
+    assert grade_separated_edges([lane("WE"), lane("SN")], ["WE_0"], [], {"WE": ("W", "E"), "SN": ("S", "E")}) \
+        == frozenset()
+    cfg = _net_config(net, routes, "WE", depart=1, time_limit=45)
+    result = run_episode(cfg)
+    steps = result.steps
+    assert result.termination == "arrived", result.termination
+    assert steps["n_agents"].max() == 0  # a car every second passed under the ego's road
+    assert not steps["collision"].any() and result.summary["collisions"] == 0
+    assert steps["accel"].min() > -0.5

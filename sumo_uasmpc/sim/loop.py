@@ -159,7 +159,7 @@ def run_episode(
     """
     from sumo_uasmpc.metrics.closed_loop import EpisodeLog, ttc_series
     from sumo_uasmpc.sim.expert import expert_trajectory
-    from sumo_uasmpc.sim.setup import drivable_geometry, lane_polygons, resolve_scenario
+    from sumo_uasmpc.sim.setup import drivable_geometry, grade_separated_edges, lane_polygons, resolve_scenario
     from sumo_uasmpc.sumo.bridge import EgoSpec, GuiClosed, SumoBridge, SumoError
 
     show = cfg.logging.progress if progress is None else progress
@@ -190,6 +190,12 @@ def run_episode(
             path, route_end = _route_path(route, vehicle_params(cfg).max_centre_curvature())
             lanes = bridge.lane_shapes()
             junctions, walkingareas = bridge.road_surfaces()
+            # roads crossing the route on a bridge (no junction): their vehicles are not neighbours
+            bridge.other_level_edges = grade_separated_edges(lanes, [r[0] for r in route], junctions,
+                                                             bridge.edge_junctions())
+            if bridge.other_level_edges:
+                log.info("not observed, on another level than the route: edges %s",
+                         ", ".join(sorted(bridge.other_level_edges)))
             loop = _Loop(cfg, horizon, bridge, path, route_end,
                          rules.junction_zones(path, [(r[0], r[1]) for r in route]), predictor, planner, recorder,
                          on_step)

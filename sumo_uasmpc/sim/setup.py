@@ -153,6 +153,62 @@ def drivable_geometry(lanes: list[tuple[str, np.ndarray, float]], route: np.ndar
     return unary_union(polys)
 
 
+#: [m^2] overlap of another road's lane with the route's lanes, outside every junction, above
+#: which the two cross on different levels (a bridge); touching lane ends and round joins
+#: between roads that meet stay far below it
+LEVEL_OVERLAP_M2 = 1.0
+
+
+def grade_separated_edges(lanes: list[tuple[str, np.ndarray, float]], route_lanes: Sequence[str],
+                          junctions: Sequence[np.ndarray],
+                          edge_junctions: dict[str, tuple[str, str]]) -> frozenset[str]:
+    """Edges that cross the ego's route on another level: one of their lanes overlaps a lane of
+    the route by more than ``LEVEL_OVERLAP_M2`` outside every junction polygon (roads that meet
+    at grade overlap only inside a junction), and the edge shares no junction with the route
+    (so no vehicle on it joins or crosses the route at grade from it). Networks imported
+    without elevations (OSM motorways, ramps over them) have such crossings, where SUMO's
+    vehicles pass through each other; their vehicles are no neighbours of the ego.
+
+    lanes: (lane id, shape (P, 2) [m], width [m]) of the network's lanes; route_lanes: the lane
+    ids the route uses (internal ones included); junctions: (P, 2) junction outlines [m];
+    edge_junctions: {edge: (from junction, to junction)}."""
+    from shapely import LineString, Polygon, STRtree, make_valid, unary_union
+
+    def edge_of(lane: str) -> str:
+        return lane.rsplit("_", 1)[0]
+
+    def poly(shape, width):
+        return LineString(shape).buffer(width / 2.0, cap_style="flat", join_style="round")
+
+    normal = [(lane, sh, w) for lane, sh, w in lanes if not lane.startswith(":") and len(sh) >= 2]
+    on_route = set(route_lanes)
+    route_edges = {edge_of(lane) for lane in route_lanes if not lane.startswith(":")}
+    route_nodes = {n for e in route_edges for n in edge_junctions.get(e, ())}
+    mine = [poly(sh, w) for lane, sh, w in normal if lane in on_route]
+    others = [(edge_of(lane), poly(sh, w)) for lane, sh, w in normal
+              if edge_of(lane) not in route_edges
+              and not (set(edge_junctions.get(edge_of(lane), ())) & route_nodes)]
+    if not mine or not others:
+        return frozenset()
+    surface = unary_union(mine)
+    nodes = [make_valid(Polygon(j)) for j in junctions if len(j) >= 3]
+    node_tree = STRtree(nodes) if nodes else None
+    out = set()
+    hits = STRtree([p for _, p in others]).query(surface, predicate="intersects")
+    for k in sorted(int(i) for i in hits):
+        edge, p = others[k]
+        if edge in out:
+            continue
+        overlap = p.intersection(surface)
+        if node_tree is not None:
+            near = [nodes[k] for k in node_tree.query(overlap)]
+            if near:
+                overlap = overlap.difference(unary_union(near))
+        if overlap.area > LEVEL_OVERLAP_M2:
+            out.add(edge)
+    return frozenset(out)
+
+
 def lane_polygons(lanes: list[tuple[str, np.ndarray, float]], route: np.ndarray, margin: float = 60.0) -> dict:
     """{lane id: polygon} of the lanes within ``margin`` [m] of the route's bounding box (the
     centreline buffered by half the lane width, flat caps): what the metrics' "ego in its lane

@@ -182,6 +182,7 @@ class _Seen:
     length: float  # [m]
     width: float  # [m]
     cls: str
+    road: str = ""  # SUMO edge id (vehicles)
 
 
 class SumoBridge:
@@ -232,6 +233,7 @@ class SumoBridge:
         self._teleports = 0
         self._collisions: list[dict] = []
         self._agents: dict[str, _Seen] = {}  # agents around the ego at the current step
+        self._other_level: frozenset[str] = frozenset()
         window = self.history_steps * self.history_stride + 1
         self._window = window
         self._history: dict[str, deque[tuple[int, float, float]]] = {}
@@ -348,7 +350,7 @@ class SumoBridge:
             ls.vehicle.subscribeContext(
                 vid, tc.CMD_GET_VEHICLE_VARIABLE, self.radius,
                 [tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_LENGTH, tc.VAR_WIDTH,
-                 tc.VAR_VEHICLECLASS],
+                 tc.VAR_VEHICLECLASS, tc.VAR_ROAD_ID],
             )
             ls.vehicle.subscribeContext(
                 vid, tc.CMD_GET_PERSON_VARIABLE, self.radius,
@@ -438,6 +440,8 @@ class SumoBridge:
                     continue
                 heading = sumo_angle_to_heading(var[tc.VAR_ANGLE])
                 if tc.VAR_VEHICLECLASS in var:  # a vehicle
+                    if var.get(tc.VAR_ROAD_ID) in self._other_level:  # on a bridge over/under the route
+                        continue
                     length, width = float(var[tc.VAR_LENGTH]), float(var[tc.VAR_WIDTH])
                     cls = class_of(var[tc.VAR_VEHICLECLASS])
                 elif tc.VAR_TYPE in var:  # a person
@@ -448,7 +452,8 @@ class SumoBridge:
                 else:
                     continue
                 centre = front_to_centre(np.array(var[tc.VAR_POSITION][:2]), heading, length)
-                agents[aid] = _Seen(aid, centre, heading, float(var[tc.VAR_SPEED]), length, width, cls)
+                agents[aid] = _Seen(aid, centre, heading, float(var[tc.VAR_SPEED]), length, width, cls,
+                                    str(var.get(tc.VAR_ROAD_ID, "")))
         self._agents = agents
         n = self._step_index
         for aid, a in agents.items():
@@ -665,6 +670,26 @@ class SumoBridge:
                      for j in ls.junction.getIDList() if not j.startswith(":")]
         walks = [shape for lane, shape, _ in self.lane_shapes(vclass=None) if WALKINGAREA_LANE.match(lane)]
         return [n for n in nodes if len(n) >= 3], [w for w in walks if len(w) >= 3]
+
+    @property
+    def other_level_edges(self) -> frozenset[str]:
+        """Edges on another level than the ego's route (``sim.setup.grade_separated_edges``):
+        vehicles on them are not observed (a road on a bridge over or under the route, with no
+        junction between them, where SUMO lets vehicles pass through each other)."""
+        return self._other_level
+
+    @other_level_edges.setter
+    def other_level_edges(self, edges) -> None:
+        self._other_level = frozenset(edges)
+        self._agents = {a: v for a, v in self._agents.items() if v.road not in self._other_level}
+
+    def edge_junctions(self) -> dict[str, tuple[str, str]]:
+        """{edge id: (from junction, to junction)} of every normal (non-internal) edge."""
+        self._require()
+        ls = self._ls
+        with self._call("reading the edges' junctions"):
+            return {e: (str(ls.edge.getFromJunction(e)), str(ls.edge.getToJunction(e)))
+                    for e in ls.edge.getIDList() if not e.startswith(":")}
 
     def _permits(self, lane: str, vclass: str) -> bool:
         ls = self._ls
