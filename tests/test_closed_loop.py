@@ -213,7 +213,7 @@ def test_cars_on_a_bridge_over_the_route_are_not_neighbours(tmp_path):
     the route is not another level."""
     from sumo_fixtures import plain_net, write_routes
 
-    from sumo_uasmpc.sim.setup import grade_separated_edges
+    from sumo_uasmpc.sim.setup import grade_separated_edges, lane_polygons
 
     nodes = {"W": (-200.0, 0.0, "priority"), "E": (200.0, 0.0, "priority"),
              "S": (0.0, -200.0, "priority"), "N": (0.0, 200.0, "priority")}
@@ -225,11 +225,10 @@ def test_cars_on_a_bridge_over_the_route_are_not_neighbours(tmp_path):
                   for i in range(40)],
     )
     lane = lambda e: (f"{e}_0", np.array([nodes[e[0]][:2], nodes[e[1]][:2]]), 3.2)  # noqa: E731
-    assert grade_separated_edges([lane("WE"), lane("SN")], ["WE_0"], [], {"WE": ("W", "E"), "SN": ("S", "N")}) \
-        == frozenset({"SN"})
+    polys = lane_polygons([lane("WE"), lane("SN")], np.array([nodes["W"][:2], nodes["E"][:2]]))
+    assert grade_separated_edges(polys, ["WE_0"], [], {"WE": ("W", "E"), "SN": ("S", "N")}) == frozenset({"SN"})
     # a road that meets the route at a junction is at grade
-    assert grade_separated_edges([lane("WE"), lane("SN")], ["WE_0"], [], {"WE": ("W", "E"), "SN": ("S", "E")}) \
-        == frozenset()
+    assert grade_separated_edges(polys, ["WE_0"], [], {"WE": ("W", "E"), "SN": ("S", "E")}) == frozenset()
     cfg = _net_config(net, routes, "WE", depart=1, time_limit=45)
     result = run_episode(cfg)
     steps = result.steps

@@ -128,9 +128,10 @@ def _blend_weight(mask: np.ndarray, reach: int) -> np.ndarray:
     if len(idx) == 0:
         return np.zeros(len(mask))
     pos = np.arange(len(mask))
-    j = np.clip(np.searchsorted(idx, pos), 1, len(idx) - 1) if len(idx) > 1 else np.zeros(len(mask), dtype=int)
-    dist = np.abs(pos - idx[j]) if len(idx) == 1 else np.minimum(np.abs(pos - idx[j - 1]), np.abs(pos - idx[j]))
-    x = np.clip((2.0 * reach - dist) / max(reach, 1), 0.0, 1.0)
+    j = np.searchsorted(idx, pos)  # the first True at or after each sample
+    after = np.where(j < len(idx), idx[np.minimum(j, len(idx) - 1)] - pos, np.inf)
+    before = np.where(j > 0, pos - idx[np.maximum(j - 1, 0)], np.inf)
+    x = np.clip((2.0 * reach - np.minimum(before, after)) / max(reach, 1), 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
 
 

@@ -176,7 +176,7 @@ def run_episode(
 
         recorder = EpisodeRecorder(keep_predictions=cfg.logging.predictions)
         termination = "error: SUMO did not start"
-        path = lanes = None
+        path = lanes = lane_polys = None
         junctions: list = []
         walkingareas: list = []
         teleports = 0
@@ -189,9 +189,10 @@ def run_episode(
             route = bridge.route_lane_shapes()
             path, route_end = _route_path(route, vehicle_params(cfg).max_centre_curvature())
             lanes = bridge.lane_shapes()
+            lane_polys = lane_polygons(lanes, path.points)
             junctions, walkingareas = bridge.road_surfaces()
             # roads crossing the route on a bridge (no junction): their vehicles are not neighbours
-            bridge.other_level_edges = grade_separated_edges(lanes, [r[0] for r in route], junctions,
+            bridge.other_level_edges = grade_separated_edges(lane_polys, [r[0] for r in route], junctions,
                                                              bridge.edge_junctions())
             if bridge.other_level_edges:
                 log.info("not observed, on another level than the route: edges %s",
@@ -220,7 +221,7 @@ def run_episode(
                 drivable=drivable_geometry(lanes, path.points, junctions=junctions, walkingareas=walkingareas),
                 dt=cfg.scenario.step_length,
                 sumo_collisions=int(steps["sumo_collision"].sum()),
-                lanes=lane_polygons(lanes, path.points), rear_axle_to_center=cfg.ego.rear_axle_to_center,
+                lanes=lane_polys, rear_axle_to_center=cfg.ego.rear_axle_to_center,
             )
             # per-step TTC [s] as the metric sees it (inf: no collision projected within 3 s)
             steps["ttc"] = ttc_series(episode_log)

@@ -159,8 +159,7 @@ def drivable_geometry(lanes: list[tuple[str, np.ndarray, float]], route: np.ndar
 LEVEL_OVERLAP_M2 = 1.0
 
 
-def grade_separated_edges(lanes: list[tuple[str, np.ndarray, float]], route_lanes: Sequence[str],
-                          junctions: Sequence[np.ndarray],
+def grade_separated_edges(lane_polys: dict, route_lanes: Sequence[str], junctions: Sequence[np.ndarray],
                           edge_junctions: dict[str, tuple[str, str]]) -> frozenset[str]:
     """Edges that cross the ego's route on another level: one of their lanes overlaps a lane of
     the route by more than ``LEVEL_OVERLAP_M2`` outside every junction polygon (roads that meet
@@ -169,25 +168,21 @@ def grade_separated_edges(lanes: list[tuple[str, np.ndarray, float]], route_lane
     without elevations (OSM motorways, ramps over them) have such crossings, where SUMO's
     vehicles pass through each other; their vehicles are no neighbours of the ego.
 
-    lanes: (lane id, shape (P, 2) [m], width [m]) of the network's lanes; route_lanes: the lane
+    lane_polys: {lane id: polygon} near the route (``lane_polygons``); route_lanes: the lane
     ids the route uses (internal ones included); junctions: (P, 2) junction outlines [m];
     edge_junctions: {edge: (from junction, to junction)}."""
-    from shapely import LineString, Polygon, STRtree, make_valid, unary_union
+    from shapely import Polygon, STRtree, make_valid, unary_union
 
     def edge_of(lane: str) -> str:
         return lane.rsplit("_", 1)[0]
 
-    def poly(shape, width):
-        return LineString(shape).buffer(width / 2.0, cap_style="flat", join_style="round")
-
-    normal = [(lane, sh, w) for lane, sh, w in lanes if not lane.startswith(":") and len(sh) >= 2]
+    normal = {lane: p for lane, p in lane_polys.items() if not lane.startswith(":")}
     on_route = set(route_lanes)
-    route_edges = {edge_of(lane) for lane in route_lanes if not lane.startswith(":")}
+    route_edges = {edge_of(lane) for lane in on_route if not lane.startswith(":")}
     route_nodes = {n for e in route_edges for n in edge_junctions.get(e, ())}
-    mine = [poly(sh, w) for lane, sh, w in normal if lane in on_route]
-    others = [(edge_of(lane), poly(sh, w)) for lane, sh, w in normal
-              if edge_of(lane) not in route_edges
-              and not (set(edge_junctions.get(edge_of(lane), ())) & route_nodes)]
+    mine = [p for lane, p in normal.items() if lane in on_route]
+    others = [(edge_of(lane), p) for lane, p in normal.items()
+              if edge_of(lane) not in route_edges and not (set(edge_junctions.get(edge_of(lane), ())) & route_nodes)]
     if not mine or not others:
         return frozenset()
     surface = unary_union(mine)
