@@ -5,6 +5,7 @@
     python benchmarks/planner.py --solver ipopt --agents 8 --modes 3 --steps 10 --json
     python benchmarks/planner.py --recorded            # recorded closed-loop problems: infeasible-step cost
     python benchmarks/planner.py --recorded --infeasible fallback --max-iter 20 --at-limit iterate
+    python benchmarks/planner.py --recorded --infeasible fallback --at-limit iterate --chain-max-iter 15
 
 Synthetic cells build the planner once (build time and keep-out kernel origin reported), then
 run ``--solves`` consecutive plan() calls in a scene where A agents move at constant velocity
@@ -162,12 +163,12 @@ def run_cell(agents: int, modes: int, steps: int, policy: str, solves: int, warm
 
 
 def run_recorded(solver: str, path: Path = RECORDED, infeasible: str = "least_violation", max_iter: int = 100,
-                 at_limit: str = "fallback") -> dict:
+                 at_limit: str = "fallback", chain_max_iter: int | None = None) -> dict:
     """Replay the recorded closed-loop problems: ``warm`` = each episode's consecutive steps in
     order, warm-started as in closed loop (the first step of each chain is left out, it starts
     cold); ``cold`` = every problem after a reset. Solve time, iterations and Python share by
     status, and the median cost of an infeasible ('violation') step over a feasible one.
-    ``infeasible``, ``max_iter`` and ``at_limit`` as ``UASMPCConfig``'s; with 'fallback' the steps are also
+    ``infeasible``, ``max_iter``, ``at_limit`` and ``chain_max_iter`` as ``UASMPCConfig``'s; with 'fallback' the steps are also
     grouped by outcome ('driven': the solver's plan, 'fallback': shifted or brake) and
     ``fallback_over_solved`` is the median cost of a fallback step over a solved one."""
     sys.path.insert(0, str(path.parent))
@@ -177,10 +178,10 @@ def run_recorded(solver: str, path: Path = RECORDED, infeasible: str = "least_vi
     info = data["ref_info"]
     planner = UASMPC(UASMPCConfig(horizon=Horizon(float(info[0, 0]), data["ref_velocities"].shape[1]),
                                   solver=solver, infeasible=infeasible, max_iter=max_iter,
-                                  at_limit=at_limit))
+                                  at_limit=at_limit, chain_max_iter=chain_max_iter))
     chains = episode_chains(data)
     out = {"solver": solver, "infeasible": infeasible, "max_iter": max_iter, "at_limit": at_limit,
-           "problems": int(len(data["ego"]))}
+           "chain_max_iter": chain_max_iter, "problems": int(len(data["ego"]))}
     for mode in ("warm", "cold"):
         by_status: dict[str, tuple[list, list, list]] = {}
         by_outcome: dict[str, tuple[list, list, list]] = {}
@@ -227,12 +228,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-iter", type=int, default=100, help="with --recorded: the solver's iteration limit")
     ap.add_argument("--at-limit", default="fallback", choices=["fallback", "iterate"],
                     help="with --recorded: what a step at the iteration limit drives")
+    ap.add_argument("--chain-max-iter", type=int, default=None,
+                    help="with --recorded: the iteration limit of a solve after a step without a feasible plan")
     args = ap.parse_args(argv)
     if args.max_iter < 1:
         ap.error("--max-iter must be >= 1")
+    if args.chain_max_iter is not None and not 1 <= args.chain_max_iter <= args.max_iter:
+        ap.error("--chain-max-iter must be in [1, --max-iter]")
     if args.recorded and not args.json and args.agents is None:
         print(json.dumps(run_recorded(args.solver, infeasible=args.infeasible, max_iter=args.max_iter,
-                                         at_limit=args.at_limit)))
+                                         at_limit=args.at_limit, chain_max_iter=args.chain_max_iter)))
         return 0
     grid_a = [args.agents] if args.agents is not None else [0, 2, 4, 8, 16]
     grid_m = [args.modes] if args.modes is not None else [1, 3, 5]
@@ -243,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
         out = run_cell(grid_a[0], grid_m[0], grid_n[0], args.policy, args.solves, not args.cold, solver=args.solver)
         if args.recorded:
             out["recorded"] = run_recorded(args.solver, infeasible=args.infeasible, max_iter=args.max_iter,
-                                           at_limit=args.at_limit)
+                                           at_limit=args.at_limit, chain_max_iter=args.chain_max_iter)
         print(json.dumps(out))
         return 0
     print(f"UA-SMPC solve time [ms], solver={args.solver}, policy={args.policy}, "

@@ -185,3 +185,35 @@ def test_after_a_violating_plan_the_next_solve_starts_from_it_not_from_the_fallb
         assert again.status == "violation" and again.fallback == "brake"
         assert again.violation == pytest.approx(first.violation, rel=1e-6)
         assert again.iterations <= 1.25 * first.iterations, (again.iterations, first.iterations)
+
+
+@pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
+def test_infeasible_chain_solves_stop_at_the_chain_limit_until_a_plan_keeps_out(solver):
+    """``chain_max_iter``: after a step without a feasible plan, the next solves stop at the
+    chain limit (and fall back while their iterate violates) where the full budget takes 11-18
+    iterations on the same scene; a scene with room ends the chain, and the blocked scene after
+    it gets the full budget again (the closed loop's ``at_limit='iterate'``)."""
+    limit = 3
+    full = lane_keeping(infeasible="fallback", solver=solver)
+    reference = full.plan(blocked(10.0), warm_start=False)
+    repeated = [full.plan(blocked(10.0)) for _ in range(3)]
+    assert reference.status == "violation" and min(p.iterations for p in repeated) > 2 * limit
+    planner = lane_keeping(infeasible="fallback", solver=solver, chain_max_iter=limit, at_limit="iterate")
+    first = planner.plan(blocked(10.0), warm_start=False)  # not in a chain: the full budget
+    assert first.status == "violation" and first.iterations == reference.iterations
+    chain = [planner.plan(blocked(10.0)) for _ in range(5)]
+    for p in chain:  # FATROP counts the iteration that stops at the limit (101 at max_iter 100)
+        assert p.status == "max_iter" and p.iterations <= limit + 1, (p.status, p.iterations)
+        assert p.fallback in ("brake", "shifted") and "chain limit 3" in p.solver_message
+        assert p.violation == pytest.approx(first.violation, rel=1e-6)  # the same braking plan
+    free = planner.plan(blocked(200.0))  # room ahead: its safe iterate drives and ends the chain
+    assert free.fallback == "none" and free.violation <= planner.config.violation_tol
+    again = planner.plan(blocked(10.0), warm_start=False)
+    assert again.status == "violation" and again.iterations == reference.iterations
+
+
+def test_chain_limit_is_checked():
+    with pytest.raises(ValueError, match="chain_max_iter"):
+        UASMPCConfig(horizon=H, max_iter=20, chain_max_iter=30)
+    with pytest.raises(ValueError, match="chain_max_iter"):
+        UASMPCConfig(horizon=H, penalty=None, infeasible="fallback", chain_max_iter=10)

@@ -73,6 +73,14 @@ class UASMPCConfig:
       'interpreted' without a C compiler) or 'interpreted' (CasADi's SX virtual machine).
       max_iter, tol: iteration limit and tolerance of either solver; max_cpu_time [s]: IPOPT's
       time limit (FATROP has none: its iterations are bounded by max_iter).
+      chain_max_iter: None, or the iteration limit of a solve that follows a step without a
+      feasible plan (its solver converged to a violating plan, or stopped at this limit with a
+      violating iterate). Such steps come in chains and are mostly infeasible too, and an
+      infeasible step's least-violation solve takes several times a feasible one's iterations;
+      a chain step whose solve reaches this limit with a violating iterate falls back (and the
+      next solve starts from that iterate), one that finds a plan keeping out of every region
+      drives it (as ``at_limit='iterate'``) and ends the chain. A second solver instance is
+      built with this limit (measured in docs/closed_loop.md, "Infeasible chains").
       mu_strategy: IPOPT's barrier strategy of cold starts and of warm starts from a feasible
       plan; mu_strategy_restart: of warm starts from a least-violation plan, whose successors'
       solutions are often vertices of the control box ('adaptive' reaches them in fewer
@@ -115,6 +123,7 @@ class UASMPCConfig:
     solver: str = "ipopt"
     evaluator: str = "compiled"
     max_iter: int = 100
+    chain_max_iter: Optional[int] = None
     max_cpu_time: float = 1.0
     tol: float = 1e-4
     mu_strategy: str = "monotone"
@@ -167,6 +176,12 @@ class UASMPCConfig:
         _choice("evaluator", self.evaluator, EVALUATORS)
         if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
             raise ValueError(f"UASMPCConfig.max_iter must be an int >= 1, got {self.max_iter!r}")
+        if self.chain_max_iter is not None and not (
+                isinstance(self.chain_max_iter, int) and 1 <= self.chain_max_iter <= self.max_iter):
+            raise ValueError(f"UASMPCConfig.chain_max_iter must be None or an int in [1, max_iter], "
+                             f"got {self.chain_max_iter!r}")
+        if self.chain_max_iter is not None and not self.soft:
+            raise ValueError("UASMPCConfig.chain_max_iter needs a penalty (the soft keep-out rows)")
         if not self.max_cpu_time > 0:
             raise ValueError(f"UASMPCConfig.max_cpu_time must be > 0, got {self.max_cpu_time}")
         if not self.tol > 0:

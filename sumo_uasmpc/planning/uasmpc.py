@@ -170,6 +170,9 @@ class UASMPC:
         self._rescue = None
         if self.config.rescue is not None:
             self._rescue = make_backend(replace(self.config, solver=self.config.rescue, rescue=None))
+        self._chain_backend = None  # the solver of steps in an infeasible chain (``chain_max_iter``)
+        if self.config.chain_max_iter is not None and self.config.chain_max_iter < self.config.max_iter:
+            self._chain_backend = make_backend(replace(self.config, max_iter=self.config.chain_max_iter))
         self.reset()
 
     # ------------------------------------------------------------------ public API
@@ -197,6 +200,7 @@ class UASMPC:
         self._slots: dict[str, int] = {}
         self._shifts = 0
         self._last_solver_s = 0.0
+        self._in_chain = False  # the last step had no feasible plan (see ``chain_max_iter``)
 
     def plan(self, inp: PlannerInput, warm_start: bool = True) -> Plan:
         """Plan one step. World frame in and out (see ``Plan``). ``warm_start=False`` solves
@@ -207,11 +211,18 @@ class UASMPC:
         prob = self._problem(inp)
         u0, prev, margins = self._initial_controls(prob, warm_start)
         slacks = self.config.penalty * np.maximum(0.0, -margins) if self.config.soft else None
-        res = self._backend.solve(prob.step, u0, slacks, prev)
-        if self._rescue is not None and res.status in _RESCUED:
-            res = self._rescued(prob, u0, slacks, res)
+        chain = self._in_chain and self._chain_backend is not None
+        if chain:
+            res = self._chain_backend.solve(prob.step, u0, slacks, prev)
+            res = replace(res, message=f"{res.message}; chain limit {self.config.chain_max_iter}")
+        else:
+            res = self._backend.solve(prob.step, u0, slacks, prev)
+            if self._rescue is not None and res.status in _RESCUED:
+                res = self._rescued(prob, u0, slacks, res)
         self._last_solver_s = res.seconds
-        return self._outcome(inp, prob, res)
+        plan = self._outcome(inp, prob, res)
+        self._after_solve(prob, res, plan, chain)
+        return plan
 
     # ------------------------------------------------------------------ internals
     def _build(self):
@@ -460,6 +471,20 @@ class UASMPC:
             if plan is not None:
                 return plan
         return self._fallback(inp, prob, status, message, res)
+
+    def _after_solve(self, prob: _Problem, res: SolveResult, plan: Plan, chain: bool) -> None:
+        """Track infeasible chains (``chain_max_iter``): a step without a feasible plan (its solver
+        converged to a violating plan, or a chain solve stopped at the chain limit with a
+        violating iterate) makes the next solve a chain solve; a plan that keeps out ends the
+        chain. After a chain solve at its limit the next one starts from its iterate, not from
+        the fallback driven: that iterate is the least-violation solve part done, and the next
+        problem is mostly this one 0.1 s later."""
+        if self._chain_backend is None:
+            return
+        at_chain_limit = chain and res.status in _LIMITS and plan.fallback != "none"
+        self._in_chain = plan.status == "violation" or at_chain_limit
+        if at_chain_limit and res.controls is not None:
+            self._keep_warm(self._within_bounds(res.controls, prob.v0) @ prob.rot.T, res, True)
 
     def _feasible_iterate(self, prob: _Problem, res: SolveResult, status: str, message: str) -> Optional[Plan]:
         """The solver's last iterate at its iteration or time limit, as the plan to drive, when it
