@@ -178,8 +178,8 @@ def test_the_chain_limit_reaches_the_planner_and_is_checked():
 
     default = ROOT / "configs" / "default.yaml"
     planner = _make_planner(load_config(default, ["planner.chain_max_iter=12"]), Horizon.named("long"))
-    assert load_config(default).planner.chain_max_iter == 15
-    assert load_config(default, ["planner.chain_max_iter=null"]).planner.chain_max_iter is None
+    assert load_config(default).planner.chain_max_iter is None
+    assert _make_planner(load_config(default), Horizon.named("long")).config.chain_max_iter is None
     assert (planner.config.chain_max_iter, planner.config.max_iter) == (12, 100)
     with pytest.raises(ConfigError) as err:
         load_config(default, ["planner.max_iter=20", "planner.chain_max_iter=30"])

@@ -177,11 +177,11 @@ class PlannerConfig(Strict):
     fallback) or 'fallback'. Chosen by measurement (HAICU-style, alpha 1, long, the six medium
     scenarios, seeds 0-5: fallback steps 6.9 % -> 5.1 %, score 0.55 -> 0.70; docs/closed_loop.md,
     "The iteration limit"). chain_max_iter: the iteration limit of a solve
-    that follows a step without a feasible plan (15 by default, about twice a feasible solve's
-    iterations; null: max_iter): infeasible steps come in chains, and this bounds one to about
-    twice a feasible step (8x without) at about a point more fallback steps with HAICU-style
-    (docs/closed_loop.md, "Infeasible chains"); a global ``max_iter: 20`` does it too, at two to
-    four times the fallback steps. rescue: 'none' (default) or the other
+    that follows a step without a feasible plan (null by default: max_iter): infeasible steps
+    come in chains, and 15 (about twice a feasible solve's iterations) bounds one to about twice
+    a feasible step (8x without), at 1-1.5 points more fallback steps with the learned
+    predictors (docs/closed_loop.md, "Infeasible chains"), which is why it is not the default; a
+    global ``max_iter: 20`` bounds it too, at two to four times the fallback steps. rescue: 'none' (default) or the other
     solver, which re-solves a step the first stopped at its iteration limit (or failed on
     numerically) from the same start; its plan drives when it converged (docs/closed_loop.md,
     "Rescuing a failed solve").
@@ -210,9 +210,9 @@ class PlannerConfig(Strict):
     penalty: float = Field(default=1.0e5, gt=0, le=1e9, description="exact-penalty weight of the keep-out slacks")
     max_iter: int = Field(default=100, ge=1, le=10000, description="solver iteration limit per solve")
     chain_max_iter: Optional[int] = Field(
-        default=15, ge=1, le=10000,
+        default=None, ge=1, le=10000,
         description="iteration limit of a solve that follows a step without a feasible plan (an infeasible "
-                    "chain); null: max_iter")
+                    "chain); null (default): max_iter")
     at_limit: Literal["fallback", "iterate"] = Field(
         default="iterate", description="what a step whose solver stopped unconverged (iteration limit, stall) "
                                        "drives: the solver's last iterate when it keeps out of every region, "
