@@ -168,8 +168,8 @@ def run_recorded(solver: str, path: Path = RECORDED, infeasible: str = "least_vi
     order, warm-started as in closed loop (the first step of each chain is left out, it starts
     cold); ``cold`` = every problem after a reset. Solve time, iterations and Python share by
     status, and the median cost of an infeasible ('violation') step over a feasible one.
-    ``infeasible``, ``max_iter``, ``at_limit`` and ``chain_max_iter`` as ``UASMPCConfig``'s; with 'fallback' the steps are also
-    grouped by outcome ('driven': the solver's plan, 'fallback': shifted or brake) and
+    ``infeasible``, ``max_iter``, ``at_limit`` and ``chain_max_iter`` as ``UASMPCConfig``'s; with
+    'fallback' the steps are also grouped by outcome ('driven': the solver's plan, 'fallback': shifted or brake) and
     ``fallback_over_solved`` is the median cost of a fallback step over a solved one."""
     sys.path.insert(0, str(path.parent))
     from make_closed_loop_problems import chains as episode_chains, unpack  # the fixture's own readers

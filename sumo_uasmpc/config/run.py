@@ -176,14 +176,14 @@ class PlannerConfig(Strict):
     iterate when it keeps out of every region, the same test a converged plan passes, else the
     fallback) or 'fallback'. Chosen by measurement (HAICU-style, alpha 1, long, the six medium
     scenarios, seeds 0-5: fallback steps 6.9 % -> 5.1 %, score 0.55 -> 0.70; docs/closed_loop.md,
-    "The iteration limit"). chain_max_iter: the iteration limit of a solve
-    that follows a step without a feasible plan (null by default: max_iter): infeasible steps
-    come in chains, and 15 (about twice a feasible solve's iterations) bounds one to about twice
-    a feasible step (8x without), at 1-1.5 points more fallback steps with the learned
-    predictors (docs/closed_loop.md, "Infeasible chains"), which is why it is not the default; a
-    global ``max_iter: 20`` bounds it too, at two to four times the fallback steps. rescue: 'none' (default) or the other
-    solver, which re-solves a step the first stopped at its iteration limit (or failed on
-    numerically) from the same start; its plan drives when it converged (docs/closed_loop.md,
+    "The iteration limit"). chain_max_iter: the iteration limit of a solve that follows a step
+    without a feasible plan (null by default: max_iter): infeasible steps come in chains, and 15
+    (about twice a feasible solve's iterations) bounds one to about twice a feasible step (8x
+    without), at 1-1.5 points more fallback steps with the learned predictors
+    (docs/closed_loop.md, "Infeasible chains"), which is why it is not the default; a global
+    ``max_iter: 20`` bounds it too, at two to four times the fallback steps. rescue: 'none'
+    (default) or the other solver, which re-solves a step the first stopped at its iteration
+    limit (or failed on numerically) from the same start; its plan drives when it converged (docs/closed_loop.md,
     "Rescuing a failed solve").
     lateral_weight: the tracking weight across the reference path is ``lateral_weight`` x q
     (1: the paper's isotropic Q; 10 by default: with an isotropic Q the expected cost trades a

@@ -89,7 +89,8 @@ def _make_planner(cfg: RunConfig, horizon: Horizon):
     q, r1, r2 = planner_weights(pc, horizon.dt)
     return UASMPC(UASMPCConfig(horizon=horizon, a_max=pc.a_max, modes=pc.modes, p=pc.p, alpha=pc.alpha,
                                policy=pc.policy, solver=pc.solver, infeasible=pc.infeasible, penalty=pc.penalty,
-                               max_iter=pc.max_iter, chain_max_iter=pc.chain_max_iter, at_limit=pc.at_limit, max_cpu_time=pc.max_cpu_time,
+                               max_iter=pc.max_iter, chain_max_iter=pc.chain_max_iter, at_limit=pc.at_limit,
+                               max_cpu_time=pc.max_cpu_time,
                                lateral_weight=pc.lateral_weight, keepout_frame=pc.keepout_frame,
                                rescue=None if pc.rescue == "none" else pc.rescue,
                                replan_period=min(cfg.scenario.step_length, horizon.dt) if pc.warm_shift == "replan" else None,
