@@ -6,9 +6,11 @@ Prints median and p95 [ms] of each part of a step (observation, prediction, plan
 reference, SUMO inject + step), their sum, the mean whole step from the episode's wall time
 (which also includes logging), the neighbour counts and the real-time factor (0.1 s steps).
 ``--dense`` runs the same config on a standard-suite layout generated at high density instead
-(default ``arterial-left``: two lanes each way and turn lanes, the most neighbours of the suite;
-the project's speed targets are stated for at least 6 planned neighbours on average, which the
-output reports as ``planned_mean``).
+(default ``highway_merge-merge``: a 1-lane ramp onto a 2-lane motorway, the only suite layout
+whose high-density episode gives the planner at least 6 neighbours on average, the number the
+project's speed targets are stated for; the output reports it as ``planned_mean``.
+``arterial-left``, two lanes each way with turn lanes, has more neighbours in view but plans
+around 5.3-5.9 of them).
 Not a test: wall time on a shared 2-core machine is noisy; run it on a quiet machine.
 """
 
@@ -36,8 +38,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("config", nargs="?", type=Path, default=ROOT / "configs" / "default.yaml")
     parser.add_argument("--set", dest="overrides", action="append", default=[])
-    parser.add_argument("--dense", nargs="?", const="arterial-left", default=None, metavar="LAYOUT-MANEUVER",
-                        help="a suite layout at high density (default arterial-left)")
+    parser.add_argument("--dense", nargs="?", const="highway_merge-merge", default=None,
+                        metavar="LAYOUT-MANEUVER", help="a suite layout at high density (default highway_merge-merge)")
     parser.add_argument("--seed", type=int, default=0, help="traffic seed of the --dense scenario")
     parser.add_argument("--json", action="store_true", help="one JSON line")
     args = parser.parse_args()
