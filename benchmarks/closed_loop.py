@@ -3,7 +3,8 @@
     python benchmarks/closed_loop.py [CONFIG] [--set key=value ...] [--dense [LAYOUT-MANEUVER]] [--json]
 
 Prints median and p95 [ms] of each part of a step (observation, prediction, planning with the
-reference, SUMO inject + step), their sum, the mean whole step from the episode's wall time
+reference, SUMO inject + step), their sum, planning split into the solver calls and the Python
+around them (``plan_solver``, ``plan_python``), the mean whole step from the episode's wall time
 (which also includes logging), the neighbour counts and the real-time factor (0.1 s steps).
 ``--dense`` runs the same config on a standard-suite layout generated at high density instead
 (default ``highway_merge-merge``: a 1-lane ramp onto a 2-lane motorway, the only suite layout
@@ -66,6 +67,9 @@ def _report(cfg, args) -> None:
         "plan": steps["plan_ms"], "sumo": steps["sumo_ms"],
     }
     parts["sum"] = sum(parts.values())
+    # inside "plan": the solver calls, and the Python around them (rules, reference, set-up)
+    parts["plan_solver"] = steps["solve_ms"]
+    parts["plan_python"] = steps["plan_ms"] - steps["solve_ms"]
     mean_step = 1e3 * result.summary["wall_time_s"] / max(len(steps), 1)
     row = {k: (float(np.median(v)), float(np.percentile(v, 95))) for k, v in parts.items()}
     out = {

@@ -20,7 +20,7 @@ REQUIRED_SUMMARY_KEYS = {
     "plan_time_ms_p95", "steps", "sim_time_s", "real_time_factor",
 }
 STEP_COLUMNS = {
-    "t", "x", "y", "heading", "speed", "accel", "jerk", "ux", "uy", "plan_ms", "predict_ms",
+    "t", "x", "y", "heading", "speed", "accel", "jerk", "ux", "uy", "plan_ms", "solve_ms", "predict_ms",
     "solver_status", "solver_iterations", "fallback", "min_dist", "ttc", "collision",
 }
 
@@ -56,6 +56,10 @@ def test_default_scenario_arrives_safely_and_writes_files(scenario, tmp_path):
     assert STEP_COLUMNS <= set(steps.columns)
     assert len(steps) == s["steps"]
     assert json.loads((out / "summary.json").read_text())["steps"] == s["steps"]
+    # the solver's share of each step's planning time: positive, never more than the whole
+    planned = steps.iloc[:-1]
+    assert (planned["solve_ms"] > 0).all() and (planned["solve_ms"] <= planned["plan_ms"]).all()
+    assert np.isnan(steps["solve_ms"].iloc[-1])  # the final state has no plan
     # the ego met traffic on the way (the scenario is not empty) and planned around it
     assert steps["n_agents"].max() >= 2
     # the logged per-step TTC is the series the summary's minimum comes from

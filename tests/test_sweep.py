@@ -264,7 +264,7 @@ def test_a_worker_runs_several_runs_gives_their_results_and_is_replaced_after_a_
     assert [rec_used[i]["status"] for i in runs] == ["ok", "ok", "failed", "failed"]
     assert pid[runs[0]] == pid[runs[1]] == pid[runs[2]] != pid[runs[3]]
     assert len({rec_fresh[i]["worker"] for i in runs}) == 4  # a fresh process per run
-    timing = ["observe_ms", "predict_ms", "plan_ms", "sumo_ms"]
+    timing = ["observe_ms", "predict_ms", "plan_ms", "solve_ms", "sumo_ms"]
     for i in runs[:2]:
         a = pd.read_parquet(used / "runs" / i / "steps.parquet").drop(columns=timing)
         b = pd.read_parquet(fresh / "runs" / i / "steps.parquet").drop(columns=timing)

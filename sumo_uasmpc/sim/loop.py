@@ -286,6 +286,7 @@ class _Decision:
     predictions: tuple
     predict_ms: float
     plan_ms: float
+    solve_ms: float  # the solver calls of the step's plans (both where the gate planned twice)
 
 
 class _Loop:
@@ -384,7 +385,7 @@ class _Loop:
                  if p is not None]
         stop = min(stops) if stops else None
         pending = self.gate.pending(obs, s_now, self.zones, self.horizon)
-        gate, plan = "none", None
+        gate, plan, solve_ms = "none", None, 0.0
         if pending is not None:
             hold = pending.hold_at if stop is None else min(stop, pending.hold_at)
             standing = obs.ego.speed < STANDING_SPEED
@@ -394,6 +395,7 @@ class _Loop:
             elif probe:
                 ref = self.reference(obs, s_now, stop, pending.speed_caps)
                 plan = self.planner.plan(PlannerInput(obs.ego, agents, kept, ref))
+                solve_ms += plan.solve_time_ms
                 clear = rules.plan_is_clear(plan, ref, self.path, pending.zone, s_now, cfg.ego.length) and \
                     not rules.passage_conflict(ref, self.path, pending.zone, s_now, obs.ego, agents, kept,
                                                self.horizon)
@@ -403,13 +405,16 @@ class _Loop:
             if gate == "hold":  # the second planner keeps the hold plan's own warm start
                 ref = self.reference(obs, s_now, hold, pending.speed_caps)
                 plan = self._hold_planner().plan(PlannerInput(obs.ego, agents, kept, ref))
+                solve_ms += plan.solve_time_ms
             self.held_steps = 0 if gate == "go" else self.held_steps + 1
         else:
             self.held_steps = 0
         if plan is None:
             ref = self.reference(obs, s_now, stop, pending.speed_caps if pending is not None else ())
             plan = self.planner.plan(PlannerInput(obs.ego, agents, kept, ref))
-        decision = _Decision(plan, len(agents), gate, predictions, 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1))
+            solve_ms += plan.solve_time_ms
+        decision = _Decision(plan, len(agents), gate, predictions, 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1),
+                             solve_ms)
         self.bridge.show_plan(obs, agents, kept, plan, cfg.planner)  # sumo-gui only
         return decision
 
@@ -450,7 +455,8 @@ class _Loop:
                 ux=float(plan.control[0]) if plan else nan, uy=float(plan.control[1]) if plan else nan,
                 route_s=s_now, route_d=d_now, lane_id=obs.lane_id, speed_limit=obs.speed_limit,
                 observe_ms=ms[0], predict_ms=decision.predict_ms if decision else nan,
-                plan_ms=decision.plan_ms if decision else nan, sumo_ms=ms[2] if decision else nan,
+                plan_ms=decision.plan_ms if decision else nan, solve_ms=decision.solve_ms if decision else nan,
+                sumo_ms=ms[2] if decision else nan,
                 solver_status=plan.status if plan else "final_state",
                 solver_message=plan.solver_message if plan else "",
                 solver_iterations=plan.iterations if plan else 0,

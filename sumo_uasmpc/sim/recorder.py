@@ -34,8 +34,9 @@ class StepRecord:
     and route_d [m] signed lateral offset (left positive) of the centre from the route
     centreline; lane_id / speed_limit [m/s] of the ego's lane; observe_ms (observation, route
     projection) / predict_ms / plan_ms (rules, reference and solves) / sumo_ms (tracking,
-    injection, SUMO step) [ms] wall times; solver_status (``Plan.status``), solver_message (the
-    solver's own words), solver_iterations,
+    injection, SUMO step) [ms] wall times, solve_ms [ms] the part of plan_ms inside the solver
+    calls (the rest is Python: rules, reference, the planner's set-up and checks);
+    solver_status (``Plan.status``), solver_message (the solver's own words), solver_iterations,
     solver_success, fallback ('none' | 'shifted' | 'brake'), violation (the plan's largest
     keep-out violation, Mahalanobis units, 0 when feasible); gate: the junction gate at this
     step ('none': no give-way junction pending, 'approach': approaching it, able to stop,
@@ -66,6 +67,7 @@ class StepRecord:
     observe_ms: float
     predict_ms: float
     plan_ms: float
+    solve_ms: float
     sumo_ms: float
     solver_status: str
     solver_message: str
