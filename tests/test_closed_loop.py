@@ -240,3 +240,45 @@ def test_cars_on_a_bridge_over_the_route_are_not_neighbours(tmp_path):
     assert steps["n_agents"].max() == 0  # a car every second passed under the ego's road
     assert not steps["collision"].any() and result.summary["collisions"] == 0
     assert steps["accel"].min() > -0.5
+
+
+def test_the_detector_runs_for_predictors_that_read_class_probabilities_only(monkeypatch):
+    """Constant velocity never reads class probabilities, so the loop skips the simulated
+    detector for it (its agents carry SUMO's one-hot class); a predictor that reads them (any
+    predictor without ``uses_class_probs = False``) gets the detector's noisy vectors, and the
+    forecasts, hence the episode, are the same either way for constant velocity."""
+    from dataclasses import dataclass
+
+    from sumo_uasmpc.prediction.constant_velocity import ConstantVelocityPredictor
+    from sumo_uasmpc.prediction.registry import PREDICTORS, register_predictor
+
+    seen: dict[str, list] = {"cv_reading": []}
+
+    @dataclass(frozen=True)
+    class Reading(ConstantVelocityPredictor):  # constant velocity that says it reads the classes
+        uses_class_probs = True
+
+        def predict(self, obs, horizon):
+            seen["cv_reading"].extend(a.class_probs for a in obs.agents)
+            return super().predict(obs, horizon)
+
+    from sumo_uasmpc.sim.perception import PerceptionModel
+
+    calls = []
+    apply = PerceptionModel.apply
+    monkeypatch.setattr(PerceptionModel, "apply", lambda self, obs, step: calls.append(step) or apply(self, obs, step))
+    base = ["logging.progress=false", "logging.predictions=false", "scenario.time_limit=12",
+            "perception.noise=0.8"]
+    register_predictor("cv_reading", lambda **kw: Reading(**kw))
+    try:
+        skipped = run_episode(load_config(None, base)).steps
+        assert calls == []  # constant velocity: no detector
+        detected = run_episode(load_config(None, base + ["predictor.name=cv_reading"])).steps
+        assert len(calls) == len(detected)  # every observation, the final one too
+    finally:
+        PREDICTORS.pop("cv_reading", None)
+    probs = np.array(seen["cv_reading"])
+    assert len(probs) > 20
+    assert (probs.max(axis=1) < 1.0 - 1e-9).mean() > 0.9  # noisy vectors, not one-hot
+    cols = ["t", "x", "y", "speed", "ux", "uy", "n_agents", "solver_status"]
+    pd.testing.assert_frame_equal(skipped[cols], detected[cols])

@@ -53,6 +53,7 @@ class ConstantVelocityPredictor:
     horizon: Optional[Horizon] = None
     chance_level: float = 0.95
     name: str = field(default="constant_velocity", init=False)
+    uses_class_probs = False  # (a class attribute, not a field) the loop skips the detector
     _scales: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:

@@ -301,6 +301,8 @@ class _Loop:
         self.hold_planner = None  # a second planner instance (own warm start) for gate holds
         self.perception = PerceptionModel(cfg.perception.noise, cfg.perception.correlation,
                                           cfg.perception.bias_scale, seed=cfg.seed)
+        # a predictor that never reads class probabilities (constant velocity) needs no detector
+        self.perceive = bool(getattr(predictor, "uses_class_probs", True))
         self.gate = rules.JunctionGate(cfg.ego.length)
         self.params = vehicle_params(cfg)
         self.vehicle: Optional[EgoVehicle] = None
@@ -339,9 +341,12 @@ class _Loop:
             bar.close()
 
     def observe(self) -> Observation:
-        """SUMO's observation with perceived class probabilities and the vehicle's own state
-        as the ego (SUMO reports the pose it was given; accelerations are the vehicle's)."""
-        obs = self.perception.apply(self.bridge.observe(), len(self.recorder.steps))
+        """SUMO's observation with perceived class probabilities (for a predictor that reads
+        them, see ``Predictor``) and the vehicle's own state as the ego (SUMO reports the pose
+        it was given; accelerations are the vehicle's)."""
+        obs = self.bridge.observe()
+        if self.perceive:
+            obs = self.perception.apply(obs, len(self.recorder.steps))
         if self.vehicle is None:  # the ego as SUMO inserted it: at rest on its lane
             self.vehicle = EgoVehicle(self.params, VehicleState.from_center(
                 obs.ego.position, obs.ego.heading, obs.ego.speed, self.params), dt=self.cfg.scenario.step_length)
