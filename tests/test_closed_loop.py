@@ -251,22 +251,26 @@ def test_the_detector_runs_for_predictors_that_read_class_probabilities_only(mon
 
     from sumo_uasmpc.prediction.constant_velocity import ConstantVelocityPredictor
     from sumo_uasmpc.prediction.registry import PREDICTORS, register_predictor
+    from sumo_uasmpc.sim.perception import PerceptionModel
 
-    seen: dict[str, list] = {"cv_reading": []}
+    seen = []  # the class probabilities the reading predictor was given
 
     @dataclass(frozen=True)
     class Reading(ConstantVelocityPredictor):  # constant velocity that says it reads the classes
         uses_class_probs = True
 
         def predict(self, obs, horizon):
-            seen["cv_reading"].extend(a.class_probs for a in obs.agents)
+            seen.extend(a.class_probs for a in obs.agents)
             return super().predict(obs, horizon)
 
-    from sumo_uasmpc.sim.perception import PerceptionModel
-
-    calls = []
+    calls = []  # the steps the detector ran at
     apply = PerceptionModel.apply
-    monkeypatch.setattr(PerceptionModel, "apply", lambda self, obs, step: calls.append(step) or apply(self, obs, step))
+
+    def counted(self, obs, step):
+        calls.append(step)
+        return apply(self, obs, step)
+
+    monkeypatch.setattr(PerceptionModel, "apply", counted)
     base = ["logging.progress=false", "logging.predictions=false", "scenario.time_limit=12",
             "perception.noise=0.8"]
     register_predictor("cv_reading", lambda **kw: Reading(**kw))
@@ -277,7 +281,7 @@ def test_the_detector_runs_for_predictors_that_read_class_probabilities_only(mon
         assert len(calls) == len(detected)  # every observation, the final one too
     finally:
         PREDICTORS.pop("cv_reading", None)
-    probs = np.array(seen["cv_reading"])
+    probs = np.array(seen)
     assert len(probs) > 20
     assert (probs.max(axis=1) < 1.0 - 1e-9).mean() > 0.9  # noisy vectors, not one-hot
     cols = ["t", "x", "y", "speed", "ux", "uy", "n_agents", "solver_status"]
