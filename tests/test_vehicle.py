@@ -137,6 +137,47 @@ def test_plan_curve_spline_and_window_equal_a_direct_fit():
             np.testing.assert_allclose(part.accel[:-1], whole.accel[:n - 1], atol=1e-9)
 
 
+def lqr_steering_rates_reference(e0, speeds, kappas, dt, wheelbase, q, r):
+    """Brute force: the stacked errors e_1..e_H of z_{k+1} = A_k z_k + B u_k + c_k simulated
+    step by step (once with no input, once per unit input), then the weighted least squares
+    min sum_k e_k' diag(q) e_k + r |U|^2 solved by lstsq. Returns all H steering rates."""
+    h = len(speeds)
+
+    def rollout(u):
+        z, out = np.array(e0, float), []
+        for k in range(h):
+            v = speeds[k]
+            a = np.array([[1.0, v * dt, 0.0], [0.0, 1.0, v * dt / wheelbase], [0.0, 0.0, 1.0]])
+            z = a @ z + np.array([0.0, -v * kappas[k] * dt, dt * u[k]])
+            out.append(z)
+        return np.concatenate(out)
+
+    free = rollout(np.zeros(h))
+    g = np.stack([rollout(np.eye(h)[j]) - free for j in range(h)], axis=1)  # (3H, H)
+    sw = np.sqrt(np.tile(q, h))
+    lhs = np.vstack([sw[:, None] * g, math.sqrt(r) * np.eye(h)])
+    rhs = np.concatenate([-sw * free, np.zeros(h)])
+    return np.linalg.lstsq(lhs, rhs, rcond=None)[0]
+
+
+@pytest.mark.parametrize("horizon, q_steering", [(20, 0.0), (7, 2.0), (1, 0.0), (2, 0.5)])
+def test_tracker_lqr_equals_the_step_by_step_least_squares(horizon, q_steering):
+    """The tracker's closed-form (running-sum) LQR gives the steering rate of the brute-force
+    step-by-step problem on random errors, speeds (including standing) and curvatures."""
+    from sumo_uasmpc.sim.vehicle import Tracker, TrackerParams
+
+    tp = TrackerParams(horizon=horizon, q_steering=q_steering)
+    tracker = Tracker(P, tp, dt=0.1)
+    rng = np.random.default_rng(horizon)
+    for _ in range(50):
+        e0 = rng.normal(size=3) * np.array([1.0, 0.3, 0.2])
+        speeds = rng.uniform(0.0, 25.0, horizon) * (rng.uniform(size=horizon) > 0.1)
+        kappas = rng.normal(size=horizon) * 0.1
+        want = lqr_steering_rates_reference(e0, speeds, kappas, 0.1, P.wheelbase,
+                                            (tp.q_lateral, tp.q_heading, tp.q_steering), tp.r_steering_rate)[0]
+        assert tracker._steering_rate(e0, speeds, kappas) == pytest.approx(want, rel=1e-9, abs=1e-12)
+
+
 def _ring(radius: float) -> np.ndarray:
     lead = np.stack([np.linspace(-60.0, 0.0, 30), np.full(30, -radius)], axis=1)
     a = np.linspace(-math.pi / 2, 1.5 * math.pi, 200)[1:]

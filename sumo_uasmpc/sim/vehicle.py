@@ -14,11 +14,11 @@ driving a kinematic bicycle). Each 0.1 s simulation step:
    reference (position, heading, speed, acceleration, curvature) sampled every 0.05 s.
 2. :class:`Tracker` computes the commands. Longitudinal: the reference speed and acceleration
    a short preview ahead (the actuator lag) plus a proportional speed correction; below a
-   stopping speed, nuPlan's stopping controller (a = -gain * v). Lateral: an LQR on the rear
-   axle's lateral error, heading error and steering error relative to the curvature
-   feed-forward ``atan(L kappa)`` (taken a preview ahead), with the steering rate as input;
-   gains from the discrete Riccati equation of the kinematic bicycle linearised at the current
-   speed (cached per 0.1 m/s).
+   stopping speed, nuPlan's stopping controller (a = -gain * v). Lateral: a finite-horizon
+   LQR (as nuPlan's) on the rear axle's lateral error, heading error and steering angle, with
+   the steering rate as input, over the curve's next 2 s with the curve's own speed and
+   curvature at each step (the kinematic bicycle linearised in the heading error); the first
+   of the optimal steering rates is applied.
 3. :class:`KinematicBicycle` integrates the rear-axle kinematic bicycle over the step
    (midpoint rule) with first-order actuator lags (nuPlan's 0.2 s on the acceleration, 0.05 s
    on the steering angle) and hard limits on acceleration, steering angle and steering rate.
@@ -225,6 +225,18 @@ def _spline_weights(knots: int, plan_dt: float, samples: int) -> np.ndarray:
     return out
 
 
+def _gradient(f: np.ndarray, h: float) -> np.ndarray:
+    """``np.gradient(f, h)`` of a 1-D array (central differences inside, one-sided at the
+    ends, the same operations), zeros(1) for a single sample; without its generic overhead."""
+    if len(f) < 2:
+        return np.zeros(1)
+    out = np.empty_like(f)
+    out[1:-1] = (f[2:] - f[:-2]) / (2.0 * h)
+    out[0] = (f[1] - f[0]) / h
+    out[-1] = (f[-1] - f[-2]) / h
+    return out
+
+
 def plan_curve(positions: np.ndarray, plan_dt: float, state: VehicleState, params: VehicleParams,
                controls: Optional[np.ndarray] = None, duration: Optional[float] = None) -> PlannedCurve:
     """The rear-axle reference through one mode's planned centre positions.
@@ -276,7 +288,9 @@ def plan_curve(positions: np.ndarray, plan_dt: float, state: VehicleState, param
         rear_l.append((rx, ry))
         heading_l.append(math.atan2(oy, ox))
     rear = np.array(rear_l)
-    heading = np.unwrap(np.array(heading_l))
+    heading = np.array(heading_l)
+    if not (np.abs(np.diff(heading)) < math.pi).all():  # np.unwrap changes nothing otherwise
+        heading = np.unwrap(heading)
     step = np.hypot(*np.diff(rear, axis=0).T)
     s = np.concatenate([[0.0], np.cumsum(step)])
     speed = np.concatenate([step / CURVE_SAMPLE, step[-1:] / CURVE_SAMPLE]) if len(step) else np.zeros(1)
@@ -291,9 +305,10 @@ def plan_curve(positions: np.ndarray, plan_dt: float, state: VehicleState, param
         # integrator jumps to u_0 at once, and matching its positions would ask a car for
         # twice the planned acceleration over the first step (2 (u_0 - v) / dt)
         knots = plan_dt * np.arange(len(controls) + 1)
-        values = np.r_[state.speed, np.hypot(*np.asarray(controls, dtype=float).T)]
+        u = np.asarray(controls, dtype=float)
+        values = np.concatenate(([state.speed], np.hypot(u[:, 0], u[:, 1])))
         speed = np.interp(t, knots, values)
-    accel = np.gradient(speed, CURVE_SAMPLE) if len(speed) > 1 else np.zeros(1)
+    accel = _gradient(speed, CURVE_SAMPLE)
     return PlannedCurve(t, rear, heading, speed, accel, curvature, s)
 
 
@@ -342,6 +357,20 @@ class TrackerParams:
     r_steering_rate: float = 1.0
 
 
+@functools.lru_cache(maxsize=8)
+def _lqr_constants(h: int, dt: float, r: float, q_steering: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The parts of the tracker's LQR that depend on neither speeds nor errors, for H = h steps:
+    (H, H) the input part of delta at steps 0..H-1 (dt for j < k), (H, H) r I + q_delta G'G and
+    (H,) q_delta G' 1 of delta at steps 1..H (G = dt for j <= k). Read-only."""
+    before = dt * np.tri(h, h, -1)
+    g_delta = dt * np.tri(h, h)
+    lhs0 = r * np.eye(h) + q_steering * (g_delta.T @ g_delta)
+    rhs_delta = q_steering * g_delta.sum(axis=0)
+    for arr in (before, lhs0, rhs_delta):
+        arr.flags.writeable = False
+    return before, lhs0, rhs_delta
+
+
 class Tracker:
     """Commands (acceleration, steering rate) that make the bicycle follow a PlannedCurve.
 
@@ -371,35 +400,39 @@ class Tracker:
         return max(tp.speed_preview, self.dt * tp.horizon) + 2.0 * CURVE_SAMPLE
 
     def _steering_rate(self, e0: np.ndarray, speeds: np.ndarray, kappas: np.ndarray) -> float:
-        """u_0 of the finite-horizon LQR: e0 (3,) initial errors; speeds, kappas (H,)."""
+        """u_0 of the finite-horizon LQR: e0 (3,) initial errors; speeds, kappas (H,).
+
+        The linearised dynamics z_{k+1} = A_k z_k + B u_k + c_k of z = (e_y, e_psi, delta) are
+        three running sums, so the stacked predictions e_k = f_k + G_k U (k = 1..H) are built
+        with cumulative sums instead of H 3x3 products (equal to rounding to the step-by-step
+        form, ``tests/test_vehicle.py::lqr_steering_rates_reference``):
+        delta_{k+1} = delta_k + dt u_k, e_psi_{k+1} = e_psi_k + b_k delta_k + c_k with
+        b_k = v_k dt / L and c_k = -v_k kappa_k dt, e_y_{k+1} = e_y_k + a_k e_psi_k with a_k = v_k dt.
+        """
         tp, dt, wb = self.params, self.dt, self.vehicle.wheelbase
         h = len(speeds)
-        # z_{k+1} = A_k z_k + B u_k + c_k; stacked Z = F z0 + G U + C (Z = z_1..z_H)
-        f = np.zeros((3 * h, 3))
-        g = np.zeros((3 * h, h))
-        c = np.zeros(3 * h)
-        phi = np.eye(3)
-        prev_g = np.zeros((3, h))
-        prev_c = np.zeros(3)
-        for k in range(h):
-            v = speeds[k]
-            a = np.array([[1.0, v * dt, 0.0], [0.0, 1.0, v * dt / wb], [0.0, 0.0, 1.0]])
-            phi = a @ phi
-            gk = a @ prev_g
-            gk[2, k] += dt
-            ck = a @ prev_c + np.array([0.0, -v * kappas[k] * dt, 0.0])
-            f[3 * k:3 * k + 3], g[3 * k:3 * k + 3], c[3 * k:3 * k + 3] = phi, gk, ck
-            prev_g, prev_c = gk, ck
-        w = np.tile([tp.q_lateral, tp.q_heading, tp.q_steering], h)
-        lhs = g.T @ (w[:, None] * g) + tp.r_steering_rate * np.eye(h)
-        rhs = -g.T @ (w * (f @ e0 + c))
+        v = np.asarray(speeds, float)
+        a, b = v * dt, v * (dt / wb)
+        y0, psi0, delta0 = np.asarray(e0, float).tolist()
+        before, lhs0, rhs_delta = _lqr_constants(h, dt, tp.r_steering_rate, tp.q_steering)
+        # rows k = 0..H-1 hold the state at step k + 1, columns the inputs u_j
+        g_psi = np.cumsum(b[:, None] * before, axis=0)
+        f_psi = psi0 + np.cumsum(b * delta0 - v * kappas * dt)
+        # e_y_{k+1} integrates e_psi at steps 0..k: e_psi_0 (no input part), then rows 0..k-1
+        g_y = np.zeros((h, h))
+        np.cumsum(a[1:, None] * g_psi[:-1], axis=0, out=g_y[1:])
+        f_y = y0 + np.cumsum(a * np.concatenate(([psi0], f_psi[:-1])))
+        lhs = lhs0 + tp.q_lateral * (g_y.T @ g_y) + tp.q_heading * (g_psi.T @ g_psi)
+        rhs = -(tp.q_lateral * (g_y.T @ f_y) + tp.q_heading * (g_psi.T @ f_psi) + delta0 * rhs_delta)
         return float(np.linalg.solve(lhs, rhs)[0])
 
     def command(self, state: VehicleState, curve: PlannedCurve) -> tuple[float, float]:
         """(acceleration [m/s^2], steering rate [rad/s]) for the next step."""
         tp = self.params
-        v_ref, a_ref, _, _ = curve.at_time(tp.speed_preview)
-        v_later = curve.at_time(self.dt * tp.horizon)[0]  # nuPlan: the speed at the tracking horizon
+        # np.interp holds the end values outside the curve, as ``at_time`` clamps
+        v_ref = float(np.interp(tp.speed_preview, curve.t, curve.speed))
+        a_ref = float(np.interp(tp.speed_preview, curve.t, curve.accel))
+        v_later = float(np.interp(self.dt * tp.horizon, curve.t, curve.speed))  # nuPlan: at the tracking horizon
         if v_later < tp.stopping_speed and state.speed < tp.stopping_speed:
             accel = -tp.stopping_gain * state.speed
         else:
