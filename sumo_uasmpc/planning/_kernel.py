@@ -155,8 +155,7 @@ def row_params(mu: np.ndarray, s3: np.ndarray, half: np.ndarray, mask: np.ndarra
     out = np.empty(shape + (NQ,))
     out[..., 0:2] = mu
     out[..., 13:15] = frame
-    s3 = rotate_inv_sqrt(s3, out[..., 13], out[..., 14])
-    out[..., 2:5] = s3
+    s3 = rotate_inv_sqrt(s3, out[..., 13], out[..., 14], out=out[..., 2:5])
     out[..., 5:7] = half
     s11, s12, s22, r1, r2 = s3[..., 0], s3[..., 1], s3[..., 2], half[..., 0], half[..., 1]
     # v1 = S [R_1, 0]' = R_1 (s11, s12), v2 = R_2 (s12, s22), written out (no temporaries of shape (..., 2))

@@ -28,6 +28,7 @@ negative, so the two constraints ``>= 0`` have the same feasible set.
 from __future__ import annotations
 
 import math
+from typing import Optional
 
 import numpy as np
 
@@ -64,7 +65,7 @@ def inv_sqrt_2x2(cov: np.ndarray) -> np.ndarray:
     cov = np.asarray(cov, dtype=float)
     a, b, d = cov[..., 0, 0], 0.5 * (cov[..., 0, 1] + cov[..., 1, 0]), cov[..., 1, 1]
     det = a * d - b * b
-    if np.any(a <= 0) or np.any(det <= 0):
+    if (a <= 0).any() or (det <= 0).any():
         raise ValueError("inv_sqrt_2x2: covariance is not positive definite")
     # M = inv(cov) = [[d, -b], [-b, a]] / det
     ma, mb, md = d / det, -b / det, a / det
@@ -100,17 +101,23 @@ def overlap_half_extents_array(ego_len: float, ego_wid: float, agent_len, agent_
     rel_heading broadcast to a shape S; returns (*S, 2) [m]."""
     c, s = np.abs(np.cos(rel_heading)), np.abs(np.sin(rel_heading))
     L, W = np.asarray(agent_len, float), np.asarray(agent_wid, float)
-    return np.stack(np.broadcast_arrays(0.5 * ego_len + 0.5 * (c * L + s * W),
-                                        0.5 * ego_wid + 0.5 * (s * L + c * W)), axis=-1)
+    along, across = 0.5 * ego_len + 0.5 * (c * L + s * W), 0.5 * ego_wid + 0.5 * (s * L + c * W)
+    out = np.empty(np.shape(along) + (2,))  # along and across have the same broadcast shape
+    out[..., 0], out[..., 1] = along, across
+    return out
 
 
-def rotate_inv_sqrt(s3: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
+def rotate_inv_sqrt(s3: np.ndarray, cos: np.ndarray, sin: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
     """(s11, s12, s22) of R' S R for S given as s3 (..., 3) and R the rotation by the angle
     whose (cos, sin) are given (broadcast): the inverse square root of R' Sigma R, i.e. of the
-    covariance seen in a frame rotated by that angle."""
+    covariance seen in a frame rotated by that angle. Written into ``out`` (..., 3) if given."""
     a, b, d = s3[..., 0], s3[..., 1], s3[..., 2]
     cc, ss, cs = cos * cos, sin * sin, cos * sin
-    return np.stack([a * cc + 2 * b * cs + d * ss, (d - a) * cs + b * (cc - ss), a * ss - 2 * b * cs + d * cc], -1)
+    parts = (a * cc + 2 * b * cs + d * ss, (d - a) * cs + b * (cc - ss), a * ss - 2 * b * cs + d * cc)
+    if out is None:
+        return np.stack(parts, -1)
+    out[..., 0], out[..., 1], out[..., 2] = parts
+    return out
 
 
 def _segment_dist(w: np.ndarray, v: np.ndarray) -> np.ndarray:

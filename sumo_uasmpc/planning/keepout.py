@@ -36,13 +36,14 @@ _TIGHTER = 1e-6  # the agent-frame box is taken only when its area is smaller by
 
 def _carry(angles: np.ndarray, moving: np.ndarray, start: np.ndarray) -> np.ndarray:
     """angles (..., N) where ``moving``, else the last moving step's angle (``start`` (...)
-    before the first one)."""
-    out = np.empty_like(angles)
-    prev = np.asarray(start, float).copy()
-    for k in range(angles.shape[-1]):
-        prev = np.where(moving[..., k], angles[..., k], prev)
-        out[..., k] = prev
-    return out
+    before the first one). Vectorised: the index of the last moving step at or before each
+    step is a running maximum."""
+    if moving.all():  # the usual case: nothing to carry
+        return angles
+    n = angles.shape[-1]
+    last = np.maximum.accumulate(np.where(moving, np.arange(n), -1), axis=-1)
+    carried = np.take_along_axis(angles, np.maximum(last, 0), axis=-1)
+    return np.where(last >= 0, carried, np.asarray(start, float)[..., None])
 
 
 def reference_headings(positions: np.ndarray, path: Optional[np.ndarray], fallback: float) -> np.ndarray:
@@ -50,7 +51,8 @@ def reference_headings(positions: np.ndarray, path: Optional[np.ndarray], fallba
     positions[k-1]`` (positions (N + 1, 2)). Where the reference stands still (a stop line)
     the previous heading is carried; before any motion, the direction of the route ``path``
     (P, 2) at its start, else ``fallback`` (the ego's heading)."""
-    d = np.diff(np.asarray(positions, float), axis=0)
+    pos = np.asarray(positions, float)
+    d = pos[1:] - pos[:-1]
     start = float(fallback)
     if path is not None and len(path) >= 2:
         far = path[min(len(path) - 1, 10)] - path[0]  # ~1 m of route (0.1 m spacing)
@@ -63,8 +65,10 @@ def motion_headings(start: np.ndarray, means: np.ndarray, heading: np.ndarray, d
     """(..., N) predicted headings from mean motion: the direction of ``means[..., k, :] -
     means[..., k-1, :]`` (means (..., N, 2), step 0 from ``start`` (..., 2)); slower than
     0.5 m/s the previous heading is carried, starting from the current ``heading`` (...)."""
-    pts = np.concatenate([np.asarray(start, float)[..., None, :], np.asarray(means, float)], axis=-2)
-    d = np.diff(pts, axis=-2)
+    means = np.asarray(means, float)
+    d = np.empty(np.broadcast_shapes(means.shape, np.shape(start)[:-1] + (1, 2)))
+    d[..., 0, :] = means[..., 0, :] - np.asarray(start, float)
+    d[..., 1:, :] = means[..., 1:, :] - means[..., :-1, :]
     moving = np.hypot(d[..., 0], d[..., 1]) > _STILL_SPEED * dt
     return _carry(np.arctan2(d[..., 1], d[..., 0]), moving, np.broadcast_to(heading, moving.shape[:-1]))
 
@@ -87,7 +91,9 @@ def ego_headings(ref_headings: np.ndarray, ref_positions: np.ndarray, ego_headin
     if len(ref) == 0:
         return ref.copy()
     err = (float(ego_heading) - ref[0] + np.pi) % (2 * np.pi) - np.pi
-    seg = np.hypot(*np.diff(np.asarray(ref_positions, float), axis=0).T)
+    pos = np.asarray(ref_positions, float)
+    step = pos[1:] - pos[:-1]
+    seg = np.hypot(step[:, 0], step[:, 1])
     return ref + err * np.exp(-np.cumsum(seg) / settle)
 
 
@@ -106,13 +112,14 @@ def overlap_geometry(frame: str, ego_length: float, ego_width: float, ego_headin
     means = np.asarray(means, float)
     shape = means.shape[:-1]  # S + (N,)
     lead = shape[:-1]
-    a_len, a_wid = (np.broadcast_to(np.asarray(v, float), lead)[..., None] for v in (agent_length, agent_width))
+    # per-agent values get a step axis and broadcast in the arithmetic (no copies to shape S)
+    a_len, a_wid = (np.asarray(v, float)[..., None] for v in (agent_length, agent_width))
     a_head = np.broadcast_to(np.asarray(agent_heading, float), lead)
     if frame == "current":
         angle = np.full(shape, float(ego_heading))
         rel = np.broadcast_to((a_head - ego_heading)[..., None], shape)
     elif frame == "path":
-        ego_angle = np.broadcast_to(np.asarray(ref_headings, float), shape)
+        ego_angle = np.asarray(ref_headings, float)  # (N,), broadcast against (..., N)
         start = np.broadcast_to(np.asarray(agent_position, float), lead + (2,))
         agent_angle = motion_headings(start, means, a_head, dt)
         rel = agent_angle - ego_angle

@@ -563,6 +563,22 @@ def _envelope(x: np.ndarray, caps: tuple[np.ndarray, np.ndarray, np.ndarray], dt
     return allowed.min(axis=1) if allowed.shape[1] else np.full(len(x), np.inf)
 
 
+def _envelope_at(x: float, caps: list[tuple[float, float, float]], dt: float, dv: float) -> float:
+    """``_envelope`` at one distance ``x`` [m], in plain floats (caps as (start, end, cap)
+    tuples): the same operations as ``_max_speed_for_cap``, for the step-by-step part of
+    ``speed_profile``, where numpy's per-call overhead on one element dominated."""
+    best = math.inf
+    half, inv_dt, inv_dv = 0.5 * dv, 1.0 / dt, 1.0 / dv
+    for lo, hi, c in caps:
+        if hi >= x:
+            r = max(lo - x, 0.0) * inv_dt
+            m = float(math.floor((math.sqrt((c - half) * (c - half) + (2.0 * dv) * r) - (c + half)) * inv_dv))
+            mp = max(m, 0.0) + 1.0
+            u = min(r / mp + half * (mp - 1.0) - c, mp * dv)
+            best = min(best, c + max(u, 0.0))
+    return best
+
+
 def _prune_caps(caps, end: np.ndarray, v_top: float, horizon_time: float):
     """The caps (start, end, cap) that can bind, sorted by start, with the route end (a cap of 0
     at ``end``) appended: a cap >= ``v_top`` (the fastest speed the profile can have) never
@@ -571,7 +587,7 @@ def _prune_caps(caps, end: np.ndarray, v_top: float, horizon_time: float):
     grows with its distance and its value), so only the running minima are kept."""
     lo, hi, cv = (np.asarray(a, dtype=float).reshape(-1) for a in caps)
     keep = cv < v_top
-    lo, hi, cv = np.r_[lo[keep], end], np.r_[hi[keep], end], np.r_[cv[keep], 0.0]
+    lo, hi, cv = np.concatenate((lo[keep], end)), np.concatenate((hi[keep], end)), np.concatenate((cv[keep], [0.0]))
     order = np.argsort(lo, kind="stable")
     lo, hi, cv = lo[order], hi[order], cv[order]
     far = lo >= v_top * horizon_time
@@ -636,12 +652,11 @@ def speed_profile(
     out = np.empty(n)
     out[:k0] = v[:k0]
     prev, travelled = (v0 if k0 == 0 else float(v[k0 - 1])), float(s_before[k0])
-    x = np.empty(1)
+    cap_list = list(zip(*(a.tolist() for a in allc)))
     for i in range(k0, n):
         frac = 0.5 if i == 0 else 1.0
         step = min(prev + frac * max_accel * dt, target) if prev <= target else max(prev - frac * dv, target)
-        x[0] = travelled
-        cap = float(_envelope(x, allc, dt, dv)[0])
+        cap = _envelope_at(travelled, cap_list, dt, dv)
         prev = max(min(step, speed_limit, cap), 0.0)
         out[i] = prev
         travelled += prev * dt

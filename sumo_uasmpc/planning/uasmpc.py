@@ -72,6 +72,7 @@ signal during a solve raises ``SolveInterrupted`` (a ``KeyboardInterrupt``) inst
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass, replace
 from typing import Optional
@@ -131,6 +132,52 @@ def cost_terms(
     }
     terms["total"] = terms["tracking"] + terms["control"] + terms["smoothness"]
     return terms
+
+
+@functools.lru_cache(maxsize=8)
+def _identity_covs(M: int, A: int, N: int) -> np.ndarray:
+    """(M, A, N, 2, 2) identity covariances, read-only: the padding slots' (masked) regions."""
+    out = np.broadcast_to(np.eye(2), (M, A, N, 2, 2)).copy()
+    out.flags.writeable = False
+    return out
+
+
+def _top_modes(preds: list, M: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The M most probable modes of each prediction, most probable first (stable order on
+    ties; a prediction with fewer modes repeats its most probable one): means (n, M, N, 2),
+    covs (n, M, N, 2, 2) and the kept weights renormalised (n, M), 0 for repeated modes.
+    Selected in one batch per number of modes (a learned predictor gives pedestrians and
+    vehicles different counts)."""
+    groups: dict[int, list[int]] = {}
+    for i, p in enumerate(preds):
+        groups.setdefault(len(p.weights), []).append(i)
+    if len(groups) == 1:
+        return _top_modes_of_equal(preds, M)
+    steps = preds[0].means.shape[-2]
+    means, covs = np.empty((len(preds), M, steps, 2)), np.empty((len(preds), M, steps, 2, 2))
+    probs = np.empty((len(preds), M))
+    for idx in groups.values():
+        means[idx], covs[idx], probs[idx] = _top_modes_of_equal([preds[i] for i in idx], M)
+    return means, covs, probs
+
+
+def _top_modes_of_equal(preds: list, M: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``_top_modes`` of predictions that all have the same number of modes K."""
+    weights = np.stack([p.weights for p in preds])  # (n, K)
+    top = np.argsort(-weights, axis=1, kind="stable")[:, :M]
+    k = top.shape[1]
+    rows = np.arange(len(preds))[:, None]
+    if weights.shape[1] == 1:  # one mode each (constant velocity): repeated, no gather
+        means = np.repeat(np.stack([p.means for p in preds]), M, axis=1)
+        covs = np.repeat(np.stack([p.covs for p in preds]), M, axis=1)
+    else:
+        take = top if k == M else np.concatenate([top, np.repeat(top[:, :1], M - k, axis=1)], axis=1)
+        means = np.stack([p.means for p in preds])[rows, take]
+        covs = np.stack([p.covs for p in preds])[rows, take]
+    wk = weights[rows, top]
+    probs = np.zeros((len(preds), M))
+    probs[:, :k] = wk / wk.sum(axis=1, keepdims=True)
+    return means, covs, probs
 
 
 @dataclass(frozen=True)
@@ -269,7 +316,9 @@ class UASMPC:
 
         # the A_max nearest agents, nearest first
         if inp.agents:
-            dists = np.linalg.norm(np.array([a.position for a in inp.agents]) - origin, axis=1)
+            positions = np.array([a.position for a in inp.agents])
+            rel = positions - origin
+            dists = np.hypot(rel[:, 0], rel[:, 1])
             order = [int(n) for n in np.argsort(dists, kind="stable")[:A]]
         else:
             order = []
@@ -278,7 +327,7 @@ class UASMPC:
         # the selected agents' top-M modes, gathered once, then put into their slots
         mu = np.zeros((M, A, N, 2))
         mu[..., 0] = _FAR
-        cov = np.broadcast_to(np.eye(2), (M, A, N, 2, 2)).copy()
+        cov = _identity_covs(M, A, N).copy()
         dims = np.ones((A, 2))  # agent (length, width) [m]
         head = np.zeros(A)  # agent heading, planner frame [rad]
         mask = np.zeros(A)
@@ -286,30 +335,22 @@ class UASMPC:
         ids: list = [None] * A
         probs = np.zeros((len(order), M))
         if order:
-            means, covs = [], []
-            for row, (n, slot) in enumerate(zip(order, slots)):
-                agent, pred = inp.agents[n], inp.predictions[n]
-                top = np.argsort(-pred.weights, kind="stable")[:M]  # most probable modes first
-                k = len(top)
-                take = top if k == M else np.concatenate([top, np.repeat(top[:1], M - k)])  # missing: the top one
-                means.append(pred.means[take])
-                covs.append(pred.covs[take])
-                dims[slot] = agent.length, agent.width
-                head[slot] = agent.heading - ego.heading
-                obs[slot] = agent.position
-                ids[slot] = agent.agent_id
-                wk = pred.weights[top]
-                probs[row, :k] = wk / wk.sum()
+            chosen = [inp.agents[n] for n in order]
+            means, covs, probs = _top_modes([inp.predictions[n] for n in order], M)
             slot_idx = np.asarray(slots)
             mask[slot_idx] = 1.0
+            dims[slot_idx] = [(a.length, a.width) for a in chosen]
+            head[slot_idx] = [a.heading - ego.heading for a in chosen]
+            for a, slot in zip(chosen, slots):
+                ids[slot] = a.agent_id
             # planner frame: p_planner = rot' (p - origin); Sigma_planner = rot' Sigma rot, times alpha
-            mu[:, slot_idx] = np.swapaxes((np.stack(means) - origin) @ rot, 0, 1)
-            cov[:, slot_idx] = np.swapaxes(cfg.alpha * (rot.T @ np.stack(covs) @ rot), 0, 1)
-            obs[slot_idx] = (obs[slot_idx] - origin) @ rot
+            mu[:, slot_idx] = np.swapaxes((means - origin) @ rot, 0, 1)
+            cov[:, slot_idx] = np.swapaxes(cfg.alpha * (rot.T @ covs @ rot), 0, 1)
+            obs[slot_idx] = (positions[order] - origin) @ rot
         w = probs.mean(axis=0) if len(order) else np.eye(M)[0]
         w = w / w.sum()
         unused = w <= 1e-12
-        if np.any(unused):  # copies of mode 0 share its weight (same optimum, no flat directions)
+        if unused.any():  # copies of mode 0 share its weight (same optimum, no flat directions)
             mu[unused], cov[unused] = mu[0], cov[0]
             share = w[0] / (1 + unused.sum())
             w[0], w[unused] = share, share
@@ -398,13 +439,17 @@ class UASMPC:
         new shared first one; starting the solver there costs IPOPT a restoration phase."""
         cfg = self.config
         dt = cfg.horizon.dt
-        lo, hi = np.asarray(cfg.accel_min) * dt, np.asarray(cfg.accel_max) * dt  # (2,)
-        vmin, vmax = np.asarray(cfg.v_min), np.asarray(cfg.v_max)
-        out = np.empty_like(u)
-        prev = np.broadcast_to(np.asarray(v0, float), u[:, 0].shape)  # (M, 2), every mode from v0
-        for k in range(u.shape[1]):  # sequential in k, vectorised over modes and components
-            prev = np.minimum(np.maximum(np.minimum(np.maximum(u[:, k], prev + lo), prev + hi), vmin), vmax)
-            out[:, k] = prev
+        out = np.array(u, dtype=float)  # (M, N, 2)
+        # sequential in k: plain floats per mode and component (60 small numpy calls otherwise)
+        for c in range(2):
+            lo, hi = float(cfg.accel_min[c]) * dt, float(cfg.accel_max[c]) * dt
+            vmin, vmax = float(cfg.v_min[c]), float(cfg.v_max[c])
+            for m, row in enumerate(out[:, :, c].tolist()):
+                prev = float(v0[c])  # every mode from v0
+                for k, value in enumerate(row):
+                    prev = min(max(min(max(value, prev + lo), prev + hi), vmin), vmax)
+                    row[k] = prev
+                out[m, :, c] = row
         return out
 
     def _cold_start(self, prob: _Problem) -> tuple[np.ndarray, None, np.ndarray]:
