@@ -156,6 +156,50 @@ class AgentState:
             valid.setflags(write=False)
             object.__setattr__(self, "history_valid", valid)
 
+    @classmethod
+    def batch(cls, agent_ids: Sequence[str], positions: np.ndarray, velocities: np.ndarray, headings: Sequence[float],
+              speeds: Sequence[float], lengths: Sequence[float], widths: Sequence[float], vclasses: Sequence[str],
+              class_probs: np.ndarray, histories: Optional[np.ndarray] = None,
+              history_valid: Optional[np.ndarray] = None) -> tuple["AgentState", ...]:
+        """One agent per row of stacked arrays, checked once for the whole batch (the same
+        checks as the constructor, vectorised: the bridge builds every neighbour of every step).
+
+        positions, velocities (B, 2); headings, speeds, lengths, widths, vclasses (B,);
+        class_probs (B, C); histories (B, H, 2) with history_valid (B, H) bool (default all
+        True), or None for no history. Raises ``ValueError`` as the constructor would, naming
+        the batch."""
+        b = len(agent_ids)
+        pre = "AgentState.batch"
+        pos = _as_array(f"{pre}.positions", positions, (b, 2))
+        vel = _as_array(f"{pre}.velocities", velocities, (b, 2))
+        probs = _as_array(f"{pre}.class_probs", class_probs, (b, len(CLASSES)))
+        if b and (probs.min() < 0 or np.abs(probs.sum(axis=1) - 1.0).max() > 1e-6):
+            raise ValueError(f"{pre}.class_probs must be non-negative and sum to 1")
+        scalars = {name: _as_array(f"{pre}.{name}", v, (b,))
+                   for name, v in (("headings", headings), ("speeds", speeds), ("lengths", lengths), ("widths", widths))}
+        if b and (scalars["lengths"].min() <= 0 or scalars["widths"].min() <= 0):
+            raise ValueError(f"{pre}.lengths and widths must be > 0")
+        bad = [c for c in vclasses if c not in CLASSES]
+        if len(vclasses) != b or bad:
+            raise ValueError(f"{pre}.vclasses must be {b} of {CLASSES}, got {bad or len(vclasses)}")
+        hist = valid = None
+        if histories is not None:
+            hist = _as_array(f"{pre}.histories", histories, (b, None, 2))
+            valid = np.ones(hist.shape[:2], bool) if history_valid is None else np.array(history_valid, dtype=bool)
+            if valid.shape != hist.shape[:2]:
+                raise ValueError(f"{pre}.history_valid: expected shape {hist.shape[:2]}")
+            valid.setflags(write=False)
+        out = []
+        for i, aid in enumerate(agent_ids):
+            item = object.__new__(cls)  # validated above, as a whole; rows of read-only arrays
+            item.__dict__.update(
+                agent_id=aid, position=pos[i], velocity=vel[i], heading=float(scalars["headings"][i]),
+                speed=float(scalars["speeds"][i]), length=float(scalars["lengths"][i]),
+                width=float(scalars["widths"][i]), vclass=vclasses[i], class_probs=probs[i],
+                history=None if hist is None else hist[i], history_valid=None if valid is None else valid[i])
+            out.append(item)
+        return tuple(out)
+
     def with_class_probs(self, class_probs) -> "AgentState":
         """This agent with other perceived class probabilities (C,), checked as the constructor
         checks them; the other fields, checked and read-only already, are shared (perception

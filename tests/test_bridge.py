@@ -175,6 +175,30 @@ def test_history_stride(tmp_path: Path) -> None:
         assert positions[6][0] > positions[3][0] > positions[0][0]  # it drives off
 
 
+@pytest.mark.parametrize("stride", [1, 3])
+def test_history_rows_with_gaps_are_back_filled_from_the_next_seen_position(stride: int) -> None:
+    """An agent out of range for a while (a gap in its rows) or seen only recently: the rows
+    it was not seen at are invalid and hold the next later seen position, the others its
+    position then (the bridge's history against a step-by-step reference)."""
+    from collections import deque
+
+    bridge = SumoBridge(SumoRun(Path("n.net.xml"), ()), EgoSpec(("AB",)), history_steps=5, history_stride=stride)
+    now = 40
+    bridge._step_index = now
+    rng = np.random.default_rng(stride)
+    for seen in (range(now - 30, now + 1), range(now - 2, now + 1),
+                 [*range(now - 30, now - 11), *range(now - 6, now - 4), now - 1, now]):
+        rows = deque(((n, float(rng.normal()), float(rng.normal())) for n in seen), maxlen=bridge._window)
+        bridge._history["a"] = rows
+        hist, valid = bridge._history_of("a")
+        at = {n: (x, y) for n, x, y in rows}
+        steps = [now - (5 - k) * stride for k in range(6)]
+        assert valid.tolist() == [n in at for n in steps]
+        for k, n in enumerate(steps):
+            later = next(m for m in steps[k:] if m in at)  # itself when seen
+            assert tuple(hist[k]) == at[later]
+
+
 def test_a_lane_change_is_a_continuous_sideways_motion_not_a_jump(tmp_path: Path) -> None:
     # SUMO's default moves a changing vehicle a whole lane (3.2 m here) within one step
     net = straight_net(tmp_path, lanes=2)

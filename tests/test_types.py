@@ -122,3 +122,42 @@ def test_with_class_probs_checks_the_new_probabilities_and_keeps_the_rest():
                         (np.full(6, np.nan), "non-finite"), (np.ones(5) / 5, "shape")):
         with pytest.raises(ValueError, match=needle):
             a.with_class_probs(bad)
+
+
+def test_agent_state_batch_equals_the_constructor_and_checks_as_it_does():
+    """``AgentState.batch`` (the bridge's per-step path) builds the same agents as the
+    constructor, read-only, and rejects what the constructor rejects, naming the batch."""
+    rng = np.random.default_rng(0)
+    b, h = 4, 6
+    ids = [f"v{i}" for i in range(b)]
+    pos, vel = rng.normal(size=(b, 2)) * 20, rng.normal(size=(b, 2)) * 5
+    head, speed = rng.uniform(-3, 3, b), rng.uniform(0, 15, b)
+    length, width = rng.uniform(0.5, 12, b), rng.uniform(0.5, 2.5, b)
+    classes = ["car", "bus", "pedestrian", "bicycle"]
+    probs = np.eye(6)[[0, 2, 5, 4]]
+    hist = rng.normal(size=(b, h, 2))
+    valid = rng.uniform(size=(b, h)) > 0.3
+    got = AgentState.batch(ids, pos, vel, head, speed, length, width, classes, probs, hist, valid)
+    for i, a in enumerate(got):
+        want = AgentState(ids[i], pos[i], vel[i], float(head[i]), float(speed[i]), float(length[i]), float(width[i]),
+                          classes[i], probs[i], hist[i], valid[i])
+        for name in ("agent_id", "position", "velocity", "heading", "speed", "length", "width", "vclass",
+                     "class_probs", "history", "history_valid"):
+            assert np.array_equal(getattr(a, name), getattr(want, name)), name
+        for name in ("position", "velocity", "class_probs", "history", "history_valid"):
+            assert not getattr(a, name).flags.writeable, name
+    assert all(a.history is None for a in AgentState.batch(ids, pos, vel, head, speed, length, width, classes, probs))
+    args = dict(agent_ids=ids, positions=pos, velocities=vel, headings=head, speeds=speed, lengths=length,
+                widths=width, vclasses=classes, class_probs=probs, histories=hist, history_valid=valid)
+    nan_pos = pos.copy()
+    nan_pos[2, 1] = np.nan
+    bad_probs = probs.copy()
+    bad_probs[1] = 0.5
+    for change, needle in ((dict(positions=nan_pos), "positions: contains non-finite"),
+                           (dict(class_probs=bad_probs), "class_probs must be non-negative and sum to 1"),
+                           (dict(lengths=np.r_[length[:3], 0.0]), "lengths and widths must be > 0"),
+                           (dict(vclasses=["car", "tank", "car", "car"]), "vclasses"),
+                           (dict(speeds=speed[:3]), "speeds: expected shape"),
+                           (dict(history_valid=valid[:, :3]), "history_valid: expected shape")):
+        with pytest.raises(ValueError, match=f"AgentState.batch.{needle}"):
+            AgentState.batch(**{**args, **change})

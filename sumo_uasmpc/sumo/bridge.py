@@ -530,20 +530,20 @@ class SumoBridge:
             return ()
         ids = list(self._agents)
         centres = np.array([self._agents[a].centre for a in ids])
-        dist = np.linalg.norm(centres - ego.position, axis=1)
-        order = [i for i in np.argsort(dist, kind="stable") if dist[i] <= self.radius][: self.a_max]
-        agents = []
-        for i in order:
-            a = self._agents[ids[i]]
-            hist, valid = self._history_of(a.agent_id)
-            agents.append(
-                AgentState(
-                    agent_id=a.agent_id, position=a.centre, velocity=a.speed * unit_vector(a.heading),
-                    heading=a.heading, speed=a.speed, length=a.length, width=a.width,
-                    vclass=a.cls, class_probs=one_hot(a.cls), history=hist, history_valid=valid,
-                )
-            )
-        return tuple(agents)
+        rel = centres - ego.position
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        order = [i for i in np.argsort(dist, kind="stable").tolist() if dist[i] <= self.radius][: self.a_max]
+        if not order:
+            return ()
+        seen = [self._agents[ids[i]] for i in order]
+        hists = [self._history_of(a.agent_id) for a in seen]
+        # math.cos/sin as ``unit_vector`` (numpy's vectorised ones may differ in the last bit)
+        velocities = [(a.speed * math.cos(a.heading), a.speed * math.sin(a.heading)) for a in seen]
+        return AgentState.batch(
+            [a.agent_id for a in seen], centres[order], velocities, [a.heading for a in seen],
+            [a.speed for a in seen], [a.length for a in seen], [a.width for a in seen], [a.cls for a in seen],
+            np.stack([one_hot(a.cls) for a in seen]), np.stack([h for h, _ in hists]),
+            np.stack([v for _, v in hists]))
 
     def _road_context(self) -> tuple[str, float, Optional[tuple[float, str]], Optional[LinkAhead]]:
         """(lane id, speed limit [m/s], next traffic light, next junction link) of the ego now."""
@@ -588,16 +588,22 @@ class SumoBridge:
 
     def _history_of(self, aid: str) -> tuple[np.ndarray, np.ndarray]:
         """(H, 2) positions and (H,) validity, H = history_steps + 1, oldest first."""
-        rows = {n: (x, y) for n, x, y in self._history.get(aid, ())}
-        h = self.history_steps + 1
-        steps = [self._step_index - (h - 1 - k) * self.history_stride for k in range(h)]
-        valid = np.array([s in rows for s in steps])
+        rows = self._history.get(aid, ())
+        h, n, stride = self.history_steps + 1, self._step_index, self.history_stride
+        steps = [n - (h - 1 - k) * stride for k in range(h)]
+        first = rows[0][0]
+        if rows[-1][0] - first == len(rows) - 1:  # seen at every step since ``first`` (the usual case)
+            found = [rows[st - first] if st >= first else None for st in steps]
+        else:  # gaps (out of range for a while): look the steps up
+            by_step = {row[0]: row for row in rows}
+            found = [by_step.get(st) for st in steps]
+        valid = np.array([f is not None for f in found])
         hist = np.empty((h, 2))
-        nxt = rows[self._step_index]  # the agent is seen now
+        nxt = found[-1]  # the agent is seen now
         for k in range(h - 1, -1, -1):  # back-fill gaps with the next valid position
-            if valid[k]:
-                nxt = rows[steps[k]]
-            hist[k] = nxt
+            if found[k] is not None:
+                nxt = found[k]
+            hist[k] = nxt[1], nxt[2]
         return hist, valid
 
     # ------------------------------------------------------------------ actuation
