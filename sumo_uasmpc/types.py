@@ -272,9 +272,9 @@ def _check_spd(name: str, covs: np.ndarray) -> None:
     would have them, written on the off-diagonal alone (allclose was most of a step's checks);
     the tests are phrased so that NaN fails them."""
     a, b, c, d = covs[..., 0, 0], covs[..., 0, 1], covs[..., 1, 0], covs[..., 1, 1]
-    if not np.all(np.abs(b - c) <= 1e-9 + 1e-7 * np.minimum(np.abs(b), np.abs(c))):
+    if not (np.abs(b - c) <= 1e-9 + 1e-7 * np.minimum(np.abs(b), np.abs(c))).all():
         raise ValueError(f"{name}: covariances are not symmetric")
-    if not (np.all(a > 0) and np.all(a * d - b * b > 0)):
+    if not ((a > 0).all() and (a * d - b * b > 0).all()):
         raise ValueError(f"{name}: covariances are not positive definite")
 
 
@@ -338,15 +338,18 @@ class GMMPrediction:
         _check_spd("GMMPrediction.batch.covs", c[kp])
         if not dt > 0:
             raise ValueError("GMMPrediction.batch.dt must be > 0")
+        wk.setflags(write=False)  # m and c are read-only already: so are the rows below
         out = []
         for i, aid in enumerate(agent_ids):
-            sel = np.flatnonzero(kp[i]) if keep is not None else slice(None)
+            if keep is None:
+                parts = wk[i], m[i], c[i]
+            else:
+                sel = np.flatnonzero(kp[i])
+                parts = wk[i, sel], m[i, sel], c[i, sel]  # fancy-indexed copies
+                for arr in parts:
+                    arr.setflags(write=False)
             item = object.__new__(cls)  # validated above, as a whole
-            for name, value in (("agent_id", aid), ("weights", wk[i, sel]), ("means", m[i, sel]),
-                                ("covs", c[i, sel]), ("dt", dt)):
-                if isinstance(value, np.ndarray) and value.flags.writeable:  # a fancy-indexed copy
-                    value.setflags(write=False)
-                object.__setattr__(item, name, value)
+            item.__dict__.update(agent_id=aid, weights=parts[0], means=parts[1], covs=parts[2], dt=dt)
             out.append(item)
         return tuple(out)
 

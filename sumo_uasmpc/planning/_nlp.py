@@ -79,7 +79,8 @@ class NLPLayout:
     @staticmethod
     def put(vec: np.ndarray, blocks: dict, name: str, value) -> None:
         sl, shape = blocks[name]
-        vec[sl] = np.broadcast_to(np.asarray(value, float), shape).reshape(-1)
+        arr = np.asarray(value, float)
+        vec[sl] = (arr if arr.shape == shape else np.broadcast_to(arr, shape)).reshape(-1)
 
 
 @dataclass(frozen=True)

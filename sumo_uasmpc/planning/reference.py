@@ -563,6 +563,11 @@ def _envelope(x: np.ndarray, caps: tuple[np.ndarray, np.ndarray, np.ndarray], dt
     return allowed.min(axis=1) if allowed.shape[1] else np.full(len(x), np.inf)
 
 
+#: up to this many caps ``speed_profile`` evaluates the envelope in plain floats (measured:
+#: 3 us for 1 cap, 23 us for 8, 49 us for 16 against numpy's 40-60 us for any number)
+_SCALAR_CAPS = 12
+
+
 def _envelope_at(x: float, caps: list[tuple[float, float, float]], dt: float, dv: float) -> float:
     """``_envelope`` at one distance ``x`` [m], in plain floats (caps as (start, end, cap)
     tuples): the same operations as ``_max_speed_for_cap``, for the step-by-step part of
@@ -652,11 +657,13 @@ def speed_profile(
     out = np.empty(n)
     out[:k0] = v[:k0]
     prev, travelled = (v0 if k0 == 0 else float(v[k0 - 1])), float(s_before[k0])
-    cap_list = list(zip(*(a.tolist() for a in allc)))
+    # plain floats for a few caps, numpy for many (a curve of 0.5 m cells gives 100 and more)
+    cap_list = list(zip(*(a.tolist() for a in allc))) if len(allc[0]) <= _SCALAR_CAPS else None
     for i in range(k0, n):
         frac = 0.5 if i == 0 else 1.0
         step = min(prev + frac * max_accel * dt, target) if prev <= target else max(prev - frac * dv, target)
-        cap = _envelope_at(travelled, cap_list, dt, dv)
+        cap = (_envelope_at(travelled, cap_list, dt, dv) if cap_list is not None
+               else float(_envelope(np.array([travelled]), allc, dt, dv)[0]))
         prev = max(min(step, speed_limit, cap), 0.0)
         out[i] = prev
         travelled += prev * dt

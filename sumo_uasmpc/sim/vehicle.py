@@ -139,6 +139,11 @@ class VehicleState:
                             float(heading), max(0.0, float(speed)), float(accel))
 
 
+def _clip(x: float, lo: float, hi: float) -> float:
+    """``float(np.clip(x, lo, hi))`` of plain floats, without numpy's per-call overhead."""
+    return min(max(x, lo), hi)
+
+
 def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
@@ -153,10 +158,10 @@ class KinematicBicycle:
         """Propagate ``state`` by ``dt`` [s] under the commanded acceleration [m/s^2] and
         steering rate [rad/s] (both clipped to the limits first)."""
         p = self.params
-        rate = float(np.clip(steering_rate_cmd, -p.max_steering_rate, p.max_steering_rate))
-        ideal_steer = float(np.clip(state.steering + rate * dt, -p.max_steering_angle, p.max_steering_angle))
+        rate = _clip(float(steering_rate_cmd), -p.max_steering_rate, p.max_steering_rate)
+        ideal_steer = _clip(state.steering + rate * dt, -p.max_steering_angle, p.max_steering_angle)
         steering = state.steering + dt / (dt + p.steering_time_constant) * (ideal_steer - state.steering)
-        ideal_accel = float(np.clip(accel_cmd, -p.max_decel, p.max_accel))
+        ideal_accel = _clip(float(accel_cmd), -p.max_decel, p.max_accel)
         accel = state.accel + dt / (dt + p.accel_time_constant) * (ideal_accel - state.accel)
         speed = state.speed + accel * dt
         if speed <= 0.0:  # a car does not reverse: it stands, and its acceleration is 0 then
@@ -439,7 +444,7 @@ class Tracker:
             accel = a_ref + tp.speed_gain * (v_ref - state.speed)
         jerk = tp.emergency_jerk if accel < -tp.comfort_decel else tp.comfort_jerk
         base = self._rate_limit_base(state)
-        accel = float(np.clip(accel, base - jerk * self.dt, base + jerk * self.dt))
+        accel = _clip(float(accel), base - jerk * self.dt, base + jerk * self.dt)
         # errors of the rear axle against the curve at its nearest point
         here = state.rear_axle()
         k = min(int(np.argmin(np.hypot(*(curve.xy - here).T))), len(curve.t) - 2)
@@ -447,7 +452,7 @@ class Tracker:
         seg_len = float(np.hypot(*seg))
         if seg_len > 1e-9:
             tangent = seg / seg_len
-            along = float(np.clip((here - curve.xy[k]) @ tangent, 0.0, seg_len))
+            along = _clip(float((here - curve.xy[k]) @ tangent), 0.0, seg_len)
         else:
             tangent, along = np.array([math.cos(curve.heading[k]), math.sin(curve.heading[k])]), 0.0
         e_y = float((here - curve.xy[k]) @ np.array([-tangent[1], tangent[0]]))
@@ -477,11 +482,11 @@ class Tracker:
         commands, a' + d (omega'^2 + (omega' - omega) / dt) [m/s^2] (``BicycleModel.step``'s
         lags and limits; nuPlan's rear-axle-to-centre shift)."""
         p, dt = self.vehicle, self.dt
-        steer = float(np.clip(state.steering + float(np.clip(rate_cmd, -p.max_steering_rate, p.max_steering_rate)) * dt,
-                              -p.max_steering_angle, p.max_steering_angle))
+        steer = _clip(state.steering + _clip(float(rate_cmd), -p.max_steering_rate, p.max_steering_rate) * dt,
+                      -p.max_steering_angle, p.max_steering_angle)
         steer = state.steering + dt / (dt + p.steering_time_constant) * (steer - state.steering)
-        a = state.accel + dt / (dt + p.accel_time_constant) * (float(np.clip(accel_cmd, -p.max_decel, p.max_accel))
-                                                             - state.accel)
+        a = state.accel + dt / (dt + p.accel_time_constant) * (_clip(float(accel_cmd), -p.max_decel, p.max_accel)
+                                                              - state.accel)
         omega = max(state.speed + a * dt, 0.0) * math.tan(steer) / p.wheelbase
         return a + p.rear_axle_to_center * (omega * omega + (omega - state.yaw_rate) / dt)
 
