@@ -571,3 +571,22 @@ def test_leader_stop_point_follows_in_lane_agents_only():
     everyone = [stopped, moving, oncoming, crossing, behind]
     assert followers(path, 50.0, ego, everyone) == [False, False, False, False, True]
     assert followers(path, 50.0, ego, []) == []
+
+
+def test_the_envelope_in_plain_floats_equals_the_vectorised_one():
+    """``speed_profile``'s step-by-step envelope (plain floats, a few caps) is ``_envelope``
+    at one distance, to the bit: random caps (some passed, some of 0), both horizons' dt."""
+    from sumo_uasmpc.planning.reference import _envelope, _envelope_at
+
+    rng = np.random.default_rng(5)
+    for _ in range(3000):
+        k = int(rng.integers(0, 13))
+        lo = np.sort(rng.uniform(0.0, 80.0, k))
+        hi = lo + rng.uniform(0.0, 20.0, k)
+        cap = rng.uniform(0.0, 15.0, k) * (rng.uniform(size=k) > 0.2)
+        dt = float(rng.choice([0.3, 0.8]))
+        dv = float(rng.uniform(0.5, 3.0)) * dt
+        x = float(rng.uniform(-5.0, 100.0))
+        want = float(_envelope(np.array([x]), (lo, hi, cap), dt, dv)[0])
+        got = _envelope_at(x, list(zip(lo.tolist(), hi.tolist(), cap.tolist())), dt, dv)
+        assert got == want or (math.isinf(got) and math.isinf(want))

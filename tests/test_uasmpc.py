@@ -596,3 +596,30 @@ def test_a_warm_start_shifted_by_the_replan_period_converges_in_fewer_iterations
     same, same_controls = _iterations_following(solver, 0.8)
     assert same == step
     np.testing.assert_array_equal(np.array(same_controls), np.array(step_controls))
+
+
+def test_top_modes_batched_equals_one_prediction_at_a_time():
+    """The planner's batched mode selection (one batch per mode count) gives, per prediction,
+    its M most probable modes in stable order (the top one repeated when it has fewer) and
+    their renormalised weights, 0 for the repeats: mixed counts, ties and K < M."""
+    from sumo_uasmpc.planning.uasmpc import _top_modes
+
+    rng = np.random.default_rng(2)
+    M, N = 3, 4
+    preds = []
+    for i, k in enumerate([1, 6, 2, 6, 3, 1, 6]):
+        w = rng.uniform(0.1, 1.0, k)
+        if k == 6:
+            w[2] = w[4]  # a tie: the earlier mode first
+        mus = rng.normal(size=(k, N, 2))
+        covs = np.broadcast_to(np.eye(2), (k, N, 2, 2)) * rng.uniform(0.5, 2.0, (k, 1, 1, 1))
+        preds.append(GMMPrediction(f"a{i}", w / w.sum(), mus, covs, 0.3))
+    means, covs, probs = _top_modes(preds, M)
+    for i, p in enumerate(preds):
+        top = np.argsort(-p.weights, kind="stable")[:M]
+        take = np.concatenate([top, np.repeat(top[:1], M - len(top))])
+        np.testing.assert_array_equal(means[i], p.means[take])
+        np.testing.assert_array_equal(covs[i], p.covs[take])
+        want = np.zeros(M)
+        want[:len(top)] = p.weights[top] / p.weights[top].sum()
+        np.testing.assert_array_equal(probs[i], want)

@@ -333,7 +333,7 @@ class UASMPC:
         mask = np.zeros(A)
         obs = np.zeros((A, 2))
         ids: list = [None] * A
-        probs = np.zeros((len(order), M))
+        w = np.eye(M)[0]  # no neighbour: all weight on the first (padding) mode
         if order:
             chosen = [inp.agents[n] for n in order]
             means, covs, probs = _top_modes([inp.predictions[n] for n in order], M)
@@ -347,7 +347,7 @@ class UASMPC:
             mu[:, slot_idx] = np.swapaxes((means - origin) @ rot, 0, 1)
             cov[:, slot_idx] = np.swapaxes(cfg.alpha * (rot.T @ covs @ rot), 0, 1)
             obs[slot_idx] = (positions[order] - origin) @ rot
-        w = probs.mean(axis=0) if len(order) else np.eye(M)[0]
+            w = probs.mean(axis=0)
         w = w / w.sum()
         unused = w <= 1e-12
         if unused.any():  # copies of mode 0 share its weight (same optimum, no flat directions)
