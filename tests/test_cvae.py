@@ -20,7 +20,7 @@ import pytest
 import torch
 
 from sumo_uasmpc.sim.perception import PerceptionModel
-from sumo_uasmpc.prediction.cvae import CVAE, ModelConfig, batch_to_tensors
+from sumo_uasmpc.prediction.cvae import CVAE, LOG_P_MAX, ModelConfig, batch_to_tensors
 from sumo_uasmpc.prediction.features import (
     EGO_ID,
     ObservationBuffer,
@@ -408,3 +408,69 @@ def test_training_with_a_weight_average_validates_and_keeps_the_average(tmp_path
     assert kept.train_config["ema_decay"] == 0.95
     with pytest.raises(ValueError, match="ema_decay"):
         _train_config(data, "probs", ema_decay=0.5)
+
+
+def test_fine_tuning_starts_from_the_checkpoint_and_may_change_only_the_floor_and_dropout(trained, tmp_path: Path):
+    results, val_data = trained
+    start = load_checkpoint(results["haicu"]["checkpoint"])
+    data = make_data(range(30), ambiguous=True)
+    lower = dataclasses.replace(start.model_config, cov_floor=start.model_config.cov_floor / 10)
+    # the same weights with the lower floor: the initial validation is that model's, not a random one's
+    reference = CVAE(lower)
+    reference.load_state_dict(start.model.state_dict())
+    cfg = _train_config(data, "probs", max_iterations=20, eval_every=10, init=str(results["haicu"]["checkpoint"]))
+    res = train(dataclasses.replace(cfg, model=lower), data, val_data, tmp_path / "f.pt", progress=False)
+    assert res["initial_val"]["nll"] == pytest.approx(evaluate(reference, val_data, 100.0)["nll"], abs=1e-9)
+    assert res["initial_val"]["nll"] < results["haicu"]["initial_val"]["nll"] - 0.5  # trained, not random
+    assert load_checkpoint(tmp_path / "f.pt").train_config["init"] == str(results["haicu"]["checkpoint"])
+    # the other variant's checkpoint (another class input) cannot start this model: named in the error
+    other = dataclasses.replace(cfg, init=str(results["trajectron"]["checkpoint"]), model=lower)
+    with pytest.raises(ValueError, match=r"trajectron\.pt.*class_input"):
+        train(other, data, val_data, tmp_path / "g.pt", progress=False)
+    assert not (tmp_path / "g.pt").exists()
+
+
+@torch.no_grad()
+def test_the_log_likelihood_clamp_caps_each_step_and_leaves_the_validation_nll():
+    """``log_p_max`` caps each step's log-likelihood: below it the loss is the same, above it a
+    sharper forecast gains nothing (Trajectron++'s clamp), so the clamp must sit above the
+    floor's largest density for the floor to be reachable."""
+    model = _random_model("probs")
+    t = batch_to_tensors(make_data(range(8)))
+    loose, terms = model.losses(t, 1.0, log_p_max=1e6)
+    tight, tight_terms = model.losses(t, 1.0, log_p_max=-1e6)
+    assert torch.equal(terms["nll"], tight_terms["nll"])  # the validation NLL never clamps above
+    steps = t["future_valid"].float().sum(-1)
+    # at -1e6 every step is clamped: the reconstruction is -1e6 per valid step
+    assert torch.allclose(tight_terms["recon"], -1e6 * steps)
+    assert float(tight) > float(loose)
+    # a clamp between the steps' log-likelihoods: the steps above it count as the clamp
+    ll = terms["recon"]  # unclamped sums per sample (1e6 never binds)
+    mid = float(ll.median() / steps.median())
+    _, mid_terms = model.losses(t, 1.0, log_p_max=mid)
+    assert torch.all(mid_terms["recon"] <= ll + 1e-9) and torch.all(mid_terms["recon"] <= mid * steps + 1e-9)
+    assert float(model.losses(t, 1.0)[0]) == float(model.losses(t, 1.0, log_p_max=LOG_P_MAX)[0])
+    assert LOG_P_MAX > -math.log(2 * math.pi * model.cfg.cov_floor)  # the default floor is reachable
+
+
+def test_set_cov_floor_changes_every_covariance_by_the_floor_difference_and_drops_the_calibration(trained, tmp_path):
+    from sumo_uasmpc.prediction.training import read_checkpoint_data, set_cov_floor, update_checkpoint
+
+    results, val_data = trained
+    path = tmp_path / "h.pt"
+    path.write_bytes(Path(results["haicu"]["checkpoint"]).read_bytes())
+    update_checkpoint(path, calibration={"method": "per-step covariance scale"})
+    before = load_checkpoint(path)
+    t = batch_to_tensors(val_data.select(slice(0, 16)))
+    old = before.model_config.cov_floor
+    assert set_cov_floor(path, 1e-5) == old
+    after = load_checkpoint(path)
+    assert after.model_config.cov_floor == 1e-5 and after.calibration is None
+    assert read_checkpoint_data(path)["edits"] == [{"cov_floor": [old, 1e-5]}]
+    (lw0, m0, c0), (lw1, m1, c1) = before.model.predict(t), after.model.predict(t)
+    assert torch.equal(lw0, lw1) and torch.equal(m0, m1)
+    assert torch.allclose(c0 - c1, (old - 1e-5) * torch.eye(2).expand_as(c0), rtol=0, atol=1e-6)  # float32
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="h.pt"):
+            set_cov_floor(path, bad)
+    assert load_checkpoint(path).model_config.cov_floor == 1e-5

@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+import math
 from pathlib import Path
 
 import pytest
@@ -160,6 +161,38 @@ def test_train_seed_option_gives_another_model_and_the_same_seed_the_same_one(ti
     assert not (tmp_path / "d.pt").exists()
 
 
+@pytest.mark.sumo
+def test_train_init_fine_tunes_a_checkpoint_and_a_bad_one_exits_2_naming_the_field(tiny_data, tmp_path, capsys):
+    """`train.init` starts from a checkpoint's weights (here with a lower covariance floor and
+    the loss's clamp above it); a missing checkpoint or the other variant's is exit 2 naming
+    train.init, before any training, and leaves no checkpoint."""
+    torch.set_num_threads(1)
+    short = {"train.max_iterations": 20, "train.eval_every": 10, "max_train_samples": 400}
+    first = _config(tmp_path, tiny_data, **short)
+    assert main(["train", str(first), "--out", str(tmp_path / "a.pt"), "--quiet"]) == 0
+    tuned = _config(tmp_path, tiny_data, **short, **{"train.init": str(tmp_path / "a.pt"), "model.cov_floor": 1e-5,
+                                                     "train.log_p_max": 10.0})
+    assert main(["train", str(tuned), "--out", str(tmp_path / "b.pt"), "--quiet"]) == 0
+    ck = load_checkpoint(tmp_path / "b.pt")
+    assert ck.model_config.cov_floor == 1e-5 and ck.train_config["log_p_max"] == 10.0
+    assert ck.train_config["init"] == str(tmp_path / "a.pt")
+    from sumo_uasmpc.prediction.training import read_checkpoint_data
+
+    random_start = read_checkpoint_data(tmp_path / "a.pt")["training"]["initial_val_nll"]
+    tuned_start = read_checkpoint_data(tmp_path / "b.pt")["training"]["initial_val_nll"]
+    # fine-tuning starts where the first training ended, not from random weights
+    assert tuned_start < random_start - 0.1, (tuned_start, random_start)
+    assert read_checkpoint_data(tmp_path / "b.pt")["training"]["init_training"]["initial_val_nll"] == random_start
+    capsys.readouterr()
+    for init in (tmp_path / "none.pt", tmp_path / "a.pt"):
+        bad = _config(tmp_path, tiny_data, **short, **{"train.init": str(init)},
+                      **({"predictor": "trajectron"} if init.exists() else {}))
+        assert main(["train", str(bad), "--out", str(tmp_path / "c.pt"), "--quiet"]) == EXIT_BAD_INPUT
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"error: {bad}: train.init: ") and str(init) in err, err
+        assert not (tmp_path / "c.pt").exists()
+
+
 @pytest.mark.parametrize(
     "change, field",
     [({"model.latnt_k": 3}, "model.latnt_k"), ({"train.lr": -1.0}, "train.lr"), ({"train.epochs": 3}, "train.epochs"),
@@ -193,13 +226,21 @@ def test_training_config_with_missing_data_and_bad_cli_input_exit_2(tmp_path, ca
 
 
 @pytest.mark.parametrize("name", ["trajectron_short", "trajectron_long", "haicu_short", "haicu_long"])
-def test_committed_training_configs_are_valid(name):
+@pytest.mark.parametrize("kind", ["", "_floor"])
+def test_committed_training_configs_are_valid(name, kind):
+    """The four trainings share one rule, and so do the four fine-tunings to the lower floor,
+    each of which starts from and replaces its own checkpoint."""
     from sumo_uasmpc.config.training import load_train_config
 
-    cfg = load_train_config(ROOT / "configs" / "train" / f"{name}.yaml")
+    cfg = load_train_config(ROOT / "configs" / "train" / f"{name}{kind}.yaml")
     assert f"{cfg.predictor}_{cfg.horizon}" == name
     assert cfg.out == Path(f"sumo_uasmpc/prediction/checkpoints/{name}.pt")
-    # every setting but predictor, horizon and out is the same in all four: one budget rule
-    ref = load_train_config(ROOT / "configs" / "train" / "haicu_short.yaml")
-    assert cfg.model == ref.model and cfg.train == ref.train and cfg.max_train_samples == ref.max_train_samples
+    # every setting but predictor, horizon, out and init is the same in all four: one budget rule
+    ref = load_train_config(ROOT / "configs" / "train" / f"haicu_short{kind}.yaml")
+    assert cfg.model == ref.model and cfg.max_train_samples == ref.max_train_samples
+    assert cfg.train.model_copy(update={"init": ""}) == ref.train.model_copy(update={"init": ""})
     assert cfg.train.max_seconds == 0 and cfg.train.patience >= 1
+    if kind:
+        assert Path(cfg.train.init) == cfg.out and cfg.train.log_p_max > -math.log(2 * math.pi * cfg.model.cov_floor)
+        first = load_train_config(ROOT / "configs" / "train" / f"{name}.yaml")
+        assert cfg.model.model_copy(update={"cov_floor": first.model.cov_floor}) == first.model

@@ -310,6 +310,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise BadInput(f"{args.config}: data: {Path(cfg.data) / MANIFEST_NAME}: does not fit this code's "
                        f"features and model ({exc})") from None
     tcfg = TrainConfig(model=model, feature=feature, **cfg.train.model_dump())
+    if tcfg.init:  # fail before training, naming the field
+        from sumo_uasmpc.prediction.training import initial_weights
+
+        try:
+            initial_weights(Path(tcfg.init), model)
+        except (FileNotFoundError, ValueError) as exc:
+            raise BadInput(f"{args.config}: train.init: {exc}") from None
     print(f"training {cfg.predictor} ({cfg.horizon}) on {len(train_data)} samples, validating on {len(val_data)}; "
           f"at most {tcfg.max_iterations} iterations, stopping after {tcfg.patience} validations "
           f"({tcfg.eval_every} iterations apart) without a gain of {tcfg.min_delta} nats")
@@ -352,7 +359,11 @@ def _alive(pid: int) -> bool:
 def _annotate(path: Path, cfg, args, manifest: dict, sizes: dict, train_data, val_data, result: dict) -> None:
     """The checkpoint's ``training`` record: what it was trained on, how, and how it went."""
     from sumo_uasmpc.prediction import torch_runtime
+    from sumo_uasmpc.prediction.training import read_checkpoint_data
 
+    # a fine-tuning keeps the record of the training it started from (its init file is replaced)
+    earlier = {"init": cfg.train.init, "init_training": read_checkpoint_data(Path(cfg.train.init)).get("training")} \
+        if cfg.train.init else {}
     torch_runtime.annotate_checkpoint(path, {
         "predictor": cfg.predictor, "horizon": cfg.horizon, "config_file": str(args.config),
         "data": str(cfg.data), "data_split": manifest["split"], **sizes,
@@ -361,7 +372,7 @@ def _annotate(path: Path, cfg, args, manifest: dict, sizes: dict, train_data, va
         "epochs": round(result["epochs"], 2), "best_iteration": result["best_iteration"],
         "stopped_by": result["stopped_by"], "samples_per_second": round(result["samples_per_second"], 1),
         "initial_val_nll": result["initial_val"]["nll"], "history": result["history"],
-        "parameters": result["parameters"], "threads": cfg.threads, "torch": torch_runtime.version(),
+        "parameters": result["parameters"], "threads": cfg.threads, "torch": torch_runtime.version(), **earlier,
     })
 
 

@@ -15,9 +15,11 @@ and the dotted field)::
     train: {...}              # TrainConfig fields (batch_size, lr, KL schedule and free bits,
                               #  mutual information, logit clip, max_iterations, eval_every,
                               #  patience, min_delta: the early-stopping rule; seed; ema_decay:
-                              #  0 = off, or validate and keep a weight average)
+                              #  0 = off, or validate and keep a weight average; log_p_max:
+                              #  the loss's clamp of a step's log-likelihood, Trajectron++'s 6;
+                              #  init: a checkpoint to fine-tune, '' = random initial weights)
 
-Relative ``data`` and ``out`` paths resolve against the current working directory.
+Relative ``data``, ``out`` and ``train.init`` paths resolve against the current working directory.
 """
 
 from __future__ import annotations
@@ -86,6 +88,9 @@ class TrainSection(Strict):
                                description="[s] safety cap on wall time, 0 = none")
     ema_decay: float = Field(default=0.0, ge=0, lt=1,
                              description="0 = off, else in [0.9, 1): validate and keep a weight average")
+    log_p_max: float = Field(default=6.0, ge=-100, le=100,
+                             description="[nats] upper clamp of a step's log-likelihood in the loss")
+    init: str = Field(default="", description="'' or a checkpoint to start from (fine-tuning)")
 
     @field_validator("ema_decay")
     @classmethod

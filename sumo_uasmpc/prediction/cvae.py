@@ -33,9 +33,13 @@ most likely perceived class at every history step, as Trajectron++'s per-type mo
 HAICU's baselines condition on the most likely class), ``'probs'`` (HAICU-style: the perceived
 probability vector) or ``'none'`` (class-blind). The two predictors differ only in this field.
 
-Loss (Trajectron++'s): ``-(sum_t min(log sum_z q(z|x,y) N(y_t; mu_zt, Sigma_zt), LOG_P_MAX)
+Loss (Trajectron++'s): ``-(sum_t min(log sum_z q(z|x,y) N(y_t; mu_zt, Sigma_zt), log_p_max)
 - beta max(KL(q || p), kl_min) + mi_weight I_p(x; z))``, the KL and the mutual information of
-p averaged over the batch before the free-bits clamp, beta annealed by a sigmoid.
+p averaged over the batch before the free-bits clamp, beta annealed by a sigmoid. The clamp
+(Trajectron++: 6 nats, ``LOG_P_MAX``) takes the gradient away from every step already predicted
+to within that density: with the covariance floor ``cov_floor`` it must lie above the floor's
+largest density ``-log(2 pi cov_floor)`` (5.76 nats at 5e-4 m^2, 9.68 at 1e-5) or the model
+is never asked to be sharper than the clamp allows (``TrainConfig.log_p_max``).
 """
 
 from __future__ import annotations
@@ -364,9 +368,10 @@ class CVAE(nn.Module):
 
     def losses(
         self, t: dict[str, torch.Tensor], kl_weight: float, mi_weight: float = 1.0, kl_min: float = 0.07,
-        logit_clip: float | None = None,
+        logit_clip: float | None = None, log_p_max: float = LOG_P_MAX,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Training loss (scalar) and per-sample terms (see the module docstring).
+        """Training loss (scalar) and per-sample terms (see the module docstring; ``log_p_max``
+        [nats]: the upper clamp of each step's log-likelihood).
 
         Returns ``(loss, {'recon': (B,), 'kl': (B,), 'mi': (), 'nll': (B,), 'nll_valid': (B,)})``
         where ``nll`` is the validation metric: -mean over valid steps of the p(z | x) mixture
@@ -381,7 +386,7 @@ class CVAE(nn.Module):
         fv = t["future_valid"].float()  # (B, T)
         ll = gaussian_log_pdf(t["future"].unsqueeze(1), means, covs)  # (B, K, T)
         log_mix_q = torch.logsumexp(log_q.unsqueeze(-1) + ll, 1)  # (B, T): per step, over z under q
-        recon = (log_mix_q.clamp(max=LOG_P_MAX) * fv).sum(-1)
+        recon = (log_mix_q.clamp(max=log_p_max) * fv).sum(-1)
         q = log_q.exp()
         kl = (q * (log_q - log_p)).sum(-1)  # (B,)
         p = log_p.exp()

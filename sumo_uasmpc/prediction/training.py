@@ -37,11 +37,12 @@ import numpy as np
 import torch
 
 from sumo_uasmpc.files import atomic_write
-from sumo_uasmpc.prediction.cvae import CVAE, ModelConfig, batch_to_tensors
+from sumo_uasmpc.prediction.cvae import CVAE, LOG_P_MAX, ModelConfig, batch_to_tensors
 from sumo_uasmpc.prediction.features import FeatureConfig, TrajectoryBatch
 
 __all__ = ["FORMAT_VERSION", "Checkpoint", "TrainConfig", "ema_update", "evaluate", "kl_weight", "load_checkpoint",
-           "logit_clip", "read_checkpoint_data", "save_checkpoint", "schema_hash", "train", "update_checkpoint"]
+           "initial_weights", "logit_clip", "read_checkpoint_data", "save_checkpoint", "schema_hash", "set_cov_floor", "train",
+           "update_checkpoint"]
 
 log = logging.getLogger(__name__)
 
@@ -67,7 +68,11 @@ class TrainConfig:
     or the decay d in [0.9, 1) of an exponential moving average of the weights, updated after
     every step as ``ema = d' ema + (1 - d') w`` with ``d' = min(d, (1 + it) / (10 + it))`` (the
     usual warm-up, so early iterates do not linger); validation, early stopping and the saved
-    checkpoint then use the averaged weights (``ema_update``).
+    checkpoint then use the averaged weights (``ema_update``); log_p_max [nats]: the upper
+    clamp of each step's log-likelihood in the loss (``cvae.LOG_P_MAX``, Trajectron++'s 6);
+    init: '' (random initial weights) or a checkpoint whose weights training starts from
+    (fine-tuning: its model must equal ``model`` in every field but the covariance floor and
+    the dropout rates, which do not shape the weights; ``initial_weights``).
     """
 
     model: ModelConfig
@@ -94,6 +99,8 @@ class TrainConfig:
     feature: FeatureConfig = field(default_factory=FeatureConfig)
     max_seconds: float = 0.0
     ema_decay: float = 0.0
+    log_p_max: float = LOG_P_MAX
+    init: str = ""
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or not self.lr > 0 or not self.kl_divisor > 0 or not self.clip_divisor > 0:
@@ -104,6 +111,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.max_seconds must be >= 0, got {self.max_seconds}")
         if not (self.ema_decay == 0.0 or 0.9 <= self.ema_decay < 1.0):
             raise ValueError(f"TrainConfig.ema_decay must be 0 (off) or in [0.9, 1), got {self.ema_decay}")
+        if not math.isfinite(self.log_p_max):
+            raise ValueError(f"TrainConfig.log_p_max must be finite, got {self.log_p_max}")
 
 
 def _sigmoid_schedule(start: float, final: float, crossover: float, divisor: float, iteration: int) -> float:
@@ -243,7 +252,7 @@ def _select(tensors: dict[str, torch.Tensor], idx: torch.Tensor) -> dict[str, to
 
 @torch.no_grad()
 def evaluate(model: CVAE, data: TrajectoryBatch | dict[str, torch.Tensor], kl: float = 1.0,
-             batch_size: int = 1024) -> dict[str, float]:
+             batch_size: int = 1024, log_p_max: float = LOG_P_MAX) -> dict[str, float]:
     """Validation metrics of ``model`` on ``data`` (a batch or its tensors): ``nll`` (mean over
     samples with a valid future step of the per-sample p(z|x) mixture NLL, clamped per step at
     -20), ``nll_se`` (its standard error), ``loss`` (the training loss at KL weight ``kl``,
@@ -255,7 +264,7 @@ def evaluate(model: CVAE, data: TrajectoryBatch | dict[str, torch.Tensor], kl: f
     nlls, losses, weights = [], [], []
     for start in range(0, n, batch_size):
         part = {k: v[start:start + batch_size] for k, v in tensors.items()}
-        loss, terms = model.losses(part, kl)
+        loss, terms = model.losses(part, kl, log_p_max=log_p_max)
         nlls.append(terms["nll"][terms["nll_valid"]].numpy())
         losses.append(float(loss) * len(part["node_hist"]))
         weights.append(len(part["node_hist"]))
@@ -268,6 +277,23 @@ def evaluate(model: CVAE, data: TrajectoryBatch | dict[str, torch.Tensor], kl: f
         "loss": sum(losses) / total,
         "count": int(v.size),
     }
+
+
+#: ModelConfig fields a fine-tuning may change: they do not shape the weights.
+FINE_TUNE_FIELDS: frozenset[str] = frozenset({"cov_floor", "rnn_dropout", "mlp_dropout"})
+
+
+def initial_weights(path: Path, model: ModelConfig) -> dict[str, torch.Tensor]:
+    """The weights of checkpoint ``path`` to start a training of ``model`` from (fine-tuning).
+    ValueError naming the file if it is not a loadable checkpoint or its model differs from
+    ``model`` in a field outside ``FINE_TUNE_FIELDS`` (e.g. the other variant's class input)."""
+    ck = load_checkpoint(path)
+    theirs, ours = dataclasses.asdict(ck.model_config), dataclasses.asdict(model)
+    differ = sorted(k for k in ours if k not in FINE_TUNE_FIELDS and theirs.get(k) != ours[k])
+    if differ:
+        raise ValueError(f"{path}: cannot start this training from it: its model differs in "
+                         + ", ".join(f"{k} ({theirs.get(k)!r}, not {ours[k]!r})" for k in differ))
+    return {k: v.detach().clone() for k, v in ck.model.state_dict().items()}
 
 
 def train(
@@ -295,6 +321,8 @@ def train(
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
     model = CVAE(config.model)
+    if config.init:
+        model.load_state_dict(initial_weights(Path(config.init), config.model))
     # the averaged weights validated and saved (None: the raw weights are)
     average = copy.deepcopy(model).requires_grad_(False) if config.ema_decay > 0 else None
     scored = model if average is None else average
@@ -305,7 +333,7 @@ def train(
     tensors = batch_to_tensors(train_data)
     val_tensors = batch_to_tensors(val_data)
     n = len(train_data)
-    initial = evaluate(model, val_tensors, config.kl_max)
+    initial = evaluate(model, val_tensors, config.kl_max, log_p_max=config.log_p_max)
     log.info("training %s CVAE (%d parameters) on %d samples, validating on %d; initial val NLL %.3f",
              config.model.class_input, n_params, n, len(val_data), initial["nll"])
     history: list[dict] = []
@@ -325,7 +353,7 @@ def train(
             t_it = time.perf_counter()
             beta = kl_weight(config, it)
             loss, _ = model.losses(_select(tensors, idx), beta, config.mi_weight, config.kl_min,
-                                   logit_clip(config, it))
+                                   logit_clip(config, it), config.log_p_max)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if config.grad_clip > 0:
@@ -341,7 +369,7 @@ def train(
             bar.update(1)
             out_of_time = config.max_seconds > 0 and time.perf_counter() - t0 > config.max_seconds
             if it % config.eval_every == 0 or it == config.max_iterations or out_of_time:
-                val = evaluate(scored, val_tensors, config.kl_max)
+                val = evaluate(scored, val_tensors, config.kl_max, log_p_max=config.log_p_max)
                 row = {"iteration": it, "epoch": epoch, "train_loss": total / max(count, 1), "kl_weight": beta,
                        "val_nll": val["nll"], "val_loss": val["loss"],
                        "seconds": round(time.perf_counter() - t0, 1)}
@@ -373,3 +401,22 @@ def train(
         "epochs": it * config.batch_size / n, "samples_per_second": it * config.batch_size / max(opt_seconds, 1e-9),
         "parameters": n_params, "stopped_by": stopped_by,
     }
+
+
+def set_cov_floor(path: Path, floor: float) -> float:
+    """Give the checkpoint at ``path`` the covariance floor ``floor`` [m^2] (``ModelConfig.cov_floor``,
+    added to every position covariance) without retraining, atomically; returns the old floor.
+    Every forecast's means and weights stay the same and each covariance changes by
+    ``(floor - old) I``. The fitted calibration, fitted under the old floor, is removed (run
+    ``sumo-uasmpc calibrate`` again). ValueError naming the file if it is not a loadable
+    checkpoint or ``floor`` is not positive; the file is then unchanged."""
+    if not (isinstance(floor, (int, float)) and math.isfinite(floor) and floor > 0):
+        raise ValueError(f"{path}: cov_floor must be a positive number of m^2, got {floor!r}")
+    ck = load_checkpoint(path)  # the whole checkpoint checked before anything is written
+    data = read_checkpoint_data(path)
+    old = float(ck.model_config.cov_floor)
+    data["model_config"] = dataclasses.asdict(dataclasses.replace(ck.model_config, cov_floor=float(floor)))
+    data.pop("calibration", None)
+    data.setdefault("edits", []).append({"cov_floor": [old, float(floor)]})  # what was changed after training
+    _torch_save(path, data)
+    return old
