@@ -210,7 +210,12 @@ def test_committed_checkpoint_is_small_and_documents_its_training(name):
     record = torch.load(path, weights_only=True)["training"]
     assert record["predictor"] == variant and record["horizon"] == hname
     assert record["stopped_by"] in ("patience", "max_iterations") and record["train_samples"] >= 100_000
-    assert ck.val_metrics["nll"] < record["initial_val_nll"] - 1.0  # training helped a lot
+    first = record.get("init_training") or record  # a fine-tuned checkpoint keeps its first training's record
+    assert first["stopped_by"] in ("patience", "max_iterations") and first["train_samples"] >= 100_000
+    history = first["history"]
+    assert min(h["val_nll"] for h in history) < first["initial_val_nll"] - 1.0  # training helped a lot
+    if "init_training" in record:  # and the fine-tuning helped too, from where it started
+        assert ck.val_metrics["nll"] < record["initial_val_nll"] and ck.train_config["init"]
     # the same stopping rule for both variants of a horizon
     other = DEFAULT_CHECKPOINT_DIR / f"{'haicu' if variant == 'trajectron' else 'trajectron'}_{hname}.pt"
     rule = ("max_iterations", "eval_every", "patience", "min_delta", "batch_size")
