@@ -196,7 +196,8 @@ def test_train_init_fine_tunes_a_checkpoint_and_a_bad_one_exits_2_naming_the_fie
 @pytest.mark.parametrize(
     "change, field",
     [({"model.latnt_k": 3}, "model.latnt_k"), ({"train.lr": -1.0}, "train.lr"), ({"train.epochs": 3}, "train.epochs"),
-     ({"predictor": "lstm"}, "predictor"), ({"extra": 1}, "extra"), ({"horizon": "medium"}, "horizon")],
+     ({"predictor": "lstm"}, "predictor"), ({"extra": 1}, "extra"), ({"horizon": "medium"}, "horizon"),
+     ({"train.log_p_max": -1.0}, "train.log_p_max")],
 )
 def test_bad_training_config_exits_2_naming_file_and_field(tmp_path, capsys, change, field):
     cfg = _config(tmp_path, tmp_path / "nodata", **change)

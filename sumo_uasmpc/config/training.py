@@ -88,7 +88,7 @@ class TrainSection(Strict):
                                description="[s] safety cap on wall time, 0 = none")
     ema_decay: float = Field(default=0.0, ge=0, lt=1,
                              description="0 = off, else in [0.9, 1): validate and keep a weight average")
-    log_p_max: float = Field(default=6.0, ge=-100, le=100,
+    log_p_max: float = Field(default=6.0, gt=0, le=100,
                              description="[nats] upper clamp of a step's log-likelihood in the loss")
     init: str = Field(default="", description="'' or a checkpoint to start from (fine-tuning)")
 

@@ -40,7 +40,7 @@ from sumo_uasmpc.files import atomic_write
 from sumo_uasmpc.prediction.cvae import CVAE, LOG_P_MAX, ModelConfig, batch_to_tensors
 from sumo_uasmpc.prediction.features import FeatureConfig, TrajectoryBatch
 
-__all__ = ["FORMAT_VERSION", "Checkpoint", "TrainConfig", "ema_update", "evaluate", "kl_weight", "load_checkpoint",
+__all__ = ["FINE_TUNE_FIELDS", "FORMAT_VERSION", "Checkpoint", "TrainConfig", "ema_update", "evaluate", "kl_weight", "load_checkpoint",
            "initial_weights", "logit_clip", "read_checkpoint_data", "save_checkpoint", "schema_hash", "set_cov_floor", "train",
            "update_checkpoint"]
 
