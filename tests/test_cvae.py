@@ -410,11 +410,12 @@ def test_training_with_a_weight_average_validates_and_keeps_the_average(tmp_path
         _train_config(data, "probs", ema_decay=0.5)
 
 
-def test_fine_tuning_starts_from_the_checkpoint_and_may_change_only_the_floor_and_dropout(trained, tmp_path: Path):
+def test_fine_tuning_starts_from_the_checkpoint_and_may_change_only_the_floors_and_dropout(trained, tmp_path: Path):
     results, val_data = trained
     start = load_checkpoint(results["haicu"]["checkpoint"])
     data = make_data(range(30), ambiguous=True)
-    lower = dataclasses.replace(start.model_config, cov_floor=start.model_config.cov_floor / 10)
+    lower = dataclasses.replace(start.model_config, cov_floor=start.model_config.cov_floor / 10,
+                                control_sigma_min=start.model_config.control_sigma_min / 2)
     # the same weights with the lower floor: the initial validation is that model's, not a random one's
     reference = CVAE(lower)
     reference.load_state_dict(start.model.state_dict())
@@ -474,3 +475,63 @@ def test_set_cov_floor_changes_every_covariance_by_the_floor_difference_and_drop
         with pytest.raises(ValueError, match="h.pt"):
             set_cov_floor(path, bad)
     assert load_checkpoint(path).model_config.cov_floor == 1e-5
+
+
+@pytest.mark.parametrize("sigma_min", [1e-2, 1e-3])
+def test_a_standing_cars_spread_is_the_control_noise_floors(sigma_min):
+    """With every control at zero mean and the smallest noise, a standing car's forecast is the
+    double integrator of independent per-step accelerations of sd ``control_sigma_min``: along
+    its heading var(x_n) = sigma^2 dt^4 sum_{m<n} (m + 1/2)^2 (1.6 mm at 3 s for 1e-3, 16 mm
+    for 0.01: the floor sets how sharp a stopped road user's forecast can be)."""
+    data = make_data(range(3))
+    hist = data.node_hist.copy()
+    hist[:, -1, 2:4] = 0.0  # standing now
+    data = dataclasses.replace(data, node_hist=hist)
+    cfg = ModelConfig(future_steps=10, future_dt=0.3, class_input="argmax", latent_k=4, cov_floor=1e-12,
+                      control_sigma_min=sigma_min)
+    model = CVAE(cfg).eval()
+    with torch.no_grad():  # omega = a = 0, both sigmas saturated at the floor, no correlation
+        model.dec_out.weight.zero_()
+        model.dec_out.bias.copy_(torch.tensor([0.0, 0.0, -40.0, -40.0, 0.0]))
+    _, means, covs = model.predict(batch_to_tensors(data))
+    cars = np.flatnonzero(data.node_probs[:, -1].argmax(-1) == CLASSES.index("car"))
+    assert len(cars)
+    n = np.arange(1, 11)
+    expect = sigma_min ** 2 * 0.3 ** 4 * (n ** 3 / 3.0 - n / 12.0)  # sum_{m<n} (m + 1/2)^2
+    for i in cars:
+        phi = math.atan2(data.node_hist[i, -1, 6], data.node_hist[i, -1, 7])
+        e = np.array([math.cos(phi), math.sin(phi)])
+        c = covs[i].double().numpy()  # (K, T, 2, 2)
+        along = np.einsum("i,ktij,j->kt", e, c, e)
+        across = np.einsum("i,ktij,j->kt", np.array([-e[1], e[0]]), c, np.array([-e[1], e[0]]))
+        assert np.allclose(along, expect, rtol=1e-3)
+        assert np.all(across < 1e-3 * along + 1e-11)
+        assert np.abs(means[i].double().numpy()).max() < 1e-6
+
+
+def test_control_sigma_min_must_lie_below_every_class_bound():
+    for bad in (0.0, -1e-3, 0.3):  # 0.3 is above the truck's and bus's yaw-rate noise bound, 0.25
+        with pytest.raises(ValueError, match="control_sigma_min"):
+            ModelConfig(future_steps=10, future_dt=0.3, control_sigma_min=bad)
+
+
+def test_a_checkpoint_from_before_control_sigma_min_loads_with_the_bound_it_was_trained_with(trained, tmp_path):
+    from sumo_uasmpc.prediction.dynamics import LEGACY_SIGMA_MIN
+    from sumo_uasmpc.prediction.training import LEGACY_SCHEMAS, schema_hash
+
+    results, val_data = trained
+    data = torch.load(results["haicu"]["checkpoint"], weights_only=True)
+    assert data["model_config"]["control_sigma_min"] == 1e-3 and data["schema_hash"] == schema_hash()
+    old = {**data, "model_config": {k: v for k, v in data["model_config"].items() if k != "control_sigma_min"},
+           "schema_hash": next(iter(LEGACY_SCHEMAS))}
+    torch.save(old, tmp_path / "old.pt")
+    ck = load_checkpoint(tmp_path / "old.pt")
+    assert ck.model_config.control_sigma_min == LEGACY_SIGMA_MIN == 0.01
+    # the same weights under the old bound: identical forecasts, and wider than under 1e-3
+    same = CVAE(ModelConfig(**{**data["model_config"], "control_sigma_min": 0.01})).eval()
+    same.load_state_dict(ck.model.state_dict())
+    t = batch_to_tensors(val_data.select(slice(0, 20)))
+    for a, b in zip(ck.model.predict(t), same.predict(t)):
+        assert torch.equal(a, b)
+    new = load_checkpoint(results["haicu"]["checkpoint"])
+    assert ck.model.predict(t)[2].diagonal(dim1=-2, dim2=-1).sum() > new.model.predict(t)[2].diagonal(dim1=-2, dim2=-1).sum()

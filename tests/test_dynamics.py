@@ -139,6 +139,9 @@ def test_controls_stay_within_each_class_limits():
         assert a.min() >= lc.a_min - 1e-5 and a.max() <= lc.a_max + 1e-5 and abs(float(a[1])) < 1e-5
         assert sig[0, :, 0].max() <= lc.sigma_omega_max + 1e-6 and sig[0, :, 1].max() <= lc.sigma_a_max + 1e-6
         assert sig.min() >= SIGMA_MIN - 1e-7
+        assert torch.allclose(sig[0, 0], torch.full((2,), SIGMA_MIN), rtol=1e-4)  # saturated low: the bound
+        _, low = bounded_controls(raw.unsqueeze(0), row, unicycle=True, sigma_min=1e-4)
+        assert torch.allclose(low[0, 0], torch.full((2,), 1e-4), rtol=1e-3) and low.max() == pytest.approx(sig.max())
         dv, sv = bounded_controls(raw.unsqueeze(0), row, unicycle=False)
         assert dv.abs().max() <= lc.dv_max + 1e-6 and sv.max() <= lc.sigma_v_max + 1e-6
     # Trajectron++'s nuScenes vehicle accelerations and half its 0.7 rad/s as the yaw-rate noise for cars

@@ -210,7 +210,9 @@ def test_committed_checkpoint_is_small_and_documents_its_training(name):
     record = torch.load(path, weights_only=True)["training"]
     assert record["predictor"] == variant and record["horizon"] == hname
     assert record["stopped_by"] in ("patience", "max_iterations") and record["train_samples"] >= 100_000
-    first = record.get("init_training") or record  # a fine-tuned checkpoint keeps its first training's record
+    first = record  # a fine-tuned checkpoint keeps the record it started from, back to the first training
+    while "init_training" in first:
+        first = first["init_training"]
     assert first["stopped_by"] in ("patience", "max_iterations") and first["train_samples"] >= 100_000
     history = first["history"]
     assert min(h["val_nll"] for h in history) < first["initial_val_nll"] - 1.0  # training helped a lot

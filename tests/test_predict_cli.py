@@ -227,10 +227,11 @@ def test_training_config_with_missing_data_and_bad_cli_input_exit_2(tmp_path, ca
 
 
 @pytest.mark.parametrize("name", ["trajectron_short", "trajectron_long", "haicu_short", "haicu_long"])
-@pytest.mark.parametrize("kind", ["", "_floor"])
+@pytest.mark.parametrize("kind", ["", "_floor", "_sigma"])
 def test_committed_training_configs_are_valid(name, kind):
-    """The four trainings share one rule, and so do the four fine-tunings to the lower floor,
-    each of which starts from and replaces its own checkpoint."""
+    """The four trainings share one rule, and so do the four fine-tunings to the lower
+    covariance floor and the four to the lower control-noise floor, each of which starts from
+    and replaces its own checkpoint and changes nothing else of the model."""
     from sumo_uasmpc.config.training import load_train_config
 
     cfg = load_train_config(ROOT / "configs" / "train" / f"{name}{kind}.yaml")
@@ -244,4 +245,9 @@ def test_committed_training_configs_are_valid(name, kind):
     if kind:
         assert Path(cfg.train.init) == cfg.out and cfg.train.log_p_max > -math.log(2 * math.pi * cfg.model.cov_floor)
         first = load_train_config(ROOT / "configs" / "train" / f"{name}.yaml")
-        assert cfg.model.model_copy(update={"cov_floor": first.model.cov_floor}) == first.model
+        floors = {"cov_floor": first.model.cov_floor, "control_sigma_min": first.model.control_sigma_min}
+        assert cfg.model.model_copy(update=floors) == first.model
+    if kind == "_sigma":  # the second fine-tuning keeps the first's covariance floor
+        before = load_train_config(ROOT / "configs" / "train" / f"{name}_floor.yaml")
+        assert cfg.model.model_copy(update={"control_sigma_min": before.model.control_sigma_min}) == before.model
+        assert cfg.model.control_sigma_min < before.model.control_sigma_min == first.model.control_sigma_min

@@ -20,6 +20,7 @@ model:
   dec_hidden: 32              # Trajectron++: 128 (scaled down for a 2-core CPU)
   dec_input: 16               # per-step decoder input: an embedding of [x, z]
   cov_floor: 0.0005           # [m^2]
+  control_sigma_min: 0.01     # [rad/s, m/s^2] the bound of this first training (now 1e-3: "The control-noise floor")
   rnn_dropout: 0.25           # Trajectron++: keep probability 0.75
   mlp_dropout: 0.1            # Trajectron++: keep probability 0.9
 train:

@@ -19,6 +19,7 @@ model:                        # the first training's architecture (must match: t
   dec_hidden: 32
   dec_input: 16
   cov_floor: 0.00001          # [m^2] (sigma 3.2 mm per axis; was 5e-4: 22 mm, 4x the median 0.3 s error)
+  control_sigma_min: 0.01     # as the first training (the next fine-tuning, *_sigma.yaml, lowers it)
   rnn_dropout: 0.25
   mlp_dropout: 0.1
 train:

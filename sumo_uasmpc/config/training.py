@@ -11,7 +11,7 @@ and the dotted field)::
     max_train_samples: 80000  # random subset (seeded) of the train split; null = all
     max_val_samples: 6000     # random subset of the val split; null = all
     threads: 1                # torch.set_num_threads
-    model: {...}              # ModelConfig overrides (widths, latent_k, covariance floor, dropout)
+    model: {...}              # ModelConfig overrides (widths, latent_k, covariance and control-noise floors, dropout)
     train: {...}              # TrainConfig fields (batch_size, lr, KL schedule and free bits,
                               #  mutual information, logit clip, max_iterations, eval_every,
                               #  patience, min_delta: the early-stopping rule; seed; ema_decay:
@@ -57,6 +57,8 @@ class ModelSection(Strict):
     dec_hidden: int = Field(default=32, ge=4, le=512)
     dec_input: int = Field(default=16, ge=1, le=512)
     cov_floor: float = Field(default=5e-4, gt=0, le=100, description="[m^2]")
+    control_sigma_min: float = Field(default=1e-3, gt=0, lt=0.25,
+                                     description="[rad/s, m/s^2, m/s] smallest control noise (below every class bound)")
     rnn_dropout: float = Field(default=0.25, ge=0, lt=1)
     mlp_dropout: float = Field(default=0.1, ge=0, lt=1)
 

@@ -54,6 +54,7 @@ from torch import nn
 
 from sumo_uasmpc.prediction.dynamics import (
     CLASS_LIMITS,
+    SIGMA_MIN,
     _LIMIT_FIELDS,
     bounded_controls,
     control_covariance,
@@ -93,7 +94,8 @@ class ModelConfig:
     mlp_dropout: dropout on the encodings / the p(z|x) hidden layer while training;
     control_limits: per class (``CLASSES`` order) the 7 bounds of ``dynamics.ControlLimits``
     (omega_max, sigma_omega_max [rad/s], a_min, a_max, sigma_a_max [m/s^2], dv_max,
-    sigma_v_max [m/s]).
+    sigma_v_max [m/s]); control_sigma_min: the smallest standard deviation of every control
+    (rad/s, m/s^2 or m/s, ``dynamics.SIGMA_MIN``; checkpoints from before the field have 0.01).
     """
 
     future_steps: int
@@ -114,6 +116,7 @@ class ModelConfig:
     rnn_dropout: float = 0.25
     mlp_dropout: float = 0.1
     control_limits: tuple[tuple[float, ...], ...] = field(default_factory=_default_limits)
+    control_sigma_min: float = SIGMA_MIN
 
     def __post_init__(self) -> None:
         if self.future_steps < 1 or not self.future_dt > 0:
@@ -128,6 +131,10 @@ class ModelConfig:
         if len(limits) != self.num_classes or any(len(r) != len(_LIMIT_FIELDS) for r in limits):
             raise ValueError(f"ModelConfig.control_limits: expected {self.num_classes} rows of {len(_LIMIT_FIELDS)}")
         object.__setattr__(self, "control_limits", limits)
+        sigma_cols = [i for i, f in enumerate(_LIMIT_FIELDS) if f.startswith("sigma_")]
+        if not 0 < self.control_sigma_min < min(r[i] for r in limits for i in sigma_cols):
+            raise ValueError("ModelConfig.control_sigma_min must be > 0 and below every sigma bound of "
+                             f"control_limits, got {self.control_sigma_min}")
 
     @staticmethod
     def for_data(batch: TrajectoryBatch, class_input: str, **overrides) -> "ModelConfig":
@@ -303,7 +310,8 @@ class CVAE(nn.Module):
             uni_rows, si_rows = torch.nonzero(~si).squeeze(-1), torch.nonzero(si).squeeze(-1)
         out = {"uni_rows": uni_rows, "si_rows": si_rows}
         if len(uni_rows):
-            mu, sig = bounded_controls(o[uni_rows][..., :4], lim[uni_rows][:, None], unicycle=True)
+            mu, sig = bounded_controls(o[uni_rows][..., :4], lim[uni_rows][:, None], unicycle=True,
+                                       sigma_min=self.cfg.control_sigma_min)
             lu = last[uni_rows]
             if numpy:
                 phi0, v0 = np.arctan2(lu[:, 6], lu[:, 7]), np.hypot(lu[:, 2], lu[:, 3])
@@ -313,7 +321,8 @@ class CVAE(nn.Module):
                 v0 = torch.linalg.vector_norm(lu[:, 2:4], dim=-1).unsqueeze(1).expand(-1, k)
             out.update(mu_u=mu, cov_u=control_covariance(sig, rho[uni_rows]), phi0=phi0, v0=v0)
         if len(si_rows):
-            dv, sig_s = bounded_controls(o[si_rows][..., :4], lim[si_rows][:, None], unicycle=False)
+            dv, sig_s = bounded_controls(o[si_rows][..., :4], lim[si_rows][:, None], unicycle=False,
+                                          sigma_min=self.cfg.control_sigma_min)
             out.update(mu_si=last[si_rows, 2:4][:, None, None, :] + dv,  # residual on the current velocity
                        cov_si=control_covariance(sig_s, rho[si_rows]))
         return out

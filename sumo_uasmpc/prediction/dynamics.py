@@ -44,7 +44,7 @@ import torch
 
 from sumo_uasmpc.types import CLASSES
 
-__all__ = ["CLASS_LIMITS", "SIGMA_MIN", "ControlLimits", "bounded_controls", "control_covariance",
+__all__ = ["CLASS_LIMITS", "LEGACY_SIGMA_MIN", "SIGMA_MIN", "ControlLimits", "bounded_controls", "control_covariance",
            "integrate_single_integrator", "integrate_unicycle", "limits_tensor", "unicycle_step"]
 
 
@@ -72,9 +72,17 @@ class ControlLimits:
             raise ValueError(f"ControlLimits: bounds must be positive and a_min < 0 < a_max, got {self}")
 
 
-#: Smallest control standard deviation [rad/s, m/s^2 or m/s]: keeps every control covariance
-#: positive definite and bounds the log-likelihood's curvature.
-SIGMA_MIN: float = 0.01
+#: Default smallest control standard deviation [rad/s, m/s^2 or m/s] (``ModelConfig.control_sigma_min``):
+#: keeps every control covariance positive definite and bounds the log-likelihood's curvature.
+#: It is also the spread of a stopped road user's forecast: independent per-step accelerations
+#: of sd sigma_a put sigma_a dt^2 sqrt(sum_{m<n} (m + 1/2)^2) of position spread on a standing
+#: car after n steps (16 mm at 3 s and 12 cm at 8 s for the former 0.01, where the median
+#: error of a stopped car's forecast at 3 s is 1.6 mm), so it must lie below what the data's
+#: standing agents need (docs/learned_predictors.md, "The control-noise floor").
+SIGMA_MIN: float = 1e-3
+
+#: The bound of the checkpoints trained before ``ModelConfig.control_sigma_min`` existed.
+LEGACY_SIGMA_MIN: float = 0.01
 
 #: Per class (``types.CLASSES``). The mean yaw-rate bounds cover the 99th percentile of the yaw
 #: rates in the SUMO dataset (0.3 s steps, speed > 2 m/s: car 0.90, truck 0.64, bus 0.69,
@@ -139,11 +147,11 @@ def _backend(x):
     return (np, _Numpy) if isinstance(x, np.ndarray) else (torch, _Torch)
 
 
-def _bounded_sigma(raw, sigma_max):
-    return SIGMA_MIN + (sigma_max - SIGMA_MIN) * _backend(raw)[1].sigmoid(raw)
+def _bounded_sigma(raw, sigma_max, sigma_min):
+    return sigma_min + (sigma_max - sigma_min) * _backend(raw)[1].sigmoid(raw)
 
 
-def bounded_controls(raw, lim, unicycle: bool):
+def bounded_controls(raw, lim, unicycle: bool, sigma_min: float = SIGMA_MIN):
     """Control means and standard deviations within a class's limits.
 
     raw (..., T, 4): unconstrained (mean_1, mean_2, sigma_1, sigma_2) outputs; lim (..., 7)
@@ -151,8 +159,9 @@ def bounded_controls(raw, lim, unicycle: bool):
     and sigma (..., T, 2): unicycle (omega [rad/s], a [m/s^2]) with omega = omega_max tanh(.),
     a in [a_min, a_max] through a sigmoid shifted so that a raw 0 gives a = 0; single
     integrator: the velocity *change* (dv_max tanh(.)) [m/s] to add to the current velocity.
-    A raw output of 0 is "keep the current velocity" with half the largest noise. Torch tensors
-    or numpy arrays (both arguments of one kind), the same kind out.
+    Every sigma lies in (sigma_min, the class's sigma bound). A raw output of 0 is "keep the
+    current velocity" with about half the largest noise. Torch tensors or numpy arrays (both
+    arguments of one kind), the same kind out.
     """
     xp, ops = _backend(raw)
     lim = lim[..., None, :]  # (..., 1, 7)
@@ -162,10 +171,11 @@ def bounded_controls(raw, lim, unicycle: bool):
         shift = xp.log(-a_lo / a_hi)  # sigmoid(0 + shift) = -a_lo / (a_hi - a_lo), i.e. a = 0
         a = a_lo + (a_hi - a_lo) * ops.sigmoid(raw[..., 1] + shift)
         mean = xp.stack([om, a], -1)
-        sigma = xp.stack([_bounded_sigma(raw[..., 2], lim[..., 1]), _bounded_sigma(raw[..., 3], lim[..., 4])], -1)
+        sigma = xp.stack([_bounded_sigma(raw[..., 2], lim[..., 1], sigma_min),
+                          _bounded_sigma(raw[..., 3], lim[..., 4], sigma_min)], -1)
     else:
         mean = lim[..., 5:6] * xp.tanh(raw[..., 0:2])
-        sigma = _bounded_sigma(raw[..., 2:4], lim[..., 6:7])
+        sigma = _bounded_sigma(raw[..., 2:4], lim[..., 6:7], sigma_min)
     return mean, sigma
 
 

@@ -38,9 +38,10 @@ import torch
 
 from sumo_uasmpc.files import atomic_write
 from sumo_uasmpc.prediction.cvae import CVAE, LOG_P_MAX, ModelConfig, batch_to_tensors
+from sumo_uasmpc.prediction.dynamics import LEGACY_SIGMA_MIN
 from sumo_uasmpc.prediction.features import FeatureConfig, TrajectoryBatch
 
-__all__ = ["FINE_TUNE_FIELDS", "FORMAT_VERSION", "Checkpoint", "TrainConfig", "ema_update", "evaluate", "kl_weight", "load_checkpoint",
+__all__ = ["FINE_TUNE_FIELDS", "FORMAT_VERSION", "LEGACY_SCHEMAS", "Checkpoint", "TrainConfig", "ema_update", "evaluate", "kl_weight", "load_checkpoint",
            "initial_weights", "logit_clip", "read_checkpoint_data", "save_checkpoint", "schema_hash", "set_cov_floor", "train",
            "update_checkpoint"]
 
@@ -133,6 +134,13 @@ def _type_name(tp: Any) -> str:
     return tp if isinstance(tp, str) else getattr(tp, "__name__", repr(tp))
 
 
+#: Schemas of older checkpoints that load with the fields added since filled in with the values
+#: they were trained with: schema hash -> {ModelConfig field: value}.
+LEGACY_SCHEMAS: dict[str, dict[str, Any]] = {
+    "3de4211dfdba65ec": {"control_sigma_min": LEGACY_SIGMA_MIN},  # before control_sigma_min
+}
+
+
 def schema_hash() -> str:
     """Hash of the hyperparameter schema (field names and types) and ``FORMAT_VERSION``."""
     parts = [f"v{FORMAT_VERSION}"]
@@ -213,7 +221,10 @@ def load_checkpoint(path: Path, device: str = "cpu") -> Checkpoint:
             f"{path}: checkpoint format version {data['format_version']} does not match this code's "
             f"{FORMAT_VERSION}; retrain the model"
         )
-    if data.get("schema_hash") != schema_hash():
+    legacy = LEGACY_SCHEMAS.get(data.get("schema_hash"))
+    if legacy is not None:
+        data["model_config"] = {**legacy, **data.get("model_config", {})}
+    elif data.get("schema_hash") != schema_hash():
         raise ValueError(
             f"{path}: checkpoint was written for model schema {data.get('schema_hash')}, this code "
             f"expects {schema_hash()}; retrain the model or use the code version it was trained with"
@@ -280,7 +291,7 @@ def evaluate(model: CVAE, data: TrajectoryBatch | dict[str, torch.Tensor], kl: f
 
 
 #: ModelConfig fields a fine-tuning may change: they do not shape the weights.
-FINE_TUNE_FIELDS: frozenset[str] = frozenset({"cov_floor", "rnn_dropout", "mlp_dropout"})
+FINE_TUNE_FIELDS: frozenset[str] = frozenset({"cov_floor", "control_sigma_min", "rnn_dropout", "mlp_dropout"})
 
 
 def initial_weights(path: Path, model: ModelConfig) -> dict[str, torch.Tensor]:
@@ -416,6 +427,7 @@ def set_cov_floor(path: Path, floor: float) -> float:
     data = read_checkpoint_data(path)
     old = float(ck.model_config.cov_floor)
     data["model_config"] = dataclasses.asdict(dataclasses.replace(ck.model_config, cov_floor=float(floor)))
+    data["schema_hash"] = schema_hash()  # the model config is now complete (a legacy schema's filled in)
     data.pop("calibration", None)
     data.setdefault("edits", []).append({"cov_floor": [old, float(floor)]})  # what was changed after training
     _torch_save(path, data)
