@@ -18,7 +18,9 @@ A checkpoint (``torch.save`` of plain data, loaded with ``weights_only=True``) h
 types and the format version), ``model_config``, ``feature_config``, ``train_config``,
 ``val_metrics``, ``state_dict`` and, once fitted, ``calibration`` (``prediction.calibration``).
 :func:`load_checkpoint` raises ``FileNotFoundError`` or ``ValueError`` naming the file when it is
-missing, corrupted or written by incompatible code.
+missing, corrupted or written by incompatible code. A schema in ``LEGACY_SCHEMAS`` (an older
+one whose added fields have known values, e.g. ``control_sigma_min`` = 0.01 before it existed)
+loads with those values filled in.
 """
 
 from __future__ import annotations
