@@ -171,10 +171,12 @@ def test_train_init_fine_tunes_a_checkpoint_and_a_bad_one_exits_2_naming_the_fie
     first = _config(tmp_path, tiny_data, **short)
     assert main(["train", str(first), "--out", str(tmp_path / "a.pt"), "--quiet"]) == 0
     tuned = _config(tmp_path, tiny_data, **short, **{"train.init": str(tmp_path / "a.pt"), "model.cov_floor": 1e-5,
-                                                     "train.log_p_max": 10.0})
+                                                     "train.log_p_max": 10.0, "model.control_sigma_min": 5e-4})
     assert main(["train", str(tuned), "--out", str(tmp_path / "b.pt"), "--quiet"]) == 0
     ck = load_checkpoint(tmp_path / "b.pt")
     assert ck.model_config.cov_floor == 1e-5 and ck.train_config["log_p_max"] == 10.0
+    assert load_checkpoint(tmp_path / "a.pt").model_config.control_sigma_min == 1e-3  # the default
+    assert ck.model_config.control_sigma_min == 5e-4  # a fine-tuning may lower the control-noise floor too
     assert ck.train_config["init"] == str(tmp_path / "a.pt")
     from sumo_uasmpc.prediction.training import read_checkpoint_data
 
@@ -197,7 +199,8 @@ def test_train_init_fine_tunes_a_checkpoint_and_a_bad_one_exits_2_naming_the_fie
     "change, field",
     [({"model.latnt_k": 3}, "model.latnt_k"), ({"train.lr": -1.0}, "train.lr"), ({"train.epochs": 3}, "train.epochs"),
      ({"predictor": "lstm"}, "predictor"), ({"extra": 1}, "extra"), ({"horizon": "medium"}, "horizon"),
-     ({"train.log_p_max": -1.0}, "train.log_p_max")],
+     ({"train.log_p_max": -1.0}, "train.log_p_max"), ({"model.control_sigma_min": 0.0}, "model.control_sigma_min"),
+     ({"model.control_sigma_min": 0.3}, "model.control_sigma_min")],
 )
 def test_bad_training_config_exits_2_naming_file_and_field(tmp_path, capsys, change, field):
     cfg = _config(tmp_path, tmp_path / "nodata", **change)
