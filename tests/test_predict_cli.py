@@ -195,6 +195,15 @@ def test_train_init_fine_tunes_a_checkpoint_and_a_bad_one_exits_2_naming_the_fie
         assert not (tmp_path / "c.pt").exists()
 
 
+def test_the_training_files_control_noise_bound_is_the_class_limits_smallest_sigma():
+    from sumo_uasmpc.config.training import ModelSection
+    from sumo_uasmpc.prediction.dynamics import CLASS_LIMITS
+
+    smallest = min(min(c.sigma_omega_max, c.sigma_a_max, c.sigma_v_max) for c in CLASS_LIMITS.values())
+    bound = next(m.lt for m in ModelSection.model_fields["control_sigma_min"].metadata if hasattr(m, "lt"))
+    assert bound == smallest == 0.25
+
+
 @pytest.mark.parametrize(
     "change, field",
     [({"model.latnt_k": 3}, "model.latnt_k"), ({"train.lr": -1.0}, "train.lr"), ({"train.epochs": 3}, "train.epochs"),

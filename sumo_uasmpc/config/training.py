@@ -57,6 +57,8 @@ class ModelSection(Strict):
     dec_hidden: int = Field(default=32, ge=4, le=512)
     dec_input: int = Field(default=16, ge=1, le=512)
     cov_floor: float = Field(default=5e-4, gt=0, le=100, description="[m^2]")
+    # lt: the smallest sigma bound of dynamics.CLASS_LIMITS (trucks' and buses' yaw rate), repeated
+    # here so that this module need not import torch; ModelConfig checks it against the limits too
     control_sigma_min: float = Field(default=1e-3, gt=0, lt=0.25,
                                      description="[rad/s, m/s^2, m/s] smallest control noise (below every class bound)")
     rnn_dropout: float = Field(default=0.25, ge=0, lt=1)
