@@ -34,6 +34,25 @@ def test_junction_zones_are_the_runs_of_internal_lanes():
     assert zone.entry == pytest.approx(100.0) and zone.exit == pytest.approx(120.0)
 
 
+@pytest.mark.parametrize("between", [50.0, 300.0, 1200.0])
+def test_junction_zones_after_a_long_lane_are_where_the_junction_is(between):
+    """Two junctions ``between`` metres apart, on a route that turns back on itself (a U-shape,
+    so the nearest point of the whole path is not always the right one): each zone is found at
+    its own junction, also when the lane between them is longer than the search window's slack
+    (it used to stop at 200 m past the previous junction, short of the next one)."""
+    y = 30.0  # the return leg runs 30 m beside the first one
+    lanes = [("A_0", np.array([[0.0, 0.0], [100.0, 0.0]])), (":J_0_0", np.array([[100.0, 0.0], [110.0, 0.0]])),
+             ("B_0", np.array([[110.0, 0.0], [110.0 + between, 0.0], [110.0 + between, y]])),
+             (":K_0_0", np.array([[110.0 + between, y], [100.0 + between, y]])),
+             ("C_0", np.array([[100.0 + between, y], [-200.0, y]]))]
+    path = RoutePath.from_lane_shapes([s for _, s in lanes], smoothing=0.0)
+    first, second = rules.junction_zones(path, lanes)
+    assert (first.entry, first.exit) == (pytest.approx(100.0), pytest.approx(110.0))
+    assert second.vias == (":K_0_0",)
+    at = 110.0 + between + y  # arc length of the second junction's stop line
+    assert (second.entry, second.exit) == (pytest.approx(at), pytest.approx(at + 10.0))
+
+
 def test_red_light_stops_the_front_bumper_before_the_line_and_yellow_only_if_it_can():
     o = obs(50.0, 10.0, signal=(30.0, "r"))
     assert rules.signal_stop(o, 50.0) == pytest.approx(50.0 + 30.0 - rules.STOP_LINE_MARGIN)

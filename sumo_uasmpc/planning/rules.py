@@ -80,6 +80,9 @@ YIELD_SPEED = 4.0
 GATE_APPROACH_DECEL = 1.5
 #: [m] cell length of the approach caps
 APPROACH_CELL = 2.0
+#: [m] slack of the window in which ``junction_zones`` looks for the next junction, beyond the
+#: length of the lanes driven since the previous one
+ZONE_WINDOW = 200.0
 #: [s] after the ego has left the junction, the agents' predictions must still be clear of it
 CLEARANCE_MARGIN = 1.0
 #: [m] the overlap rectangle is grown by this much for the continued predictions
@@ -244,17 +247,28 @@ def junction_zones(path: RoutePath, route_lanes: Sequence[tuple[str, np.ndarray]
     zones: list[JunctionZone] = []
     run: list[tuple[str, np.ndarray]] = []
     s_hint: Optional[float] = None
+    since = 0.0  # [m] length of the normal lanes driven since the previous junction
     for lane, shape in list(route_lanes) + [("", np.zeros((1, 2)))]:
+        shape = np.asarray(shape, float)
         if lane.startswith(":"):
-            run.append((lane, np.asarray(shape, float)))
+            run.append((lane, shape))
             continue
         if run:
-            entry = path.project(run[0][1][0], s_hint=s_hint, window=200.0)
-            exit_ = path.project(run[-1][1][-1], s_hint=entry, window=200.0)
+            # the window covers what was driven since the hint: a lane longer than a fixed
+            # window would stop the search at the window's end, short of the junction
+            entry = path.project(run[0][1][0], s_hint=s_hint, window=ZONE_WINDOW + since)
+            inside = sum(_polyline_length(sh) for _, sh in run)
+            exit_ = path.project(run[-1][1][-1], s_hint=entry, window=ZONE_WINDOW + inside)
             zones.append(JunctionZone(tuple(v for v, _ in run), float(entry), float(max(exit_, entry))))
-            s_hint = exit_
+            s_hint, since = exit_, 0.0
             run = []
+        since += _polyline_length(shape)
     return tuple(zones)
+
+
+def _polyline_length(shape: np.ndarray) -> float:
+    """Length [m] of a polyline (P, 2)."""
+    return float(np.hypot(*np.diff(shape, axis=0).T).sum()) if len(shape) > 1 else 0.0
 
 
 def plan_is_clear(plan: Plan, reference: ReferenceTrajectory, path: RoutePath, zone: JunctionZone,
