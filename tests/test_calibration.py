@@ -16,6 +16,7 @@ from sumo_uasmpc.prediction.calibration import (
     LEVELS,
     Calibration,
     MixtureArrays,
+    fit_binned_scales,
     fit_level_map,
     fit_step_scales,
     level_map_nll,
@@ -37,9 +38,10 @@ T = 10
 TRUE_FACTOR = np.array([0.4, 0.5, 0.7, 1.0, 1.3, 1.8, 2.4, 3.0, 3.5, 4.0])
 
 
-def _synthetic(n: int, seed: int, two_modes: bool):
-    """Forecasts whose step-t covariance is the truth divided by TRUE_FACTOR[t], and ground
-    truth drawn from the true distribution (a single Gaussian or two separated modes)."""
+def _synthetic(n: int, seed: int, two_modes: bool, factor: np.ndarray = TRUE_FACTOR):
+    """Forecasts whose step-t covariance is the truth divided by factor[t] (default
+    TRUE_FACTOR), and ground truth drawn from the true distribution (a single Gaussian or two
+    separated modes)."""
     rng = np.random.default_rng(seed)
     preds, gts = [], []
     for i in range(n):
@@ -56,7 +58,7 @@ def _synthetic(n: int, seed: int, two_modes: bool):
         true_cov = rot @ (np.stack([a, b], -1)[..., None] * np.eye(2)) @ np.swapaxes(rot, -1, -2)
         comp = rng.choice(k, p=w)
         gt = np.array([rng.multivariate_normal(means[comp, t], true_cov[comp, t]) for t in range(T)])
-        preds.append(GMMPrediction(f"s{i}", w, means, true_cov / TRUE_FACTOR[None, :, None, None], 0.3))
+        preds.append(GMMPrediction(f"s{i}", w, means, true_cov / np.asarray(factor)[None, :, None, None], 0.3))
         gts.append(gt)
     return preds, np.stack(gts)
 
@@ -97,6 +99,87 @@ def test_calibration_record_round_trip_and_bad_records():
         Calibration.from_dict({"version": 1, "scales": [1.0] * 3, "steps": 10, "dt": 0.3, "objective": "ece"}, "ckpt.pt")
     with pytest.raises(ValueError, match="positive"):
         Calibration((1.0,) * 9 + (-1.0,), T, 0.3)
+
+
+# ----------------------------------------------------------------------------- speed bins
+
+#: A standing agent's forecast far too wide (the truth has 1/200 of its covariance), a moving
+#: one's too narrow (TRUE_FACTOR): no single factor per step fits both.
+STANDING_FACTOR = np.full(T, 1 / 200)
+
+
+def _two_speeds(n: int, seed: int):
+    """Half the samples standing (speed 0.1 m/s, STANDING_FACTOR), half moving (8 m/s,
+    TRUE_FACTOR): (forecasts, ground truth (n, T, 2), speeds (n,))."""
+    a, ga = _synthetic(n // 2, seed, False, STANDING_FACTOR)
+    b, gb = _synthetic(n - n // 2, seed + 100, False)
+    return a + b, np.concatenate([ga, gb]), np.r_[np.full(n // 2, 0.1), np.full(n - n // 2, 8.0)]
+
+
+def test_speed_bins_recover_each_bins_factor_where_one_pooled_factor_cannot():
+    preds, gt, speeds = _two_speeds(3000, seed=11)
+    mix = MixtureArrays.from_predictions(preds)
+    rows, counts = fit_binned_scales(mix, gt, speeds, (0.5,), "ece", samples=200)
+    assert counts == [1500, 1500]
+    np.testing.assert_allclose(rows[0], STANDING_FACTOR, rtol=0.10)
+    np.testing.assert_allclose(rows[1], TRUE_FACTOR, rtol=0.10)
+    pooled, _ = fit_step_scales(mix, gt, "ece", samples=200)
+    test, test_gt, test_speeds = _two_speeds(1000, seed=12)
+    cal = Calibration(tuple(pooled), T, 0.3, speed_edges=(0.5,), bin_scales=tuple(map(tuple, rows)))
+    binned = [scale_prediction(p, f) for p, f in zip(test, cal.factors(test_speeds))]
+    one = [scale_prediction(p, pooled) for p in test]
+    e_binned, e_pooled = ece(binned, list(test_gt), samples=300), ece(one, list(test_gt), samples=300)
+    assert e_binned < 0.03 and e_pooled > 0.05, (e_binned, e_pooled)
+    # a bin with too few samples falls back to the pooled factors
+    few, few_counts = fit_binned_scales(mix, gt, np.r_[speeds[:-50], np.full(50, 30.0)], (0.5, 20.0), "ece",
+                                        samples=200, pooled=pooled)
+    assert few_counts == [1500, 1450, 50] and np.array_equal(few[2], pooled)
+
+
+def test_speed_bin_records_round_trip_and_bad_ones():
+    rows = (tuple(STANDING_FACTOR), tuple(TRUE_FACTOR))
+    cal = Calibration((1.0,) * T, T, 0.3, speed_edges=(0.5,), bin_scales=rows)
+    again = Calibration.from_dict(json.loads(json.dumps(cal.to_dict())))
+    assert again == cal
+    np.testing.assert_array_equal(cal.factors([0.0, 0.49, 0.5, 12.0]),
+                                  np.stack([STANDING_FACTOR, STANDING_FACTOR, TRUE_FACTOR, TRUE_FACTOR]))
+    plain = Calibration(tuple(TRUE_FACTOR), T, 0.3)
+    np.testing.assert_array_equal(plain.factors([0.0, 9.0]), np.stack([TRUE_FACTOR, TRUE_FACTOR]))
+    with pytest.raises(ValueError, match="strictly increasing positive"):
+        Calibration((1.0,) * T, T, 0.3, speed_edges=(5.0, 0.5), bin_scales=rows + rows[:1])
+    with pytest.raises(ValueError, match="expected 2 rows of 10 positive"):
+        Calibration((1.0,) * T, T, 0.3, speed_edges=(0.5,), bin_scales=rows[:1])
+    with pytest.raises(ValueError, match="expected 1 rows"):
+        Calibration((1.0,) * T, T, 0.3, bin_scales=rows[:1])
+    knots = np.tile(np.linspace(-5.0, 0.0, 5), (T, 1))
+    with pytest.raises(ValueError, match="per-step covariance scale only"):
+        Calibration((1.0,) * T, T, 0.3, method=LEVELS, log_levels=knots, level=0.95, speed_edges=(0.5,),
+                    bin_scales=rows)
+
+
+def test_speed_bins_scale_each_agent_the_planner_sees_by_its_own_bins_factors(checkpoint, tmp_path):
+    """The three agents of ``_observation`` move at 8, 1.2 and 5 m/s: with bin edges 2 and 6 m/s
+    each gets a different row, for the learned predictor and for constant velocity alike."""
+    rows = (tuple(STANDING_FACTOR * 40), tuple(TRUE_FACTOR), tuple(TRUE_FACTOR[::-1]))
+    want = [rows[2], rows[0], rows[1]]  # agent speeds 8, 1.2, 5 -> bins 2, 0, 1
+    cal = Calibration((1.0,) * T, T, 0.3, "ece", DEFAULT_MODE_RULE.to_dict(), speed_edges=(2.0, 6.0),
+                      bin_scales=rows)
+    path = tmp_path / "binned.pt"
+    path.write_bytes(checkpoint.read_bytes())
+    update_checkpoint(path, calibration=cal.to_dict())
+    short = Horizon.named("short")
+    raw = LearnedPredictor(path, "haicu").predict(_observation(), short)
+    fitted = LearnedPredictor(path, "haicu", calibration="fitted", horizon=short).predict(_observation(), short)
+    for a, b, f in zip(raw, fitted, want):
+        np.testing.assert_array_equal(a.means, b.means)
+        np.testing.assert_allclose(b.covs, a.covs * np.asarray(f)[None, :, None, None], rtol=1e-12)
+    cv_file = tmp_path / "cv.json"
+    cv_file.write_text(json.dumps({"short": Calibration((1.0,) * T, T, 0.3, "ece", {}, 0.02, speed_edges=(2.0, 6.0),
+                                                         bin_scales=rows).to_dict()}))
+    cv_raw = ConstantVelocityPredictor().predict(_observation(), short)
+    cv_fit = ConstantVelocityPredictor(calibration="fitted", calibration_file=cv_file).predict(_observation(), short)
+    for a, b, f in zip(cv_raw, cv_fit, want):
+        np.testing.assert_allclose(b.covs, a.covs * np.asarray(f)[None, :, None, None], rtol=1e-12)
 
 
 # ----------------------------------------------------------------------------- level map

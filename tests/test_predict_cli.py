@@ -98,6 +98,18 @@ def test_train_calibrate_then_evaluate_on_a_tiny_dataset(tiny_data, tmp_path, ca
     assert (out / "calibration.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "wrote" in capsys.readouterr().out
 
+    # per speed bin: the record keeps a row per bin and the evaluation applies them
+    code = main(["calibrate", "--predictors", "haicu", "--horizon", "3", "--data", str(tiny_data), "--speed-bins",
+                 "0.5", "--checkpoint", f"haicu={tmp_path / 'm.pt'}", "--quiet"])
+    assert code == 0 and "per speed bin [0, 0.5) m/s:" in capsys.readouterr().out
+    cal = load_checkpoint(tmp_path / "m.pt").calibration
+    assert cal["speed_edges"] == [0.5] and len(cal["bin_scales"]) == 2 and len(cal["fitted_on"]["bin_samples"]) == 2
+    code = main(["evaluate", "--predictors", "haicu", "--horizon", "3", "--data", str(tiny_data), "--split", "val",
+                 "--out", str(tmp_path / "eval_bins"), "--checkpoint", f"haicu={tmp_path / 'm.pt'}",
+                 "--ece-samples", "200", "--calibrated", "--quiet"])
+    assert code == 0
+    capsys.readouterr()
+
     # the level map: written with its chance level, and the evaluation scores its distribution
     code = main(["calibrate", "--predictors", "haicu", "--horizon", "3", "--data", str(tiny_data), "--method", "levels",
                  "--level", "0.9", "--checkpoint", f"haicu={tmp_path / 'm.pt'}", "--samples", "300", "--quiet"])

@@ -548,6 +548,21 @@ def _calibration_targets(names: list[str], horizon: str, checkpoints: dict[str, 
         check_output_file(path, "--checkpoint")
 
 
+def _speed_bins(text: Optional[str]) -> tuple[float, ...]:
+    """``--speed-bins`` '0.5,5' -> (0.5, 5.0): strictly increasing positive speeds [m/s]."""
+    from sumo_uasmpc.cli import BadInput
+
+    if not text:
+        return ()
+    try:
+        edges = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise BadInput(f"--speed-bins: expected a comma list of speeds in m/s, got {text!r}") from None
+    if not all(math.isfinite(e) and e > 0 for e in edges) or any(b <= a for a, b in zip(edges, edges[1:])):
+        raise BadInput(f"--speed-bins: expected strictly increasing positive speeds in m/s, got {text!r}")
+    return edges
+
+
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from sumo_uasmpc.cli import BadInput
 
@@ -562,6 +577,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         raise BadInput(f"--level: must be in (0, 1), got {args.level}")
     if args.knots < 3:
         raise BadInput(f"--knots: must be >= 3, got {args.knots}")
+    edges = _speed_bins(args.speed_bins)
+    if edges and args.method != "scale":
+        raise BadInput("--speed-bins: only with --method scale")
     _check_eval_numbers(args, ((args.samples, "--samples"),))
     _calibration_targets(names, horizon, checkpoints, args.cv_calibration)
     from sumo_uasmpc.prediction.recalibrate import calibrate_predictor
@@ -573,11 +591,16 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
             cal, where = calibrate_predictor(name, batch, checkpoints.get(name), args.objective, args.samples,
                                              args.seed, data=str(args.data), cv_file=args.cv_calibration,
                                              progress=not args.quiet, method=args.method, level=args.level,
-                                             knots=args.knots)
+                                             knots=args.knots, speed_edges=edges)
         except (FileNotFoundError, ValueError) as exc:
             raise BadInput(str(exc)) from None
         m = cal.metrics
         kind = f", level map): factors at p = {cal.level:g}" if cal.level is not None else "): factors"
+        if cal.speed_edges:
+            kind += " per speed bin " + ", ".join(
+                f"[{lo:g}, {hi:g}) m/s: {' '.join(f'{v:.3g}' for v in row)}"
+                for lo, hi, row in zip((0.0, *cal.speed_edges), (*cal.speed_edges, float("inf")), cal.bin_scales)
+            ) + "; pooled"
         print(f"{name} ({horizon}{kind} {' '.join(f'{v:.3g}' for v in cal.scales)}; validation ECE "
               f"{m['ECE_before']:.3f} -> {m['ECE_after']:.3f}, NLL {m['NLL_before']:.3f} -> {m['NLL_after']:.3f} "
               f"({m['count']} samples); wrote {where}")
@@ -642,6 +665,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "are stored (a run derives them at its planner.p)")
     ca.add_argument("--knots", type=int, default=101, help="levels method: knots of each step's map")
     ca.add_argument("--samples", type=int, default=200, help="draws per step for the mixture levels of the fit")
+    ca.add_argument("--speed-bins", metavar="EDGES", help="scale method: fit the factors per bin of the agent's "
+                    "current speed, bin edges in m/s, e.g. 0.5,5 (standing, slow, moving); default one bin")
     ca.set_defaults(handler=_cmd_calibrate)
 
 

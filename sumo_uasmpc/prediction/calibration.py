@@ -10,6 +10,13 @@ than at the point) is uniform on [0, 1]; ECE measures the distance to that. Two 
   (``objective='ece'``) or its NLL (``'nll'``) on held-out forecasts (the validation split). It
   fixes a miscalibration of scale, not of shape: a forecast too wide in its core and too narrow
   in its tail (the learned models here) keeps an ECE of 0.08-0.13 at its best factor.
+* **Per speed bin** (:func:`fit_binned_scales`, with ``speed_edges``): the per-step scale
+  fitted separately for the agents in each bin of current speed (for example standing, below
+  0.5 m/s, and moving). A standing agent's future is its present position, so a forecast with
+  a control-noise floor is far too wide for it while the moving agents' forecasts may be too
+  narrow: one pooled factor per step fits neither, and the pooled miscalibration looks like one
+  of shape. Each agent's forecast is scaled by its own bin's factors
+  (:meth:`Calibration.factors`).
 * **Per-step HDR level map** (:func:`fit_level_map`, method :data:`LEVELS`): g_t,
   the empirical distribution function of the validation levels at step t (piecewise linear in
   log l through ``knots`` quantiles; fitted on log-levels, :func:`mixture_log_levels`, because
@@ -28,7 +35,7 @@ than at the point) is uniform on [0, 1]; ECE measures the distance to that. Two 
   default and the level map is the calibration of the forecasts as distributions
   (docs/learned_predictors.md, "Calibration").
 
-The search is a log-spaced grid of factors (``GRID``: 1/50 .. 50, 12 % apart) refined once
+The search is a log-spaced grid of factors (``GRID``: 1e-4 .. 50, 12 % apart) refined once
 around the best value (21 factors over one grid spacing either side, ~1 % apart). Mixture levels are estimated with common random numbers (the same
 component draws and standard-normal draws for every candidate factor), so the objective is a
 deterministic function of the factor (:class:`_StepTerms`); single-Gaussian levels are exact
@@ -52,8 +59,9 @@ import numpy as np
 from sumo_uasmpc.metrics.prediction import NLL_LOG_DENSITY_FLOOR, ece_from_levels
 from sumo_uasmpc.types import GMMPrediction
 
-__all__ = ["CALIBRATION_VERSION", "GRID", "LEVELS", "SCALE", "Calibration", "MixtureArrays", "fit_level_map",
-           "fit_step_scales", "level_map_nll", "mixture_levels", "mixture_log_levels", "scale_prediction", "step_nll"]
+__all__ = ["CALIBRATION_VERSION", "GRID", "LEVELS", "SCALE", "Calibration", "MixtureArrays", "fit_binned_scales",
+           "fit_level_map", "fit_step_scales", "level_map_nll", "mixture_levels", "mixture_log_levels",
+           "scale_prediction", "speed_bin", "step_nll"]
 
 CALIBRATION_VERSION: int = 1
 #: The two methods (``Calibration.method``).
@@ -69,8 +77,13 @@ ATOM_WIDTH: float = 1e-4
 #: The chance level a calibration's stored ``scales`` are derived at when none is given (the
 #: planner's default ``planner.p``).
 DEFAULT_CHANCE_LEVEL: float = 0.95
-#: Candidate covariance factors of the first search pass.
-GRID: np.ndarray = np.exp(np.linspace(math.log(1 / 50), math.log(50), 71))
+#: Candidate covariance factors of the first search pass: 12 % apart from 1/50 to 50 (71
+#: factors), continued down to 1e-4 with the same ratio (a forecast of a standing agent may be
+#: hundreds of times too wide, see :func:`fit_binned_scales`).
+_RATIO = math.exp((math.log(50) - math.log(1 / 50)) / 70)
+GRID: np.ndarray = np.exp(math.log(1 / 50) + math.log(_RATIO) * np.arange(-47, 71))
+#: A speed bin with fewer validation samples than this gets the pooled per-step factors.
+MIN_BIN_SAMPLES: int = 100
 _LOG_2PI = math.log(2.0 * math.pi)
 
 Objective = Literal["ece", "nll"]
@@ -313,6 +326,40 @@ def fit_step_scales(mix: MixtureArrays, gt: np.ndarray, objective: Objective = "
     return np.array(scales), {"before": before, "after": after}
 
 
+def speed_bin(speeds, edges: Sequence[float]) -> np.ndarray:
+    """Bin index (same shape as ``speeds`` [m/s]) for the strictly increasing ``edges`` [m/s]:
+    0 below the first edge, ..., len(edges) from the last one on."""
+    return np.digitize(np.asarray(speeds, dtype=float), np.asarray(edges, dtype=float))
+
+
+def fit_binned_scales(mix: MixtureArrays, gt: np.ndarray, speeds: np.ndarray, edges: Sequence[float],
+                      objective: Objective = "ece", samples: int = 200, seed: int = 0,
+                      pooled: Optional[np.ndarray] = None, progress: bool = False,
+                      ) -> tuple[np.ndarray, list[int]]:
+    """Per-step factors per speed bin: (len(edges) + 1, T) and the sample count of each bin.
+
+    ``speeds`` (N,) [m/s]: each sample's current speed; each bin's factors are
+    :func:`fit_step_scales` on that bin's samples alone; a bin with fewer than
+    ``MIN_BIN_SAMPLES`` gets ``pooled`` (the fit on all samples, computed if not given)."""
+    speeds = np.asarray(speeds, dtype=float)
+    gt = np.asarray(gt, dtype=float)
+    if speeds.shape != (len(gt),):
+        raise ValueError(f"fit_binned_scales: {speeds.shape} speeds for {len(gt)} samples")
+    bins = speed_bin(speeds, edges)
+    out, counts = [], []
+    for b in range(len(edges) + 1):
+        idx = np.flatnonzero(bins == b)
+        counts.append(int(len(idx)))
+        if len(idx) < MIN_BIN_SAMPLES:
+            if pooled is None:
+                pooled = fit_step_scales(mix, gt, objective, samples, seed)[0]
+            out.append(np.asarray(pooled, dtype=float))
+            continue
+        sub = MixtureArrays(mix.weights[idx], mix.means[idx], mix.covs[idx])
+        out.append(fit_step_scales(sub, gt[idx], objective, samples, seed, progress)[0])
+    return np.stack(out), counts
+
+
 @dataclass(frozen=True)
 class Calibration:
     """A fitted recalibration of one predictor at one horizon.
@@ -325,7 +372,11 @@ class Calibration:
     fitted_on and metrics: where it was fitted and the validation ECE/NLL before and after;
     method: :data:`SCALE` or :data:`LEVELS`; log_levels (T, J): the level map's knots (log raw
     levels at the calibrated levels j / (J - 1), :func:`fit_level_map`; empty for the scale
-    method); level: the chance level ``scales`` were derived at (level map only).
+    method); level: the chance level ``scales`` were derived at (level map only);
+    speed_edges [m/s] (strictly increasing, > 0) and bin_scales (len(speed_edges) + 1 rows of T
+    factors): the factors per bin of the agent's current speed (:func:`fit_binned_scales`;
+    scale method only; empty: the same ``scales`` for every agent). With bins, ``scales`` is
+    the pooled fit, kept for reports.
     """
 
     scales: tuple[float, ...]
@@ -340,6 +391,8 @@ class Calibration:
     version: int = CALIBRATION_VERSION
     log_levels: tuple[tuple[float, ...], ...] = ()
     level: Optional[float] = None
+    speed_edges: tuple[float, ...] = ()
+    bin_scales: tuple[tuple[float, ...], ...] = ()
 
     def __post_init__(self) -> None:
         scales = tuple(float(s) for s in self.scales)
@@ -348,6 +401,19 @@ class Calibration:
         object.__setattr__(self, "scales", scales)
         if self.method not in (SCALE, LEVELS):
             raise ValueError(f"Calibration.method: {self.method!r} is neither {SCALE!r} nor {LEVELS!r}")
+        edges = tuple(float(e) for e in self.speed_edges)
+        rows = tuple(tuple(float(s) for s in row) for row in self.bin_scales)
+        if edges or rows:
+            if self.method != SCALE:
+                raise ValueError("Calibration.speed_edges: speed bins are for the per-step covariance scale only")
+            if not all(math.isfinite(e) and e > 0 for e in edges) or any(b <= a for a, b in zip(edges, edges[1:])):
+                raise ValueError(f"Calibration.speed_edges: expected strictly increasing positive speeds, got {edges!r}")
+            if (not edges or len(rows) != len(edges) + 1
+                    or not all(len(r) == self.steps and all(math.isfinite(s) and s > 0 for s in r) for r in rows)):
+                raise ValueError(f"Calibration.bin_scales: expected {len(edges) + 1} rows of {self.steps} positive "
+                                 f"factors, got {self.bin_scales!r}")
+        object.__setattr__(self, "speed_edges", edges)
+        object.__setattr__(self, "bin_scales", rows)
         if self.method == SCALE:
             if self.log_levels:
                 raise ValueError("Calibration.log_levels: a per-step covariance scale has no level map")
@@ -368,7 +434,17 @@ class Calibration:
                "sigma2": self.sigma2, "fitted_on": dict(self.fitted_on), "metrics": dict(self.metrics)}
         if self.method == LEVELS:
             out.update(log_levels=[list(row) for row in self.log_levels], level=self.level)
+        if self.speed_edges:
+            out.update(speed_edges=list(self.speed_edges), bin_scales=[list(row) for row in self.bin_scales])
         return out
+
+    def factors(self, speeds, p: float = DEFAULT_CHANCE_LEVEL) -> np.ndarray:
+        """Covariance factors (A, T) for agents at current speeds (A,) [m/s]: the row of each
+        agent's speed bin, or :meth:`scales_at` ``p`` for every agent without bins."""
+        v = np.atleast_1d(np.asarray(speeds, dtype=float))
+        if not self.speed_edges:
+            return np.broadcast_to(self.scales_at(p), (len(v), self.steps)).copy()
+        return np.asarray(self.bin_scales)[speed_bin(v, self.speed_edges)]
 
     def _knots(self) -> tuple[np.ndarray, np.ndarray]:
         """(u (J,), log-level knots (T, J)) of a level map."""
@@ -422,7 +498,8 @@ class Calibration:
                                dict(data.get("mode_rule") or {}), data.get("sigma2"), dict(data.get("fitted_on") or {}),
                                dict(data.get("metrics") or {}), str(data.get("method", SCALE)),
                                log_levels=tuple(tuple(row) for row in data.get("log_levels") or ()),
-                               level=data.get("level"))
+                               level=data.get("level"), speed_edges=tuple(data.get("speed_edges") or ()),
+                               bin_scales=tuple(tuple(row) for row in data.get("bin_scales") or ()))
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"{source}: not a valid calibration record ({exc}); run `sumo-uasmpc calibrate` again") from None
 
@@ -431,7 +508,8 @@ class Calibration:
 
 
 def scale_prediction(pred: GMMPrediction, scales: Sequence[float]) -> GMMPrediction:
-    """``pred`` with every covariance of step t multiplied by ``scales[t]``."""
+    """``pred`` with every covariance of step t multiplied by ``scales[t]`` (for example one
+    agent's row of :meth:`Calibration.factors`)."""
     s = np.asarray(scales, dtype=float)
     if s.shape != (pred.steps,):
         raise ValueError(f"{len(s)} calibration factors for a {pred.steps}-step forecast")

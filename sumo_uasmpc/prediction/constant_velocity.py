@@ -69,10 +69,17 @@ class ConstantVelocityPredictor:
                 self.scales_for(self.horizon)
 
     def scales_for(self, horizon: Horizon) -> Optional[np.ndarray]:
-        """Per-step covariance factors (N,) at ``horizon`` (None without calibration)."""
+        """Per-step covariance factors (N,) at ``horizon`` (None without calibration; with
+        speed bins, the pooled fit, see :meth:`factors_for`)."""
         if self.calibration == "none":
             return None
         return self.calibration_record(horizon).scales_at(self.chance_level)
+
+    def factors_for(self, horizon: Horizon, speeds: np.ndarray) -> Optional[np.ndarray]:
+        """Covariance factors (A, N) of agents at speeds (A,) [m/s] (None without calibration)."""
+        if self.calibration == "none":
+            return None
+        return self.calibration_record(horizon).factors(speeds, self.chance_level)
 
     def calibration_record(self, horizon: Horizon):
         """The fitted ``Calibration`` for ``horizon`` (ValueError naming the file if none)."""
@@ -91,13 +98,13 @@ class ConstantVelocityPredictor:
         return math.log(2.0 * math.pi * math.e * self.sigma2)
 
     def _forecast(self, positions: np.ndarray, velocities: np.ndarray, horizon: Horizon) -> tuple[np.ndarray, np.ndarray]:
-        """Means (A, N, 2) [m] and the shared covariance block (1, N, 2, 2) [m^2] for agents with
-        positions (A, 2) [m] and velocities (A, 2) [m/s]."""
+        """Means (A, N, 2) [m] and covariances (A, N, 2, 2) [m^2] for agents with positions
+        (A, 2) [m] and velocities (A, 2) [m/s] (the calibration's factors by each one's speed)."""
         t = horizon.dt * np.arange(1, horizon.steps + 1)  # (N,) [s]
         means = positions[:, None, :] + velocities[:, None, :] * t[None, :, None]
-        scales = self.scales_for(horizon)
-        var = self.sigma2 * (np.ones(horizon.steps) if scales is None else scales)  # (N,) [m^2]
-        covs = var[None, :, None, None] * np.eye(2)  # (1, N, 2, 2)
+        factors = self.factors_for(horizon, np.hypot(velocities[:, 0], velocities[:, 1]))
+        var = self.sigma2 * (np.ones((len(positions), horizon.steps)) if factors is None else factors)  # (A, N)
+        covs = var[..., None, None] * np.eye(2)  # (A, N, 2, 2)
         return means, covs
 
     def predict(self, obs: Observation, horizon: Horizon) -> tuple[GMMPrediction, ...]:
@@ -111,7 +118,7 @@ class ConstantVelocityPredictor:
         means, covs = self._forecast(pos, vel, horizon)
         a = len(obs.agents)
         return GMMPrediction.batch([ag.agent_id for ag in obs.agents], np.ones((a, 1)), means[:, None],
-                                   np.broadcast_to(covs, (a, *covs.shape)), horizon.dt)
+                                   covs[:, None], horizon.dt)
 
     def predict_ego(self, ego: EgoState, horizon: Horizon, agent_id: str = "ego") -> GMMPrediction:
         """The same forecast for the ego (the paper's f^EV of the baseline), world frame."""

@@ -112,8 +112,9 @@ def predictions_for(name: str, batch: TrajectoryBatch, checkpoints: Mapping[str,
             return preds, None
         from sumo_uasmpc.prediction.constant_velocity import CALIBRATION_FILE, ConstantVelocityPredictor
 
-        scales = ConstantVelocityPredictor(PAPER_SIGMA2, "fitted", cv_calibration or CALIBRATION_FILE).scales_for(horizon)
-        return tuple(scale_prediction(p, scales) for p in preds), scales
+        cv = ConstantVelocityPredictor(PAPER_SIGMA2, "fitted", cv_calibration or CALIBRATION_FILE)
+        factors = cv.factors_for(horizon, batch.current_speeds)  # (B, T): by each sample's speed bin
+        return tuple(scale_prediction(p, f) for p, f in zip(preds, factors)), cv.scales_for(horizon)
     predictor = _predictor(name, checkpoints or {}, batch, mode_rule, calibrated)
     return predictor.predict_batch(batch), predictor.scales_for(horizon)
 

@@ -175,6 +175,12 @@ class TrajectoryBatch:
     def future_steps(self) -> int:
         return self.future.shape[1]
 
+    @property
+    def current_speeds(self) -> np.ndarray:
+        """(B,) [m/s] each node's speed now: the norm of its last history velocity (vx, vy),
+        the one the model sees (a calibration's speed bins are looked up with it)."""
+        return np.hypot(self.node_hist[:, -1, 2], self.node_hist[:, -1, 3]).astype(np.float64)
+
     def select(self, index) -> "TrajectoryBatch":
         """The samples at ``index`` (integer array, slice or bool mask) as a new batch."""
         return TrajectoryBatch(

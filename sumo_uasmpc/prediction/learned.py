@@ -83,8 +83,8 @@ class LearnedPredictor:
     naming it) or None for the per-horizon defaults; name: 'trajectron' (argmax class) or
     'haicu' (class probabilities); the checkpoint must be of that variant; mode_rule: which
     modes reach the planner; calibration: 'none' or 'fitted' (the checkpoint's per-step
-    covariance factors; ValueError naming the file if it has none, or if they were fitted
-    under another mode rule); horizon: load and check the checkpoint for it now; chance_level:
+    covariance factors, by each agent's speed bin if it has bins; ValueError naming the file
+    if it has none, or if they were fitted under another mode rule); horizon: load and check the checkpoint for it now; chance_level:
     the planner's p, at which a level-map calibration's factors are derived
     (``Calibration.scales_at``).
     """
@@ -103,7 +103,7 @@ class LearnedPredictor:
         self.chance_level = float(chance_level)
         self._fixed: Optional[Checkpoint] = None
         self._defaults: dict[Path, Checkpoint] = {}
-        self._scales: dict[Path, Optional[np.ndarray]] = {}
+        self._cal: dict[Path, Optional[Calibration]] = {}  # the applied calibration per checkpoint
         self._buffer = ObservationBuffer()
         if checkpoint is not None:
             self._fixed = self._load(Path(checkpoint))
@@ -115,13 +115,10 @@ class LearnedPredictor:
         if ck.model_config.class_input != VARIANTS[self.name]:
             other = {v: k for k, v in VARIANTS.items()}.get(ck.model_config.class_input, ck.model_config.class_input)
             raise ValueError(f"{path}: is a {other}-style checkpoint, not {self.name}")
-        self._scales[ck.path] = self._fitted_scales(ck) if self.calibration == "fitted" else None
+        self._cal[ck.path] = self._record(ck) if self.calibration == "fitted" else None
         log.info("loaded %s checkpoint %s (horizon %d x %.2f s)", self.name, path,
                  ck.model_config.future_steps, ck.model_config.future_dt)
         return ck
-
-    def _fitted_scales(self, ck: Checkpoint) -> np.ndarray:
-        return self._record(ck).scales_at(self.chance_level)
 
     def _record(self, ck: Checkpoint) -> Calibration:
         if not ck.calibration:
@@ -156,8 +153,14 @@ class LearnedPredictor:
         return ck
 
     def scales_for(self, horizon: Horizon) -> Optional[np.ndarray]:
-        """The per-step covariance factors applied at ``horizon`` (None without calibration)."""
-        return self._scales[self.checkpoint_for(horizon).path]
+        """The per-step covariance factors applied at ``horizon`` (None without calibration;
+        with speed bins, the pooled fit: each agent gets its bin's, :meth:`Calibration.factors`)."""
+        cal = self._cal[self.checkpoint_for(horizon).path]
+        return None if cal is None else cal.scales_at(self.chance_level)
+
+    def _factors(self, cal: Optional[Calibration], batch: TrajectoryBatch) -> Optional[np.ndarray]:
+        """Covariance factors (B, T) of the batch's samples under ``cal`` (None: none)."""
+        return None if cal is None else cal.factors(batch.current_speeds, self.chance_level)
 
     def calibration_record(self, horizon: Horizon) -> Calibration:
         """The fitted calibration of the checkpoint used at ``horizon`` (ValueError naming the
@@ -178,7 +181,7 @@ class LearnedPredictor:
             return ()
         batch = features_from_observation(obs, self._buffer, ck.feature_config, horizon.dt, horizon.steps)
         return gmm_predictions(ck.model, batch, [ag.agent_id for ag in obs.agents], self.device,
-                               mode_rule=self.mode_rule, scales=self._scales[ck.path])
+                               mode_rule=self.mode_rule, scales=self._factors(self._cal[ck.path], batch))
 
     def predict_batch(self, batch: TrajectoryBatch, agent_ids: Optional[Sequence[str]] = None,
                       mode_rule: Optional[ModeRule] = None, calibrated: Optional[bool] = None,
@@ -190,8 +193,9 @@ class LearnedPredictor:
         ck.model_config.check_batch(batch)
         ids = [f"sample{i}" for i in range(len(batch))] if agent_ids is None else list(agent_ids)
         use = self.calibration == "fitted" if calibrated is None else calibrated
-        scales = (self._scales[ck.path] if self._scales[ck.path] is not None else self._fitted_scales(ck)) if use else None
-        return gmm_predictions(ck.model, batch, ids, self.device, mode_rule=mode_rule or self.mode_rule, scales=scales)
+        cal = (self._cal[ck.path] or self._record(ck)) if use else None
+        return gmm_predictions(ck.model, batch, ids, self.device, mode_rule=mode_rule or self.mode_rule,
+                               scales=self._factors(cal, batch))
 
 
 def _to_world(means: np.ndarray, covs: np.ndarray, heading: np.ndarray, origin: np.ndarray
@@ -243,14 +247,16 @@ def gmm_predictions(
 ) -> tuple[GMMPrediction, ...]:
     """One world-frame ``GMMPrediction`` per sample of ``batch`` (:func:`gmm_arrays`), with
     ``mode_rule`` applied (default: every mode, in index order; otherwise the kept modes in
-    order of decreasing weight, only those decoded) and step t's covariances times ``scales[t]``."""
+    order of decreasing weight, only those decoded) and step t's covariances times ``scales[t]``
+    ((T,), the same for every sample) or ``scales[b, t]`` ((B, T), per sample)."""
     if len(agent_ids) != len(batch):
         raise ValueError(f"{len(agent_ids)} agent ids for {len(batch)} samples")
     if len(batch) == 0:
         return ()
     w, idx, means, covs = gmm_arrays(model, batch, device, chunk, None if mode_rule.keeps_all else mode_rule.max_modes)
     if scales is not None:
-        covs = covs * np.asarray(scales, dtype=float)[None, None, :, None, None]
+        s = np.asarray(scales, dtype=float)
+        covs = covs * (s[None, None, :, None, None] if s.ndim == 1 else s[:, None, :, None, None])
     if mode_rule.keeps_all:
         return GMMPrediction.batch(agent_ids, w, means, covs, batch.future_dt)
     keep = np.take_along_axis(mode_rule.mask(w), idx, -1)  # (B, M): the kept ones among the decoded

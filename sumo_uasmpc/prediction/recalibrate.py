@@ -7,12 +7,15 @@ step (method 'scale', the default: ``calibration.fit_step_scales``) or a level m
 ``calibration.mixture_log_levels``), and stores the :class:`~sumo_uasmpc.prediction.calibration.Calibration`
 record (a level map's factors at chance level ``level``, the planner's p, are stored with it): in the learned checkpoint's ``calibration`` entry (the default checkpoint of the
 horizon, or the one given), or for constant velocity in its calibration file under the
-horizon's name ('short' | 'long'; the other horizon's record is kept).
+horizon's name ('short' | 'long'; the other horizon's record is kept). With ``speed_edges`` the
+scale method fits its factors per bin of the samples' current speed as well
+(``calibration.fit_binned_scales``).
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Optional
 
@@ -27,11 +30,13 @@ from sumo_uasmpc.prediction.calibration import (
     SCALE,
     Calibration,
     MixtureArrays,
+    fit_binned_scales,
     fit_level_map,
     fit_step_scales,
     level_map_nll,
     mixture_levels,
     mixture_log_levels,
+    speed_bin,
     step_nll,
 )
 from sumo_uasmpc.prediction.constant_velocity import CALIBRATION_FILE, PAPER_SIGMA2
@@ -58,11 +63,14 @@ def calibrate_predictor(
     method: str = "scale",
     level: float = DEFAULT_CHANCE_LEVEL,
     knots: int = LEVEL_KNOTS,
+    speed_edges: Sequence[float] = (),
 ) -> tuple[Calibration, Path]:
     """Fit predictor ``name`` ('constant_velocity' | 'trajectron' | 'haicu') on the validation
     samples ``val`` and store the result; returns (the record, where it was written). method:
     'levels' | 'scale' (``objective`` is the scale method's); level: the chance level the
-    stored factors of a level map are derived at; knots: of a level map.
+    stored factors of a level map are derived at; knots: of a level map; speed_edges [m/s]:
+    scale method, per-step factors per bin of the samples' current speed
+    (``calibration.fit_binned_scales``; the reported "after" figures apply them).
 
     ValueError (naming the file) for an unreadable checkpoint or calibration file."""
     from sumo_uasmpc.prediction.learned import LearnedPredictor, horizon_name
@@ -99,9 +107,19 @@ def calibrate_predictor(
         objective = "ece"
     elif method == "scale":
         scales, by_step = fit_step_scales(mix, gts, objective, samples, seed, progress)
-        after_levels = mixture_levels(mix, gts, scales, REPORT_SAMPLES, report_seed)
-        nll_after = float(step_nll(mix, gts, scales).mean())
         extra = {"method": SCALE}
+        if speed_edges:
+            rows, counts = fit_binned_scales(mix, gts, val.current_speeds, speed_edges, objective, samples, seed,
+                                             pooled=scales, progress=progress)
+            extra.update(speed_edges=tuple(speed_edges), bin_scales=tuple(map(tuple, rows)))
+            fitted_on["bin_samples"] = counts
+            factors = rows[speed_bin(val.current_speeds, speed_edges)]  # (N, T)
+            after_levels, nll = _per_sample(mix, gts, factors, REPORT_SAMPLES, report_seed)
+            by_step["after"] = [ece_from_levels(after_levels[:, t])[0] for t in range(mix.steps)]
+            nll_after = float(nll.mean())
+        else:
+            after_levels = mixture_levels(mix, gts, scales, REPORT_SAMPLES, report_seed)
+            nll_after = float(step_nll(mix, gts, scales).mean())
     else:
         raise ValueError(f"calibrate: method must be 'levels' or 'scale', got {method!r}")
     metrics = {"ECE_before": ece_from_levels(report_levels)[0], "ECE_after": ece_from_levels(after_levels)[0],
@@ -117,6 +135,21 @@ def calibrate_predictor(
 
         update_checkpoint(target, calibration=cal.to_dict())
     return cal, target
+
+
+def _per_sample(mix: MixtureArrays, gts: np.ndarray, factors: np.ndarray, samples: int, seed: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(levels (N, T), NLL (N, T)) with sample n's covariances of step t times factors[n, t]:
+    each distinct row of factors (one per speed bin) evaluated on its samples."""
+    levels = np.zeros(gts.shape[:2])
+    nll = np.zeros(gts.shape[:2])
+    rows, which = np.unique(factors, axis=0, return_inverse=True)
+    for r, row in enumerate(rows):
+        idx = np.flatnonzero(which.ravel() == r)
+        sub = MixtureArrays(mix.weights[idx], mix.means[idx], mix.covs[idx])
+        levels[idx] = mixture_levels(sub, gts[idx], row, samples, seed)
+        nll[idx] = step_nll(sub, gts[idx], row)
+    return levels, nll
 
 
 def _write_cv(path: Path, hname: str, cal: Calibration) -> None:
