@@ -10,13 +10,13 @@ than at the point) is uniform on [0, 1]; ECE measures the distance to that. Two 
   (``objective='ece'``) or its NLL (``'nll'``) on held-out forecasts (the validation split). It
   fixes a miscalibration of scale, not of shape: a forecast too wide in its core and too narrow
   in its tail (the learned models here) keeps an ECE of 0.08-0.13 at its best factor.
-* **Per speed bin** (:func:`fit_binned_scales`, with ``speed_edges``): the per-step scale
-  fitted separately for the agents in each bin of current speed (for example standing, below
-  0.5 m/s, and moving). A standing agent's future is its present position, so a forecast with
-  a control-noise floor is far too wide for it while the moving agents' forecasts may be too
-  narrow: one pooled factor per step fits neither, and the pooled miscalibration looks like one
-  of shape. Each agent's forecast is scaled by its own bin's factors
-  (:meth:`Calibration.factors`).
+  *Per speed bin* (an option of this method: :func:`fit_binned_scales`, ``speed_edges``): the
+  per-step scale fitted separately for the agents in each bin of current speed (for example
+  standing, below 0.5 m/s, and moving). A standing agent's future is its present position,
+  so a forecast with a control-noise floor is far too wide for it while the moving agents'
+  forecasts may be too narrow: one pooled factor per step fits neither, and the pooled
+  miscalibration looks like one of shape. Each agent's forecast is scaled by its own bin's
+  factors (:meth:`Calibration.factors`).
 * **Per-step HDR level map** (:func:`fit_level_map`, method :data:`LEVELS`): g_t,
   the empirical distribution function of the validation levels at step t (piecewise linear in
   log l through ``knots`` quantiles; fitted on log-levels, :func:`mixture_log_levels`, because
