@@ -117,6 +117,10 @@ class MixtureArrays:
     def steps(self) -> int:
         return self.means.shape[2]
 
+    def select(self, idx: np.ndarray) -> "MixtureArrays":
+        """The forecasts at integer indices ``idx``."""
+        return MixtureArrays(self.weights[idx], self.means[idx], self.covs[idx])
+
 
 def _inverse(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Inverses (..., 2, 2) and log-determinants (...) of 2x2 covariances."""
@@ -355,8 +359,7 @@ def fit_binned_scales(mix: MixtureArrays, gt: np.ndarray, speeds: np.ndarray, ed
                 pooled = fit_step_scales(mix, gt, objective, samples, seed)[0]
             out.append(np.asarray(pooled, dtype=float))
             continue
-        sub = MixtureArrays(mix.weights[idx], mix.means[idx], mix.covs[idx])
-        out.append(fit_step_scales(sub, gt[idx], objective, samples, seed, progress)[0])
+        out.append(fit_step_scales(mix.select(idx), gt[idx], objective, samples, seed, progress)[0])
     return np.stack(out), counts
 
 

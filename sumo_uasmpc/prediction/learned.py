@@ -159,8 +159,13 @@ class LearnedPredictor:
         return None if cal is None else cal.scales_at(self.chance_level)
 
     def _factors(self, cal: Optional[Calibration], batch: TrajectoryBatch) -> Optional[np.ndarray]:
-        """Covariance factors (B, T) of the batch's samples under ``cal`` (None: none)."""
-        return None if cal is None else cal.factors(batch.current_speeds, self.chance_level)
+        """Covariance factors under ``cal``: (B, T) by the samples' speed bins, (T,) for every
+        sample without bins (None: no calibration)."""
+        if cal is None:
+            return None
+        if not cal.speed_edges:
+            return cal.scales_at(self.chance_level)
+        return cal.factors(batch.current_speeds, self.chance_level)
 
     def calibration_record(self, horizon: Horizon) -> Calibration:
         """The fitted calibration of the checkpoint used at ``horizon`` (ValueError naming the

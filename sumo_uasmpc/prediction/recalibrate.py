@@ -113,8 +113,8 @@ def calibrate_predictor(
                                              pooled=scales, progress=progress)
             extra.update(speed_edges=tuple(speed_edges), bin_scales=tuple(map(tuple, rows)))
             fitted_on["bin_samples"] = counts
-            factors = rows[speed_bin(val.current_speeds, speed_edges)]  # (N, T)
-            after_levels, nll = _per_sample(mix, gts, factors, REPORT_SAMPLES, report_seed)
+            after_levels, nll = _per_bin(mix, gts, speed_bin(val.current_speeds, speed_edges), rows,
+                                         REPORT_SAMPLES, report_seed)
             by_step["after"] = [ece_from_levels(after_levels[:, t])[0] for t in range(mix.steps)]
             nll_after = float(nll.mean())
         else:
@@ -137,18 +137,17 @@ def calibrate_predictor(
     return cal, target
 
 
-def _per_sample(mix: MixtureArrays, gts: np.ndarray, factors: np.ndarray, samples: int, seed: int
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """(levels (N, T), NLL (N, T)) with sample n's covariances of step t times factors[n, t]:
-    each distinct row of factors (one per speed bin) evaluated on its samples."""
+def _per_bin(mix: MixtureArrays, gts: np.ndarray, bins: np.ndarray, rows: np.ndarray, samples: int, seed: int
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """(levels (N, T), NLL (N, T)) with the covariances of the samples in bin b (``bins`` (N,))
+    times ``rows[b]`` (T,)."""
     levels = np.zeros(gts.shape[:2])
     nll = np.zeros(gts.shape[:2])
-    rows, which = np.unique(factors, axis=0, return_inverse=True)
-    for r, row in enumerate(rows):
-        idx = np.flatnonzero(which.ravel() == r)
-        sub = MixtureArrays(mix.weights[idx], mix.means[idx], mix.covs[idx])
-        levels[idx] = mixture_levels(sub, gts[idx], row, samples, seed)
-        nll[idx] = step_nll(sub, gts[idx], row)
+    for b, row in enumerate(rows):
+        idx = np.flatnonzero(bins == b)
+        if len(idx):
+            levels[idx] = mixture_levels(mix.select(idx), gts[idx], row, samples, seed)
+            nll[idx] = step_nll(mix.select(idx), gts[idx], row)
     return levels, nll
 
 
