@@ -29,6 +29,7 @@ from sumo_uasmpc import __version__
 from sumo_uasmpc.config import RunConfig
 from sumo_uasmpc.files import write_json, write_table, write_yaml
 from sumo_uasmpc.planning import rules
+from sumo_uasmpc.planning.clearance import Footprint, clear_of_road_edges
 from sumo_uasmpc.planning.reference import RoutePath, reference_trajectory
 from sumo_uasmpc.sim.outputs import RunFolder, run_folder
 from sumo_uasmpc.sim.perception import PerceptionModel
@@ -188,10 +189,14 @@ def run_episode(
         try:
             bridge.start()
             route = bridge.route_lane_shapes()
-            path, route_end = _route_path(route, vehicle_params(cfg).max_centre_curvature())
             lanes = bridge.lane_shapes()
-            lane_polys = lane_polygons(lanes, path.points)
             junctions, walkingareas = bridge.road_surfaces()
+            raw_route = np.concatenate([np.asarray(r[1], dtype=float).reshape(-1, 2) for r in route])
+            drivable = drivable_geometry(lanes, raw_route, junctions=junctions, walkingareas=walkingareas)
+            car = vehicle_params(cfg)
+            path, route_end = _route_path(route, car.max_centre_curvature(), drivable,
+                                          Footprint(car.length, car.width, car.rear_axle_to_center))
+            lane_polys = lane_polygons(lanes, path.points)
             # roads crossing the route on a bridge (no junction): their vehicles are not neighbours
             bridge.other_level_edges = grade_separated_edges(lane_polys, [r[0] for r in route], junctions,
                                                              bridge.edge_junctions())
@@ -219,7 +224,7 @@ def run_episode(
         if len(steps) and path is not None:
             episode_log = EpisodeLog(
                 ego=steps, agents=agents_df, expert=expert, route=path.points,
-                drivable=drivable_geometry(lanes, path.points, junctions=junctions, walkingareas=walkingareas),
+                drivable=drivable,
                 dt=cfg.scenario.step_length,
                 sumo_collisions=int(steps["sumo_collision"].sum()),
                 lanes=lane_polys, rear_axle_to_center=cfg.ego.rear_axle_to_center,
@@ -237,21 +242,40 @@ def run_episode(
 
 
 def _route_path(route: list[tuple[str, np.ndarray, float]],
-                max_curvature: Optional[float] = None) -> tuple[RoutePath, float]:
+                max_curvature: Optional[float] = None, surface=None,
+                car: Optional[Footprint] = None) -> tuple[RoutePath, float]:
     """The route centreline (lane shapes in driving order) with a straight run-out of
     ``RUNOUT`` metres past the route's end, and the arc length [m] of the real end. The
     episode ends on arrival at the real end, so the reference has no reason to stop there
     (the SUMO expert does not stop either); the run-out keeps its positions defined.
     ``max_curvature`` [1/m]: turns of the smoothed centreline tighter than this are spread out
-    (``RoutePath.max_curvature``; the loop passes the ego's tightest turn)."""
+    (``RoutePath.max_curvature``; the loop passes the ego's tightest turn). With ``surface`` (the
+    drivable area, shapely) and ``car``, the path swings wide where the car's footprint would
+    leave the road (``clearance.clear_of_road_edges``)."""
     shapes = [r[1] for r in route]
     limits = [r[2] for r in route]
     last = np.asarray(shapes[-1], dtype=float)
     seg = last[-1] - last[-2] if len(last) > 1 else np.array([1.0, 0.0])
     direction = seg / max(float(np.hypot(*seg)), 1e-9)
-    path = RoutePath.from_lane_shapes([*shapes, np.stack([last[-1], last[-1] + RUNOUT * direction])],
-                                      speed_limits=[*limits, limits[-1]], max_curvature=max_curvature)
-    return path, float(path.project(last[-1], s_hint=path.length - RUNOUT, window=5.0))
+    arrs = [np.asarray(sh, dtype=float).reshape(-1, 2) for sh in shapes]
+    arrs.append(np.stack([last[-1], last[-1] + RUNOUT * direction]))
+    points = np.concatenate(arrs)
+    point_limits = np.concatenate([np.full(len(a), float(v)) for a, v in zip(arrs, [*limits, limits[-1]])])
+
+    def build(pts: np.ndarray, lim: Optional[np.ndarray]) -> RoutePath:
+        return RoutePath(pts, speed_limits=lim, max_curvature=max_curvature)
+
+    def end_of(path: RoutePath) -> float:
+        return float(path.project(last[-1], s_hint=path.length - RUNOUT, window=5.0))
+
+    if surface is None or car is None:
+        path = build(points, point_limits)
+    else:
+        path, bumps = clear_of_road_edges(points, point_limits, build, surface, car, end_of)
+        for b in bumps:
+            log.info("reference swung %.2f m %s over route metres %.0f-%.0f: the footprint left the road there",
+                     abs(b.shift), "left" if b.shift > 0 else "right", b.lo, b.hi)
+    return path, end_of(path)
 
 
 def footprint_contacts(obs: Observation) -> list[int]:
