@@ -168,6 +168,7 @@ def clear_of_road_edges(points: np.ndarray, limits: Optional[np.ndarray], build:
     bumps: list[Bump] = []
     for _ in range(int(round(MAX_SHIFT_M / SHIFT_STEP_M)) * 2):
         bad = out.max(1) > TARGET_M
+        grown = False
         for lo, hi in _stretches(s, bad):
             sel = (s >= lo) & (s <= hi)
             k = np.unravel_index(np.argmax(np.where(sel[:, None], out, -1.0)), out.shape)
@@ -183,6 +184,9 @@ def clear_of_road_edges(points: np.ndarray, limits: Optional[np.ndarray], build:
                 if abs(shift) > MAX_SHIFT_M:
                     continue
                 bumps[hit] = Bump(min(bp.lo, rlo), max(bp.hi, rhi), shift)
+            grown = True
+        if not grown:  # every bump at its limit: nothing left to try
+            break
         pts, lim = _shifted(points, limits, bumps)
         path = build(pts, lim)
         s, out, side = excursions(path, surface, car, end_of(path))
