@@ -573,6 +573,29 @@ def test_leader_stop_point_follows_in_lane_agents_only():
     assert followers(path, 50.0, ego, []) == []
 
 
+def test_a_car_standing_at_an_angle_half_out_of_its_lane_is_a_leader():
+    """A car standing in a signal queue at 38 degrees to the ego's lane, its centre 1.82 m to
+    the side (netgenerate's spider network): its rectangle reaches across the ego's path, so
+    the reference stops behind it (the constant-velocity ego at 8 s ran into it when only the
+    keep-out constraint, checked every 0.8 s, stood in the way). The same car aligned with the
+    lane at 1.82 m is beside the ego's lane, not in it; at 38 degrees and 3.1 m it is clear;
+    moving, it counts by its width only."""
+    from sumo_uasmpc.planning.rules import LEADER_GAP, leader_stop_point
+
+    path = RoutePath(np.array([[0.0, 0.0], [300.0, 0.0]]), smoothing=0.0)
+    ego = EgoState(position=np.array([50.0, 0.0]), velocity=np.array([8.0, 0.0]), heading=0.0, speed=8.0)
+    hz = Horizon(0.8, 10)
+    half = (ego.length + 4.5) / 2
+    angled = _agent("angled", 80.0, -1.82, heading=-0.66)
+    assert leader_stop_point(path, 50.0, ego, [angled], hz) == pytest.approx(80.0 - half - LEADER_GAP)
+    assert leader_stop_point(path, 50.0, ego, [_agent("aligned", 80.0, -1.82)], hz) is None
+    # reach towards the path at 38 deg: (4.5 sin + 1.8 cos) / 2 = 2.09 m, plus the ego's 0.9
+    assert leader_stop_point(path, 50.0, ego, [_agent("near", 80.0, -2.9, heading=-0.66)], hz) is not None
+    assert leader_stop_point(path, 50.0, ego, [_agent("clear", 80.0, -3.1, heading=-0.66)], hz) is None
+    # moving at that angle (merging, circulating) it is the planner's to avoid, as before
+    assert leader_stop_point(path, 50.0, ego, [_agent("merging", 80.0, -1.82, heading=-0.66, speed=5.0)], hz) is None
+
+
 def test_the_envelope_in_plain_floats_equals_the_vectorised_one():
     """``speed_profile``'s step-by-step envelope (plain floats, a few caps) is ``_envelope``
     at one distance, to the bit: random caps (some passed, some of 0), both horizons' dt."""

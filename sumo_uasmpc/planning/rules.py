@@ -125,6 +125,9 @@ def signal_stop(obs: Observation, s_now: float) -> Optional[float]:
 LEADER_GAP = 2.0
 #: [rad] an agent counts as a leader only if it moves along the path (heading within this).
 LEADER_MAX_HEADING_ERROR = math.pi / 4
+#: [m/s] below this a leader counts by its whole rectangle's reach towards the path, above by
+#: its width (``leader_stop_point``)
+LEADER_STANDING_SPEED = 0.5
 #: [m/s^2] the deceleration a leader is assumed able to brake at (SUMO's car: 4.5).
 LEADER_BRAKE = 4.5
 
@@ -142,8 +145,11 @@ def leader_stop_point(
     nearest leader on its path at the end of the horizon, or None without a leader.
 
     A leader is an agent ahead on the path (0 < s_a - s_now <= lookahead [m]) whose centre is
-    laterally within (ego width + agent width) / 2 of the path, and whose heading is within 45
-    degrees of the path's: cars in the ego's lane, not crossing or oncoming traffic (UA-SMPC's
+    laterally within (ego width + agent width) / 2 of the path or, standing (speed below
+    ``LEADER_STANDING_SPEED``), whose rectangle reaches within ego width / 2 of it (its centre
+    within ego width / 2 + (length |sin e| + width |cos e|) / 2, e its heading relative to the
+    path's), and whose heading is within 45 degrees of the path's:
+    cars in the ego's lane, not crossing or oncoming traffic (UA-SMPC's
     collision constraint handles those). With the leader's speed along the path v_a >= 0, the
     point is where the leader would stand still after braking at ``LEADER_BRAKE``, less both
     half lengths and ``gap``: ``s_a + v_a^2 / (2 LEADER_BRAKE) - (L_ego + L_a) / 2 - gap`` (Gipps'
@@ -167,8 +173,8 @@ def leader_stop_point(
 def _in_lane(path: RoutePath, s_now: float, ego: EgoState, agents: Sequence[AgentState],
              reach: float) -> list[Optional[tuple[float, float]]]:
     """Per agent: (signed distance along the path from the ego [m], speed along the path
-    [m/s, >= 0]) of an agent in the ego's lane and moving its way (centre laterally within
-    (ego width + agent width) / 2 of the path, heading within 45 degrees of the path's, within
+    [m/s, >= 0]) of an agent in the ego's lane and moving its way (laterally as in
+    ``leader_stop_point``; heading within 45 degrees of the path's, within
     ``reach`` [m] ahead or behind), else None. One vectorised projection for all agents."""
     if not agents:
         return []
@@ -177,8 +183,16 @@ def _in_lane(path: RoutePath, s_now: float, ego: EgoState, agents: Sequence[Agen
     out: list[Optional[tuple[float, float]]] = []
     for agent, s, d, h in zip(agents, s_a.tolist(), d_a.tolist(), heads.tolist()):
         along = s - s_now
-        if (abs(along) > reach or abs(d) > (ego.width + agent.width) / 2
-                or abs((agent.heading - h + math.pi) % (2 * math.pi) - math.pi) > LEADER_MAX_HEADING_ERROR):
+        off = (agent.heading - h + math.pi) % (2 * math.pi) - math.pi
+        # a standing agent's rectangle reaches |d| - reach_d towards the path: a car standing at
+        # an angle half out of its lane still blocks the ego's (its centre 1.8 m off, 38 deg).
+        # A moving one counts by its width alone: cars merging or circulating at an angle are
+        # the planner's to avoid (counting their rectangles made learned runs at a roundabout
+        # stop for circulating cars and leave the road, docs/closed_loop.md)
+        reach_d = 0.5 * agent.width
+        if agent.speed < LEADER_STANDING_SPEED:
+            reach_d = 0.5 * (agent.length * abs(math.sin(off)) + agent.width * abs(math.cos(off)))
+        if abs(along) > reach or abs(d) > ego.width / 2 + reach_d or abs(off) > LEADER_MAX_HEADING_ERROR:
             out.append(None)
             continue
         out.append((along, max(0.0, float(agent.velocity @ np.array([math.cos(h), math.sin(h)])))))
