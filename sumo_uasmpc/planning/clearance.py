@@ -9,8 +9,9 @@ reference: where the footprint of a car driving the path leaves the drivable sur
 than ``TRIGGER_M``, the route centreline is shifted sideways, away from the side that leaves,
 by a smooth bump over the stretch (flat over it, raised-cosine ramps of ``RAMP_M`` either
 side), and the path is built again (smoothed and spread as before), the shift growing by
-``SHIFT_STEP_M`` until the footprint stays on the road (within ``TARGET_M``) or the shift reaches ``MAX_SHIFT_M``.
-A route whose footprint stays on the road keeps its path unchanged, point for point.
+``SHIFT_STEP_M`` until the footprint stays on the road (within ``TARGET_M``) or the shift
+reaches ``MAX_SHIFT_M``. A route whose footprint stays on the road keeps its path unchanged,
+point for point.
 
 The footprint model is a kinematic bicycle in steady state on the path: its centre on the
 path, its heading the path's tangent minus asin(b kappa) (b = ``rear_axle_to_center``, kappa
