@@ -196,6 +196,22 @@ def _smooth(pts: np.ndarray, s: np.ndarray, window: float, spacing: float,
     return out[~interior], sigma[~interior]
 
 
+def lane_shape_points(shapes: Sequence[np.ndarray],
+                      speed_limits: Optional[Sequence[float]] = None) -> tuple[np.ndarray, Optional[np.ndarray]]:
+    """Lane shapes (each (M_i, 2) [m], in driving order) as one raw polyline (sum M_i, 2) [m] and,
+    with ``speed_limits`` (one per shape [m/s]), one limit per point (the input of
+    ``RoutePath(points, speed_limits=...)``)."""
+    if len(shapes) == 0:
+        raise ValueError("RoutePath.from_lane_shapes: no shapes given")
+    arrs = [np.asarray(sh, dtype=float).reshape(-1, 2) for sh in shapes]
+    limits = None
+    if speed_limits is not None:
+        if len(speed_limits) != len(arrs):
+            raise ValueError(f"RoutePath.from_lane_shapes: {len(arrs)} shapes but {len(speed_limits)} speed limits")
+        limits = np.concatenate([np.full(len(a), float(v)) for a, v in zip(arrs, speed_limits)])
+    return np.concatenate(arrs), limits
+
+
 @dataclass(frozen=True, eq=False)
 class RoutePath:
     """A route centreline as a polyline parameterised by arc length, world frame.
@@ -353,15 +369,8 @@ class RoutePath:
         """Concatenate lane shapes (each (M_i, 2) [m], in driving order) into one path;
         ``speed_limits`` [m/s]: optionally one per shape (the lane's limit); ``smoothing`` and
         ``max_curvature``: see the class."""
-        if len(shapes) == 0:
-            raise ValueError("RoutePath.from_lane_shapes: no shapes given")
-        arrs = [np.asarray(sh, dtype=float).reshape(-1, 2) for sh in shapes]
-        limits = None
-        if speed_limits is not None:
-            if len(speed_limits) != len(arrs):
-                raise ValueError(f"RoutePath.from_lane_shapes: {len(arrs)} shapes but {len(speed_limits)} speed limits")
-            limits = np.concatenate([np.full(len(a), float(v)) for a, v in zip(arrs, speed_limits)])
-        return RoutePath(np.concatenate(arrs), min_segment, speed_limits=limits, smoothing=smoothing,
+        points, limits = lane_shape_points(shapes, speed_limits)
+        return RoutePath(points, min_segment, speed_limits=limits, smoothing=smoothing,
                          max_curvature=max_curvature)
 
     @property

@@ -30,7 +30,7 @@ from sumo_uasmpc.config import RunConfig
 from sumo_uasmpc.files import write_json, write_table, write_yaml
 from sumo_uasmpc.planning import rules
 from sumo_uasmpc.planning.clearance import Footprint, clear_of_road_edges
-from sumo_uasmpc.planning.reference import RoutePath, reference_trajectory
+from sumo_uasmpc.planning.reference import RoutePath, lane_shape_points, reference_trajectory
 from sumo_uasmpc.sim.outputs import RunFolder, run_folder
 from sumo_uasmpc.sim.perception import PerceptionModel
 from sumo_uasmpc.sim.recorder import EpisodeRecorder, StepRecord
@@ -191,7 +191,7 @@ def run_episode(
             route = bridge.route_lane_shapes()
             lanes = bridge.lane_shapes()
             junctions, walkingareas = bridge.road_surfaces()
-            raw_route = np.concatenate([np.asarray(r[1], dtype=float).reshape(-1, 2) for r in route])
+            raw_route, _ = lane_shape_points([r[1] for r in route])
             drivable = drivable_geometry(lanes, raw_route, junctions=junctions, walkingareas=walkingareas)
             car = vehicle_params(cfg)
             path, route_end = _route_path(route, car.max_centre_curvature(), drivable,
@@ -257,10 +257,8 @@ def _route_path(route: list[tuple[str, np.ndarray, float]],
     last = np.asarray(shapes[-1], dtype=float)
     seg = last[-1] - last[-2] if len(last) > 1 else np.array([1.0, 0.0])
     direction = seg / max(float(np.hypot(*seg)), 1e-9)
-    arrs = [np.asarray(sh, dtype=float).reshape(-1, 2) for sh in shapes]
-    arrs.append(np.stack([last[-1], last[-1] + RUNOUT * direction]))
-    points = np.concatenate(arrs)
-    point_limits = np.concatenate([np.full(len(a), float(v)) for a, v in zip(arrs, [*limits, limits[-1]])])
+    points, point_limits = lane_shape_points([*shapes, np.stack([last[-1], last[-1] + RUNOUT * direction])],
+                                             [*limits, limits[-1]])
 
     def build(pts: np.ndarray, lim: Optional[np.ndarray]) -> RoutePath:
         return RoutePath(pts, speed_limits=lim, max_curvature=max_curvature)
