@@ -283,6 +283,24 @@ def test_ego_route_between_on_a_sumo_network():
     assert ego_route_between(CROSS_NET, "1fi", "1fi") == ("1fi",)
 
 
+def test_ego_route_between_takes_no_u_turn_in_a_left_hand_network(tmp_path):
+    # netgenerate's left-hand grids offer a U-turn at every junction, with SUMO direction 'T'
+    # (right-hand networks say 't'); the shortest route from A0A1 to A1A0 is that U-turn
+    import subprocess
+
+    from sumo_fixtures import sumo_tool
+
+    net = tmp_path / "lefthand.net.xml"
+    subprocess.run([sumo_tool("netgenerate"), "--grid", "--grid.number", "3", "--grid.length", "100",
+                    "--default.lanenumber", "1", "--lefthand", "-o", str(net)], check=True, capture_output=True)
+    assert 'dir="T"' in net.read_text()
+    route = ego_route_between(net, "A0A1", "A1A0")
+    assert route[0] == "A0A1" and route[-1] == "A1A0" and len(route) > 2
+    for a, b in zip(route, route[1:]):  # never back along the edge it came on
+        assert (a[:2], a[2:]) != (b[2:], b[:2]), route
+    check_route(net, route)
+
+
 def test_generate_traffic_loads_with_the_ego_and_is_seeded(tmp_path):
     out = generate_traffic(CROSS_NET, tmp_path / "a" / "traffic.rou.xml", density_veh_h=720, seed=7, end=200)
     root = ET.parse(out).getroot()

@@ -76,6 +76,10 @@ def load_network(net_file: Path | str):
     return net
 
 
+#: SUMO's link directions of a U-turn: 't' (right-hand networks) and 'T' (left-hand ones)
+TURNAROUNDS = ("t", "T")
+
+
 def ego_route_between(net_file: Path | str, from_edge: str, to_edge: str, vclass: str = "passenger") -> tuple[str, ...]:
     """Shortest (by length) route from ``from_edge`` to ``to_edge`` usable by ``vclass``, with
     no U-turn (``_shortest_route``).
@@ -102,7 +106,7 @@ def ego_route_between(net_file: Path | str, from_edge: str, to_edge: str, vclass
 
 def _shortest_route(start, goal, vclass: str) -> list:
     """Dijkstra over sumolib edges (by length) through connections usable by ``vclass`` that
-    are not turnarounds (SUMO direction ``t``): a car cannot drive the metre-radius U-turns that
+    are not turnarounds (``TURNAROUNDS``): a car cannot drive the metre-radius U-turns that
     networks (OSM ones above all) offer at dead ends and junctions, and a shortest path that
     takes one is not a route to plan along."""
     import heapq
@@ -122,7 +126,7 @@ def _shortest_route(start, goal, vclass: str) -> list:
         for nxt, conns in edge.getOutgoing().items():
             if not nxt.allows(vclass) or nxt.getFunction() == "internal":
                 continue
-            if not any(c.getDirection() != "t" and c.getFromLane().allows(vclass) and c.getToLane().allows(vclass)
+            if not any(c.getDirection() not in TURNAROUNDS and c.getFromLane().allows(vclass) and c.getToLane().allows(vclass)
                        for c in conns):
                 continue
             c2 = cost + nxt.getLength()
