@@ -400,6 +400,49 @@ def _dist_to_polyline(p: np.ndarray, poly: np.ndarray) -> float:
     return float(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1)))
 
 
+def test_a_lane_change_the_route_needs_is_made_along_the_edge_after_the_junction(tmp_path: Path) -> None:
+    """On two-lane roads a right turn lands in the right lane and the left turn one block later
+    leaves from the left one: the route crosses the first junction on its own junction lanes
+    and changes lanes along the block between (``lane_change_span``), instead of jumping across
+    the junction from the end of one lane to the start of the other."""
+    import subprocess
+
+    from sumo_fixtures import sumo_tool
+    from sumo_uasmpc.sumo.bridge import lane_change_span
+
+    net = tmp_path / "grid2.net.xml"
+    subprocess.run([sumo_tool("netgenerate"), "--grid", "--grid.number", "3", "--grid.length", "100",
+                    "--default.lanenumber", "2", "--no-turnarounds", "true", "-o", str(net)],
+                   check=True, capture_output=True)
+    route = ("A0A1", "A1B1", "B1B2")  # north, right turn, left turn
+    with SumoBridge(SumoRun(net), EgoSpec(route)) as bridge:
+        bridge.start()
+        lanes = bridge.route_lanes()
+        assert [l for l in lanes if not l.startswith(":")] == ["A0A1_0", "A1B1_0", "A1B1_1", "B1B2_1"]
+        cut = lanes.index("A1B1_0")
+        assert lanes[cut - 1].startswith(":A1_") and lanes[cut + 2].startswith(":B1_")  # both junctions on their lanes
+        for a, b in zip(lanes[:-1], lanes[1:]):  # every other lane follows by a SUMO link
+            if (a, b) != ("A1B1_0", "A1B1_1"):
+                links = libsumo.lane.getLinks(a)
+                assert b in {link[0] for link in links} | {link[4] for link in links}, (a, b)
+        pieces = {lane: shape for lane, shape, _ in bridge.route_lane_shapes()}
+        length = libsumo.lane.getLength("A1B1_1")
+        start, end = lane_change_span(length, libsumo.lane.getMaxSpeed("A1B1_1"))
+        assert 0.0 < start < end < length
+        first, second = pieces["A1B1_0"], pieces["A1B1_1"]
+        lane0, lane1 = (np.array(libsumo.lane.getShape(f"A1B1_{i}")) for i in (0, 1))
+        np.testing.assert_allclose(first[0], lane0[0], atol=1e-9)  # lane 0 from the junction...
+        np.testing.assert_allclose(first[-1], lane0[0] + start * (lane0[-1] - lane0[0]) / np.linalg.norm(lane0[-1] - lane0[0]), atol=1e-6)
+        np.testing.assert_allclose(second[0], lane1[0] + end * (lane1[-1] - lane1[0]) / np.linalg.norm(lane1[-1] - lane1[0]), atol=1e-6)
+        np.testing.assert_allclose(second[-1], lane1[-1], atol=1e-9)  # ...lane 1 to the next one
+        poly = _route_polyline(bridge)
+        # never backwards along the block (east), and within the road: between the two lanes
+        on_block = poly[(poly[:, 0] > lane0[0][0]) & (poly[:, 0] < lane0[-1][0])]
+        assert np.all(np.diff(on_block[:, 0]) > 0)
+        lo, hi = sorted((lane0[0][1], lane1[0][1]))
+        assert np.all((on_block[:, 1] >= lo - 1e-9) & (on_block[:, 1] <= hi + 1e-9))
+
+
 def test_route_polyline_left_turn_with_sidewalks(tmp_path: Path) -> None:
     net = cross_net(tmp_path, sidewalks=True)  # lane 0 of every edge is a sidewalk
     with SumoBridge(SumoRun(net), EgoSpec(("WC", "CN"), depart_pos="20")) as bridge:

@@ -706,8 +706,14 @@ class SumoBridge:
         """The lanes (normal and internal) the ego's route uses, in driving order.
 
         Per edge the lane is chosen so that it connects directly to the next edge's lane
-        (no lane change needed), starting from the ego's insertion lane if possible; if the
-        route needs a lane change, the polyline jumps sideways at that edge boundary.
+        (no lane change needed), starting from the ego's insertion lane if possible. Where the
+        route needs a lane change (no link of the current lane leads to a lane from which the
+        rest of the route is drivable: a right turn followed by a left turn one block later on
+        two-lane roads), the ego takes the link into the next edge whose lane is nearest to
+        such a lane, through its junction lanes, and changes lanes along that edge: the edge
+        then appears twice in a row, landing lane first (``route_lane_shapes`` joins the two
+        with a lane change, ``lane_change_span``). Only without any link into the next edge
+        does the list jump to its nearest usable lane.
         """
         self._require()
         ls = self._ls
@@ -741,8 +747,14 @@ class SumoBridge:
                 if cands:
                     target, via = min(cands, key=lambda c: abs(_lane_index(c[0]) - _lane_index(cur)))
                     seq += self._via_chain(via)
-                else:  # the route needs a lane change: jump to the closest feasible lane
-                    target = _closest_index(feasible[i], _lane_index(cur))
+                else:  # the route needs a lane change
+                    into = [(t, via) for t, via in links[cur] if t in lanes[edges[i]]]
+                    if into:  # enter the edge through a junction lane, then change lanes on it
+                        land, via = min(into, key=lambda c: (
+                            min(abs(_lane_index(c[0]) - _lane_index(f)) for f in feasible[i]), _lane_index(c[0])))
+                        seq += self._via_chain(via)
+                        seq.append(land)
+                    target = _closest_index(feasible[i], _lane_index(land if into else cur))
                 seq.append(target)
                 cur = target
         return seq
@@ -763,10 +775,11 @@ class SumoBridge:
         self._require()
         out = []
         with self._call("reading route lane shapes"):
-            for lane in self.route_lanes():
+            lanes = self.route_lanes()
+            for lane in lanes:
                 shape = np.array(self._ls.lane.getShape(lane), dtype=float)[:, :2]
                 out.append((lane, shape, float(self._ls.lane.getMaxSpeed(lane))))
-        return out
+        return join_lane_changes(out)
 
     # ------------------------------------------------------------------ safety reports
 
@@ -774,6 +787,60 @@ class SumoBridge:
         """Number of vehicles that started a teleport so far (0 with --time-to-teleport -1
         unless SUMO had to teleport, e.g. for a disconnected route)."""
         return self._teleports
+
+
+#: [s] a lane change along an edge takes this long at the lane's speed limit (SUMO's
+#: ``lanechange.duration`` in these runs is 3 s too)
+LANE_CHANGE_TIME = 3.0
+#: [m] bounds of a lane change's length along the edge
+LANE_CHANGE_MIN, LANE_CHANGE_MAX = 15.0, 60.0
+#: [m] a lane change starts this far into its edge (the car has left the junction and
+#: straightened out) and ends this far before the edge's end (before the next stop line),
+#: each at most a fifth of the edge
+LANE_CHANGE_AFTER, LANE_CHANGE_BEFORE = 10.0, 15.0
+
+
+def lane_change_span(edge_length: float, speed_limit: float) -> tuple[float, float]:
+    """(start, end) [m] along an edge of ``edge_length`` [m] of a lane change whose lanes have
+    ``speed_limit`` [m/s]: ``LANE_CHANGE_TIME`` at the limit, within [``LANE_CHANGE_MIN``,
+    ``LANE_CHANGE_MAX``] m, starting ``LANE_CHANGE_AFTER`` m into the edge and ending at least
+    ``LANE_CHANGE_BEFORE`` m before its end (each at most a fifth of the edge); on an edge too
+    short for that the change spans the middle three fifths."""
+    length = max(float(edge_length), 0.0)
+    start = min(LANE_CHANGE_AFTER, 0.2 * length)
+    stop_by = length - min(LANE_CHANGE_BEFORE, 0.2 * length)
+    want = min(max(LANE_CHANGE_TIME * float(speed_limit), LANE_CHANGE_MIN), LANE_CHANGE_MAX)
+    return start, max(min(start + want, stop_by), start)
+
+
+def _clip_polyline(shape: np.ndarray, s0: float, s1: float) -> np.ndarray:
+    """The part of polyline ``shape`` (P, 2) [m] between arc lengths s0 <= s1 [m] (clipped to
+    the polyline), end points interpolated."""
+    seg = np.linalg.norm(np.diff(shape, axis=0), axis=1)
+    s = np.concatenate(([0.0], np.cumsum(seg)))
+    s0, s1 = (min(max(v, 0.0), s[-1]) for v in (s0, s1))
+    inner = shape[(s > s0) & (s < s1)]
+    at = lambda v: np.array([np.interp(v, s, shape[:, 0]), np.interp(v, s, shape[:, 1])])
+    return np.vstack([at(s0), inner, at(s1)])
+
+
+def join_lane_changes(route: list[tuple[str, np.ndarray, float]]) -> list[tuple[str, np.ndarray, float]]:
+    """Route lanes (lane id, shape (P, 2) [m], limit [m/s]) in driving order with every lane
+    change along an edge (two normal lanes of the same edge in a row, see ``route_lanes``) made
+    a drivable line: the first lane's shape up to the change's start, the second's from its end
+    (``lane_change_span``), so the joined polyline runs diagonally across between them (the
+    reference's smoothing rounds the corners) instead of along the first lane to its end and
+    back. Other lanes are returned unchanged."""
+    out = [(lane, np.asarray(shape, dtype=float), limit) for lane, shape, limit in route]
+    for i in range(len(out) - 1):
+        (a, sa, va), (b, sb, vb) = out[i], out[i + 1]
+        if a.startswith(":") or b.startswith(":") or a.rsplit("_", 1)[0] != b.rsplit("_", 1)[0]:
+            continue
+        length = float(np.linalg.norm(np.diff(sb, axis=0), axis=1).sum())
+        start, end = lane_change_span(length, min(va, vb))
+        out[i] = (a, _clip_polyline(sa, 0.0, start), va)
+        out[i + 1] = (b, _clip_polyline(sb, end, np.inf), vb)
+    return out
 
 
 def _collision_dict(c: Any) -> dict:
