@@ -541,6 +541,38 @@ def test_stop_at_brings_the_reference_to_a_standstill_before_the_stop_line():
     assert np.all(np.diff(passed.positions[:, 0]) >= 0)
 
 
+def test_a_red_light_is_approached_gently_not_at_the_last_moment():
+    """``stop_decel``: the reference stops at the line braking at d = max(stop_decel, v^2 / 2D)
+    instead of gaining or holding speed and braking at max_decel late. From 2.6 m/s, 20.5 m
+    before the line, the default profile accelerates to 6.6 m/s and brakes at 3 m/s^2 (what
+    jerked past nuPlan's comfort bound at netgenerate's signalised grids); with stop_decel 1.5
+    it tops out lower and brakes at 1.5. From 12 m/s, 40 m before the line (v^2 / 2D = 1.8), it
+    brakes at once at that constant rate."""
+    path = RoutePath(np.array([[0.0, 0.0], [300.0, 0.0]]), smoothing=0.0)
+    hz = Horizon(0.8, 10)
+
+    def profile(v0, stop, **kw):
+        ego = EgoState(position=np.array([10.0, 0.0]), velocity=np.array([v0, 0.0]), heading=0.0, speed=v0)
+        ref = reference_trajectory(path, ego, hz, desired_speed=13.9, speed_limit=13.9, stop_at=stop, **kw)
+        speeds = np.linalg.norm(ref.velocities, axis=1)
+        return ref, speeds, np.diff(speeds) / hz.dt
+
+    ref, late, dv_late = profile(2.6, 30.5)
+    assert late.max() > 6.5 and dv_late.min() == pytest.approx(-3.0)
+    ref, gentle, dv = profile(2.6, 30.5, stop_decel=1.5)
+    assert gentle.max() < 6.0 and dv.min() >= -1.5 - 1e-9  # lower top speed, gentle braking
+    assert ref.positions[-1, 0] == pytest.approx(30.5) and gentle[-1] == 0.0  # still stops at the line
+    ref, fast, dv = profile(12.0, 50.0, stop_decel=1.5)
+    assert np.all(dv[:7] == pytest.approx(-1.8, abs=0.01))  # 12^2 / (2 * 40) from the first step
+    assert ref.positions[-1, 0] == pytest.approx(50.0) and fast[0] < 12.0
+    _, held, _ = profile(12.0, 50.0)
+    assert held[0] > 12.0  # the default first gains speed towards the limit
+    # stop_decel at or above max_decel changes nothing; without stop_at it is ignored
+    base, _, _ = profile(8.0, 60.0)
+    np.testing.assert_array_equal(profile(8.0, 60.0, stop_decel=3.0)[0].positions, base.positions)
+    np.testing.assert_array_equal(profile(8.0, None, stop_decel=1.5)[0].positions, profile(8.0, None)[0].positions)
+
+
 def _agent(aid, x, y, heading=0.0, speed=0.0, length=4.5, width=1.8):
     from sumo_uasmpc.types import AgentState
 

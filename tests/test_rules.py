@@ -61,6 +61,10 @@ def test_red_light_stops_the_front_bumper_before_the_line_and_yellow_only_if_it_
     # yellow, 15 m/s, 30 m: 37.5 m needed -> go on
     assert rules.signal_stop(obs(50.0, 15.0, signal=(30.0, "y")), 50.0) is None
     assert rules.signal_stop(obs(50.0, 10.0, signal=(30.0, "G")), 50.0) is None
+    # yellow, 12 m/s: 24 m to brake in at 3 m/s^2; the bumper stops STOP_LINE_MARGIN before the
+    # line, so a line 24.5 m ahead leaves 23.5 m: go on (it would need 3.06 m/s^2); 25.5 m: stop
+    assert rules.signal_stop(obs(50.0, 12.0, signal=(24.5, "y")), 50.0) is None
+    assert rules.signal_stop(obs(50.0, 12.0, signal=(25.5, "y")), 50.0) == pytest.approx(50.0 + 24.5)
 
 
 def test_gate_is_pending_only_where_the_ego_must_yield_and_can_still_stop():

@@ -624,6 +624,7 @@ def speed_profile(
     max_accel: float,
     max_decel: float,
     caps: Optional[tuple[np.ndarray, np.ndarray, np.ndarray]] = None,
+    end_decel: Optional[float] = None,
 ) -> np.ndarray:
     """Reference speeds (N,) [m/s] along the path, v_k held over [k dt, (k + 1) dt].
 
@@ -636,6 +637,9 @@ def speed_profile(
     of 0. The envelope (``_envelope``) is the largest speed from which every cap can still be
     met, slowing down by at most ``max_decel * dt`` per step, by a step whose whole interval is
     at or below the cap. The total distance therefore never exceeds ``remaining``.
+    ``end_decel`` [m/s^2] (optional, at most ``max_decel``): the end's own envelope slows down by
+    at most ``end_decel * dt`` per step instead (a red light approached gently); the other caps
+    keep ``max_decel``.
     """
     dt, n = horizon.dt, horizon.steps
     v0 = max(float(v0), 0.0)
@@ -654,10 +658,14 @@ def speed_profile(
         allc = (end, end, np.zeros(1))
     else:
         allc = _prune_caps(caps, end, min(max(v0, target), speed_limit), n * dt)
+    end_dv = None if end_decel is None or not end_decel < max_decel else max(float(end_decel), 1e-6) * dt
     # Fast path (the usual case, far from the route end and curves): the free profile already
     # respects the envelope at every step.
     s_before = np.concatenate(([0.0], np.cumsum(v[:-1]) * dt))  # distance covered before step k
-    bad = np.flatnonzero(v > _envelope(s_before, allc, dt, dv))
+    allowed = _envelope(s_before, allc, dt, dv)
+    if end_dv is not None:  # the end again, braked for at its own rate (below the common one)
+        allowed = np.minimum(allowed, _max_speed_for_cap(end[0] - s_before, 0.0, dt, end_dv))
+    bad = np.flatnonzero(v > allowed)
     if len(bad) == 0:
         return v
     # Otherwise the cap depends on the distance already covered, so go step by step from the
@@ -673,6 +681,8 @@ def speed_profile(
         step = min(prev + frac * max_accel * dt, target) if prev <= target else max(prev - frac * dv, target)
         cap = (_envelope_at(travelled, cap_list, dt, dv) if cap_list is not None
                else float(_envelope(np.array([travelled]), allc, dt, dv)[0]))
+        if end_dv is not None:
+            cap = min(cap, _envelope_at(travelled, [(end[0], end[0], 0.0)], dt, end_dv))
         prev = max(min(step, speed_limit, cap), 0.0)
         out[i] = prev
         travelled += prev * dt
@@ -691,6 +701,7 @@ def reference_trajectory(
     max_lateral_accel: float = DEFAULT_MAX_LATERAL_ACCEL,
     stop_at: Optional[float] = None,
     speed_caps: Sequence[tuple[float, float, float]] = (),
+    stop_decel: Optional[float] = None,
 ) -> ReferenceTrajectory:
     """The ego reference over ``horizon``: its constant-velocity prediction projected onto the
     route, moving towards the desired speed (paper, section IV "Methodology").
@@ -722,6 +733,12 @@ def reference_trajectory(
     it is treated exactly like the route end, so the reference brakes to a stop there.
     speed_caps: further (start [m], end [m], cap [m/s]) arc-length intervals with a speed cap,
     braked for ahead like the path's own caps (e.g. a give-way junction's approach speed).
+    stop_decel [m/s^2] (optional, with ``stop_at``; below ``max_decel``): approach the stop as a
+    driver approaches a red light seen ahead: the speeds are further capped by a profile that
+    stops there braking at d = max(stop_decel, v^2 / (2 D)), at most ``max_decel`` (D the
+    distance to the stop, v the current speed), so the reference brakes early at the constant
+    rate that just reaches the line, or gently at ``stop_decel`` once it meets that envelope,
+    instead of holding its speed and braking at ``max_decel`` at the last moment.
     Returns a ``ReferenceTrajectory`` with positions (N + 1, 2) and velocities (N, 2).
     """
     if not (desired_speed >= 0 and math.isfinite(desired_speed)):
@@ -747,7 +764,11 @@ def reference_trajectory(
         lo, hi, cv = (np.asarray(x, dtype=float) for x in zip(*extra))
         caps = (np.r_[caps[0], lo], np.r_[caps[1], hi], np.r_[caps[2], cv])
     end = path.length if stop_at is None else min(path.length, max(float(stop_at), s0))
-    v = speed_profile(v_along, end - s0, horizon, target, float(speed_limit), max_accel, max_decel, caps)
+    end_decel = None
+    if stop_at is not None and stop_decel is not None and end - s0 > 0.0 and stop_decel < max_decel:
+        end_decel = min(max(float(stop_decel), max(v_along, 0.0) ** 2 / (2.0 * (end - s0))), max_decel)
+    v = speed_profile(v_along, end - s0, horizon, target, float(speed_limit), max_accel, max_decel, caps,
+                      end_decel=end_decel)
     s = np.minimum(s0 + np.concatenate(([0.0], np.cumsum(v) * horizon.dt)), end)
     pos = path.point_at(s)
     return ReferenceTrajectory(

@@ -47,6 +47,7 @@ from sumo_uasmpc.types import AgentState, EgoState, GMMPrediction, Horizon, Obse
 
 __all__ = [
     "COMFORT_DECEL",
+    "SIGNAL_APPROACH_DECEL",
     "STOP_LINE_MARGIN",
     "JunctionGate",
     "JunctionZone",
@@ -78,6 +79,10 @@ ENTER_DEPTH = 3.0
 YIELD_SPEED = 4.0
 #: [m/s^2] the gentle deceleration of a give-way approach (``approach_caps``)
 GATE_APPROACH_DECEL = 1.5
+#: [m/s^2] the deceleration the reference approaches a red light's stop line with when it can
+#: (``reference_trajectory``'s ``stop_decel``): braking at ``COMFORT_DECEL`` at the last moment
+#: after accelerating towards the line jerked harder than nuPlan's comfort bound
+SIGNAL_APPROACH_DECEL = 1.5
 #: [m] cell length of the approach caps
 APPROACH_CELL = 2.0
 #: [m] slack of the window in which ``junction_zones`` looks for the next junction, beyond the
@@ -115,7 +120,8 @@ def signal_stop(obs: Observation, s_now: float) -> Optional[float]:
         return None
     dist, state = obs.signal
     speed = obs.ego.speed
-    can_stop = dist >= speed * speed / (2.0 * COMFORT_DECEL)
+    # the front bumper stops STOP_LINE_MARGIN before the line: that is the distance to brake in
+    can_stop = dist - STOP_LINE_MARGIN >= speed * speed / (2.0 * COMFORT_DECEL)
     if state in "rRu" or (state in "yY" and can_stop):
         return s_now + dist - STOP_LINE_MARGIN
     return None

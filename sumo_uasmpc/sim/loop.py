@@ -330,6 +330,7 @@ class _Loop:
         self.vehicle: Optional[EgoVehicle] = None
         self.s_hint: Optional[float] = None
         self.held_steps = 0
+        self._signal_s: Optional[float] = None  # this step's red-light stop point [m] (``decide``)
         self.contacted: set[str] = set()
 
     # ------------------------------------------------------------------ the loop
@@ -407,10 +408,11 @@ class _Loop:
         keep = [i for i, (follows, gone) in enumerate(zip(behind, past)) if not (follows or gone)][: cfg.planner.a_max]
         agents = tuple(obs.agents[i] for i in keep)
         kept = tuple(predictions[i] for i in keep)
-        stops = [p for p in (rules.signal_stop(obs, s_now),
-                             rules.leader_stop_point(self.path, s_now, obs.ego, agents, self.horizon))
+        signal = rules.signal_stop(obs, s_now)
+        stops = [p for p in (signal, rules.leader_stop_point(self.path, s_now, obs.ego, agents, self.horizon))
                  if p is not None]
         stop = min(stops) if stops else None
+        self._signal_s = signal
         pending = self.gate.pending(obs, s_now, self.zones, self.horizon)
         gate, plan, solve_ms = "none", None, 0.0
         if pending is not None:
@@ -447,11 +449,14 @@ class _Loop:
 
     def reference(self, obs: Observation, s_now: float, stop: Optional[float], caps=()):
         ego_cfg, limit = self.cfg.ego, obs.speed_limit
+        # a red light's line is approached gently; a leader's stop point moves with the leader
+        at_signal = stop is not None and self._signal_s is not None and stop == self._signal_s
         return reference_trajectory(
             self.path, obs.ego, self.horizon,
             desired_speed=ego_cfg.desired_speed or ego_cfg.desired_speed_ratio * limit,
             speed_limit=limit, max_accel=ego_cfg.max_accel, max_decel=ego_cfg.comfort_decel,
             s_hint=s_now, stop_at=stop, speed_caps=caps,
+            stop_decel=rules.SIGNAL_APPROACH_DECEL if at_signal else None,
         )
 
     def _hold_planner(self):
