@@ -734,11 +734,11 @@ def reference_trajectory(
     speed_caps: further (start [m], end [m], cap [m/s]) arc-length intervals with a speed cap,
     braked for ahead like the path's own caps (e.g. a give-way junction's approach speed).
     stop_decel [m/s^2] (optional, with ``stop_at``; below ``max_decel``): approach the stop as a
-    driver approaches a red light seen ahead: the speeds are further capped by a profile that
-    stops there braking at d = max(stop_decel, v^2 / (2 D)), at most ``max_decel`` (D the
-    distance to the stop, v the current speed), so the reference brakes early at the constant
-    rate that just reaches the line, or gently at ``stop_decel`` once it meets that envelope,
-    instead of holding its speed and braking at ``max_decel`` at the last moment.
+    driver approaches a red light seen ahead: the stop's braking envelope uses d = max(stop_decel,
+    v^2 / (2 D)), at most ``max_decel`` (D the distance to the stop, v the current speed;
+    ``speed_profile``'s ``end_decel``), so the reference brakes early at the constant rate that
+    just reaches the line, or gently at ``stop_decel`` once it meets that envelope, instead of
+    holding its speed and braking at ``max_decel`` at the last moment.
     Returns a ``ReferenceTrajectory`` with positions (N + 1, 2) and velocities (N, 2).
     """
     if not (desired_speed >= 0 and math.isfinite(desired_speed)):

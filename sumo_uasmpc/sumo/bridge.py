@@ -775,8 +775,7 @@ class SumoBridge:
         self._require()
         out = []
         with self._call("reading route lane shapes"):
-            lanes = self.route_lanes()
-            for lane in lanes:
+            for lane in self.route_lanes():
                 shape = np.array(self._ls.lane.getShape(lane), dtype=float)[:, :2]
                 out.append((lane, shape, float(self._ls.lane.getMaxSpeed(lane))))
         return join_lane_changes(out)
