@@ -443,6 +443,37 @@ def test_a_lane_change_the_route_needs_is_made_along_the_edge_after_the_junction
         assert np.all((on_block[:, 1] >= lo - 1e-9) & (on_block[:, 1] <= hi + 1e-9))
 
 
+def test_the_ego_drives_a_route_that_needs_a_lane_change_and_arrives_in_the_lane_it_needs(
+        tmp_path: Path, monkeypatch) -> None:
+    """SUMO end to end on the two-lane grid above (right turn, then left turn a block later, no
+    other traffic): the ego arrives on the drivable area, comfortable, crossed the first
+    junction on its right-turn lane and the second from the left lane of the block between."""
+    import subprocess
+
+    from sumo_fixtures import sumo_tool
+    from sumo_uasmpc.config import load_config
+    from sumo_uasmpc.sim.loop import run_episode
+
+    monkeypatch.setenv("SUMO_UASMPC_CACHE", str(tmp_path / "cache"))
+    net = tmp_path / "grid2.net.xml"
+    subprocess.run([sumo_tool("netgenerate"), "--grid", "--grid.number", "3", "--grid.length", "100",
+                    "--default.lanenumber", "2", "--no-turnarounds", "true", "-o", str(net)],
+                   check=True, capture_output=True)
+    routes = write_routes(tmp_path / "empty.rou.xml", [])
+    cfg = load_config(None, [
+        "scenario.name=null", f"scenario.net={net}", f"scenario.routes=[{routes}]",
+        "scenario.ego_route=[A0A1, A1B1, B1B2]", "scenario.ego_depart=0", "scenario.time_limit=60",
+        "logging.progress=false", "logging.predictions=false",
+    ])
+    result = run_episode(cfg)
+    s, lanes = result.summary, list(result.steps["lane_id"])
+    assert s["termination"] == "arrived" and s["drivable_area_compliance"] == 1.0
+    assert s["ego_is_comfortable"] == 1.0
+    on_block = [lane for lane in lanes if lane.startswith("A1B1_")]
+    assert on_block[0] == "A1B1_0" and on_block[-1] == "A1B1_1"  # in right, out left
+    assert any(lane.startswith(":A1_") for lane in lanes) and "B1B2_1" in lanes
+
+
 def test_route_polyline_left_turn_with_sidewalks(tmp_path: Path) -> None:
     net = cross_net(tmp_path, sidewalks=True)  # lane 0 of every edge is a sidewalk
     with SumoBridge(SumoRun(net), EgoSpec(("WC", "CN"), depart_pos="20")) as bridge:
