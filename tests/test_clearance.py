@@ -140,3 +140,22 @@ def test_a_netgenerate_grid_corner_is_driven_on_the_road(tmp_path, monkeypatch):
     s = run_episode(cfg).summary
     assert s["termination"] == "arrived"
     assert s["drivable_area_compliance"] == 1.0
+
+
+def test_a_body_leaving_the_road_on_both_sides_a_few_metres_apart_gets_an_s_shaped_swing():
+    """A straight 3.4 m corridor with the right edge pushed in over x 40-44 m and the left over
+    x 54-58 m (each 0.3 m into the car's steady-state footprint): the two stretches are 5 m
+    apart, within one bump's ramps. The search gives each side its own bump (left, then right)
+    and the footprint stays on the road; with one bump for both the requests cancelled and the
+    path stayed 0.3 m out (a random netgenerate network's corner at 8 s, docs/reference.md)."""
+    road = shapely.box(-10.0, -1.7, 110.0, 1.7)
+    road = road.difference(shapely.box(40.0, -1.8, 44.0, -0.6)).difference(shapely.box(54.0, 0.6, 58.0, 1.8))
+    pts = np.array([[0.0, 0.0], [100.0, 0.0]])
+    build = lambda p, lim: RoutePath(p, speed_limits=lim, max_curvature=1.0 / 4.25)  # noqa: E731
+    plain = build(pts, None)
+    assert excursions(plain, road, CAR, plain.length)[1].max() == pytest.approx(0.3, abs=1e-6)
+    path, bumps = clear_of_road_edges(pts, None, build, road, CAR, lambda p: p.length)
+    assert excursions(path, road, CAR, path.length)[1].max() <= TARGET_M
+    left = [b for b in bumps if b.shift > 0]
+    right = [b for b in bumps if b.shift < 0]
+    assert left and right and max(b.hi for b in left) < min(b.lo for b in right)  # left first, then right

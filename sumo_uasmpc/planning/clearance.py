@@ -176,7 +176,11 @@ def clear_of_road_edges(points: np.ndarray, limits: Optional[np.ndarray], build:
             away = -float(side[k])  # shift away from the side that leaves the road
             sig = raw.project_many(path.point_at(np.array([lo, hi])))
             rlo, rhi = float(min(sig)), float(max(sig))
-            hit = next((j for j, bp in enumerate(bumps) if rlo < bp.hi + RAMP_M and rhi > bp.lo - RAMP_M), None)
+            # a stretch grows the bump on its side that covers it; one that needs the other side
+            # (the body leaving the road on both sides a few metres apart) gets its own, so the
+            # two requests make an S-shaped swing instead of cancelling in one bump
+            hit = next((j for j, bp in enumerate(bumps) if rlo < bp.hi + RAMP_M and rhi > bp.lo - RAMP_M
+                        and bp.shift * away > 0), None)
             if hit is None:
                 bumps.append(Bump(rlo, rhi, away * SHIFT_STEP_M))
             else:
