@@ -330,7 +330,6 @@ class _Loop:
         self.vehicle: Optional[EgoVehicle] = None
         self.s_hint: Optional[float] = None
         self.held_steps = 0
-        self._signal_s: Optional[float] = None  # this step's red-light stop point [m] (``decide``)
         self.contacted: set[str] = set()
 
     # ------------------------------------------------------------------ the loop
@@ -412,7 +411,6 @@ class _Loop:
         stops = [p for p in (signal, rules.leader_stop_point(self.path, s_now, obs.ego, agents, self.horizon))
                  if p is not None]
         stop = min(stops) if stops else None
-        self._signal_s = signal
         pending = self.gate.pending(obs, s_now, self.zones, self.horizon)
         gate, plan, solve_ms = "none", None, 0.0
         if pending is not None:
@@ -422,7 +420,7 @@ class _Loop:
             if not pending.decide:  # approaching: able to stop at the line, not deciding yet
                 gate, stop = "approach", hold
             elif probe:
-                ref = self.reference(obs, s_now, stop, pending.speed_caps)
+                ref = self.reference(obs, s_now, stop, pending.speed_caps, signal)
                 plan = self.planner.plan(PlannerInput(obs.ego, agents, kept, ref))
                 solve_ms += plan.solve_time_ms
                 clear = rules.plan_is_clear(plan, ref, self.path, pending.zone, s_now, cfg.ego.length) and \
@@ -432,14 +430,14 @@ class _Loop:
             else:
                 gate = "hold"
             if gate == "hold":  # the second planner keeps the hold plan's own warm start
-                ref = self.reference(obs, s_now, hold, pending.speed_caps)
+                ref = self.reference(obs, s_now, hold, pending.speed_caps, signal)
                 plan = self._hold_planner().plan(PlannerInput(obs.ego, agents, kept, ref))
                 solve_ms += plan.solve_time_ms
             self.held_steps = 0 if gate == "go" else self.held_steps + 1
         else:
             self.held_steps = 0
         if plan is None:
-            ref = self.reference(obs, s_now, stop, pending.speed_caps if pending is not None else ())
+            ref = self.reference(obs, s_now, stop, pending.speed_caps if pending is not None else (), signal)
             plan = self.planner.plan(PlannerInput(obs.ego, agents, kept, ref))
             solve_ms += plan.solve_time_ms
         decision = _Decision(plan, len(agents), gate, predictions, 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1),
@@ -447,10 +445,12 @@ class _Loop:
         self.bridge.show_plan(obs, agents, kept, plan, cfg.planner)  # sumo-gui only
         return decision
 
-    def reference(self, obs: Observation, s_now: float, stop: Optional[float], caps=()):
+    def reference(self, obs: Observation, s_now: float, stop: Optional[float], caps=(),
+                  signal: Optional[float] = None):
+        """The reference to ``stop`` [m] (or none); ``signal`` [m]: this step's red-light stop
+        point, approached gently when it is the binding stop (a leader's moves with the leader)."""
         ego_cfg, limit = self.cfg.ego, obs.speed_limit
-        # a red light's line is approached gently; a leader's stop point moves with the leader
-        at_signal = stop is not None and self._signal_s is not None and stop == self._signal_s
+        at_signal = stop is not None and signal is not None and stop == signal
         return reference_trajectory(
             self.path, obs.ego, self.horizon,
             desired_speed=ego_cfg.desired_speed or ego_cfg.desired_speed_ratio * limit,
